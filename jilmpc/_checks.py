@@ -1,0 +1,94 @@
+"""Design-time validation shared by every module (raised in Python, before tracing).
+
+Errors name the argument and say how to fix it, in the manner of python-control's
+``_check_shape``. Nothing here is traced: call these on concrete values only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_matrix(value, name: str, *, shape: tuple[int, ...] | None = None, ndim: int = 2) -> np.ndarray:
+    """Return ``value`` as a finite float64 NumPy array of ``ndim`` dims (and ``shape``)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be array-like of numbers, got {type(value).__name__}") from exc
+    if arr.ndim == 0 and ndim == 2:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-D, got shape {arr.shape}")
+    if shape is not None and arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf; pass finite values")
+    return arr
+
+
+def as_weight(value, n: int, name: str, *, definite: bool = False, tol: float = 1e-10) -> np.ndarray:
+    """Weight or covariance as an (n, n) symmetric PSD (PD if ``definite``) matrix.
+
+    Accepts a scalar (times I), a length-n vector (diagonal) or an (n, n) matrix.
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a scalar, vector or matrix of numbers") from exc
+    if arr.ndim == 0:
+        mat = float(arr) * np.eye(n)
+    elif arr.ndim == 1:
+        if arr.shape[0] != n:
+            raise ValueError(f"{name} as a vector must have length {n}, got {arr.shape[0]}")
+        mat = np.diag(arr)
+    elif arr.ndim == 2:
+        if arr.shape != (n, n):
+            raise ValueError(f"{name} must be ({n}, {n}), got {arr.shape}")
+        mat = arr
+    else:
+        raise ValueError(f"{name} must be a scalar, a vector or a matrix, got {arr.ndim}-D")
+    if not np.all(np.isfinite(mat)):
+        raise ValueError(f"{name} contains NaN or inf")
+    scale = max(1.0, float(np.max(np.abs(mat)))) if mat.size else 1.0
+    if not np.allclose(mat, mat.T, atol=tol * scale, rtol=0.0):
+        raise ValueError(f"{name} must be symmetric; pass (M + M.T) / 2")
+    if n:
+        eig_min = float(np.min(np.linalg.eigvalsh(0.5 * (mat + mat.T))))
+        if definite and eig_min <= tol * scale:
+            raise ValueError(f"{name} must be positive definite (smallest eigenvalue {eig_min:.3g})")
+        if eig_min < -tol * scale:
+            raise ValueError(f"{name} must be positive semidefinite (smallest eigenvalue {eig_min:.3g})")
+    return 0.5 * (mat + mat.T)
+
+
+def as_bounds(bounds, n: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``None`` or ``(lo, hi)`` with scalars or length-n vectors (±inf allowed) → two (n,) arrays."""
+    if bounds is None:
+        return np.full(n, -np.inf), np.full(n, np.inf)
+    try:
+        lo, hi = bounds
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a pair (lo, hi) or None") from exc
+    out = []
+    for side, v in (("lo", lo), ("hi", hi)):
+        fill = -np.inf if side == "lo" else np.inf
+        arr = np.full(n, fill) if v is None else np.asarray(v, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = np.full(n, float(arr))
+        if arr.shape != (n,):
+            raise ValueError(f"{name} {side} must be a scalar or have length {n}, got shape {arr.shape}")
+        if np.any(np.isnan(arr)):
+            raise ValueError(f"{name} {side} contains NaN")
+        out.append(arr)
+    if np.any(out[0] > out[1]):
+        raise ValueError(f"{name}: lo > hi at index {int(np.argmax(out[0] > out[1]))}; swap or fix the bounds")
+    return out[0], out[1]
+
+
+def as_positive_int(value, name: str, *, minimum: int = 1) -> int:
+    """A Python int ≥ ``minimum`` (bools rejected)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be ≥ {minimum}, got {value}")
+    return int(value)
