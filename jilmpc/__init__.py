@@ -17,5 +17,6 @@ __version__ = "0.1.0"
 from . import analysis  # noqa: E402,F401
 
 # --- sweep, tune ---
+from .sweep import SweepStats, grid, plot_sweep, sweep, sweep_stats  # noqa: E402,F401
 # --- plotting ---
 from . import plotting  # noqa: E402,F401
