@@ -7,10 +7,39 @@ numerics are float64: call ``jax.config.update("jax_enable_x64", True)`` first.
 __version__ = "0.1.0"
 
 # --- systems, lifted (Ch. 1-2 foundations) ---
+from . import systems  # noqa: E402,F401,I001
+from .lifted import (  # noqa: E402,F401
+    cumulative_matrix,
+    difference_matrix,
+    disturbance_matrix,
+    extraction_matrix,
+    extraction_vector,
+    first_block,
+    horizon_matrices,
+    lifted,
+    stacked_identity,
+)
+from .systems import (  # noqa: E402,F401
+    StateSpace,
+    c2d,
+    incremental,
+    incremental_observable,
+    is_controllable,
+    is_observable,
+    linearize,
+    markov_parameters,
+    minimal_realization,
+    polymul,
+    tf2ss,
+    velocity,
+    velocity_observable,
+)
+
 # --- qp ---
 # --- estimation ---
 # --- ilc ---
 # --- plants ---
+from .plants import SemiBatchReactor  # noqa: E402,F401  (ch4)
 # --- ilmpc, simulate ---
 # --- bvrt ---
 # --- analysis ---

@@ -1,0 +1,268 @@
+"""Lifted (batch-wise) matrices: G, F (1.12)/(2.19), horizon-clipped G, F (2.29), G_d (2.61),
+the two different I_L of the thesis, I_a, I_m, and the point-to-point extraction
+vector/matrix z, Z, Z^p(t+1) (4.3)–(4.8).
+
+Lifted vectors stack time-major: ``y = [y(1); y(2); …; y(N)]`` with each y(t) of
+length n_y, ``u = [u(0); …; u(N−1)]``. Sizes are static Python ints; every function
+returns jnp float64 arrays (with x64 enabled).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import as_positive_int
+from .systems import StateSpace, markov_parameters
+
+__all__ = [
+    "lifted",
+    "horizon_matrices",
+    "disturbance_matrix",
+    "cumulative_matrix",
+    "difference_matrix",
+    "stacked_identity",
+    "first_block",
+    "extraction_vector",
+    "extraction_matrix",
+]
+
+
+def _toeplitz(M: jax.Array, rows: int, cols: int) -> jax.Array:
+    """Block lower-triangular Toeplitz matrix with block (i, j) = M[i − j] (i ≥ j), else 0.
+
+    M: (≥ rows, a, b) → (rows·a, cols·b).
+    """
+    a, b = M.shape[1], M.shape[2]
+    i = np.arange(rows)[:, None]
+    j = np.arange(cols)[None, :]
+    idx = np.clip(i - j, 0, None)
+    mask = jnp.asarray((i >= j).astype(np.float64))
+    blocks = M[idx] * mask[:, :, None, None]  # (rows, cols, a, b)
+    return blocks.transpose(0, 2, 1, 3).reshape(rows * a, cols * b)
+
+
+def _observability_stack(sys: StateSpace, p: int) -> jax.Array:
+    """[C A; C A²; …; C A^p], (p n_y, n_x)."""
+
+    def step(X, _):
+        X = sys.A @ X
+        return X, sys.C @ X
+
+    _, CA = jax.lax.scan(step, jnp.eye(sys.n_x), None, length=p)
+    return CA.reshape(p * sys.n_y, sys.n_x)
+
+
+def lifted(sys: StateSpace, N: int):
+    """Lifted batch model ``y = G u + F x(0)`` over one batch of length N (1.12)/(1.13)/(2.19).
+
+    Args:
+        sys: discrete model (A, B, C).
+        N: batch length (static int ≥ 1).
+
+    Returns:
+        ``(G, F)``: G (N n_y, N n_u) block lower-triangular Toeplitz of the Markov
+        parameters, block (i, j) = C A^{i−j} B; F (N n_y, n_x) = [C A; …; C A^N].
+
+    Example:
+        >>> G, F = lifted(StateSpace([[0.5]], [[1.0]], [[1.0]]), 3)
+        >>> G[2, 0]   # C A² B
+        Array(0.25, dtype=float64)
+    """
+    N = as_positive_int(N, "N")
+    return horizon_matrices(sys, N, N)
+
+
+def horizon_matrices(sys: StateSpace, p: int, m: int):
+    """Prediction-horizon matrices G (p n_y, m n_u) and F (p n_y, n_x) of (2.29).
+
+    G keeps the first m block columns of the p-step lifted matrix (last column
+    C A^{p−m} B … as printed); F = [C A; C A²; …; C A^p].
+
+    Args:
+        p: prediction horizon (≥ 1); m: control horizon (1 ≤ m ≤ p).
+    """
+    p = as_positive_int(p, "p")
+    m = as_positive_int(m, "m")
+    if m > p:
+        raise ValueError(f"m (control horizon, {m}) must be ≤ p (prediction horizon, {p})")
+    M = markov_parameters(sys, p)
+    return _toeplitz(M, p, m), _observability_stack(sys, p)
+
+
+def disturbance_matrix(sys: StateSpace, p: int, p_d: int, *, hold: bool = False) -> jax.Array:
+    """Disturbance prediction matrix G_d (p n_y, p_d n_d) of (2.61), from ``sys.Bd``.
+
+    Block (i, j) = C A^{i−j} B_d for i ≥ j (as printed, future d after the last of the
+    p_d given values contributes nothing). With ``hold=True`` the last block column
+    instead also carries the effect of holding d(t+p_d−1) for the rest of the horizon
+    (block (i, p_d−1) = Σ_{l=0}^{i−p_d+1} C A^l B_d), the thesis's "the current
+    measured disturbance is used for future disturbance" when p_d = 1.
+
+    Args:
+        sys: model with n_d ≥ 0 disturbance columns (n_d = 0 gives a (p n_y, 0) array).
+        p: prediction horizon; p_d: disturbance horizon (1 ≤ p_d ≤ p).
+    """
+    p = as_positive_int(p, "p")
+    p_d = as_positive_int(p_d, "p_d")
+    if p_d > p:
+        raise ValueError(f"p_d (disturbance horizon, {p_d}) must be ≤ p (prediction horizon, {p})")
+    if sys.n_d == 0:
+        return jnp.zeros((p * sys.n_y, 0))
+    M = markov_parameters(sys, p, disturbance=True)
+    Gd = _toeplitz(M, p, p_d)
+    if hold:
+        cum = jnp.cumsum(M, axis=0)  # cum[l] = Σ_{q≤l} C A^q Bd
+        i = np.arange(p)
+        idx = np.clip(i - (p_d - 1), 0, None)
+        last = cum[idx] * jnp.asarray((i >= p_d - 1).astype(np.float64))[:, None, None]
+        Gd = Gd.at[:, (p_d - 1) * sys.n_d :].set(last.reshape(p * sys.n_y, sys.n_d))
+    return Gd
+
+
+def cumulative_matrix(m: int, n_u: int) -> jax.Array:
+    """I_L of (2.39): block lower-triangular matrix of identities, (m n_u, m n_u).
+
+    Maps increments to sums: ``u^m = I_m u(t−1) + I_L δu^m`` (2.35).
+    """
+    m = as_positive_int(m, "m")
+    n_u = as_positive_int(n_u, "n_u")
+    return jnp.kron(jnp.tril(jnp.ones((m, m))), jnp.eye(n_u))
+
+
+def difference_matrix(m: int, n_u: int) -> jax.Array:
+    """I_L of (3.4)/(4.23): I on the block diagonal, −I below it, (m n_u, m n_u).
+
+    Maps values to first differences: ``δu^m = I_L u^m − I_a u(t−1)`` (4.22).
+    The inverse of :func:`cumulative_matrix`.
+    """
+    m = as_positive_int(m, "m")
+    n_u = as_positive_int(n_u, "n_u")
+    return jnp.kron(jnp.eye(m) - jnp.eye(m, k=-1), jnp.eye(n_u))
+
+
+def stacked_identity(m: int, n_u: int) -> jax.Array:
+    """I_m of (2.39): m identities stacked, (m n_u, n_u)."""
+    m = as_positive_int(m, "m")
+    n_u = as_positive_int(n_u, "n_u")
+    return jnp.tile(jnp.eye(n_u), (m, 1))
+
+
+def first_block(m: int, n_u: int) -> jax.Array:
+    """I_a of (3.4): an identity on top of zeros, (m n_u, n_u)."""
+    m = as_positive_int(m, "m")
+    n_u = as_positive_int(n_u, "n_u")
+    return jnp.zeros((m * n_u, n_u)).at[:n_u].set(jnp.eye(n_u))
+
+
+# --- point-to-point extraction (Section 4.2.1) ----------------------------------
+
+
+def _check_times(times, n_y: int, N: int) -> list[list[int]]:
+    n_y = as_positive_int(n_y, "n_y")
+    N = as_positive_int(N, "N")
+    if isinstance(times, (str, bytes)) or not isinstance(times, (Sequence, np.ndarray)):
+        raise TypeError("times must be a list with one list of reference times ψ^i per output")
+    times = list(times)
+    if n_y == 1 and times and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                                  for v in times):
+        times = [times]  # SISO given as a flat list
+    if len(times) != n_y:
+        raise ValueError(
+            f"times must have one list ψ^i per output: expected n_y = {n_y} lists, got {len(times)}"
+        )
+    out = []
+    for i, psi in enumerate(times):
+        psi = list(np.asarray(psi).reshape(-1)) if isinstance(psi, np.ndarray) else list(psi)
+        vals = []
+        for v in psi:
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise TypeError(f"times[{i}] must hold integers (time indices), got {v!r}")
+            vals.append(int(v))
+        for v in vals:
+            if not 1 <= v <= N:
+                raise ValueError(f"times[{i}] has time {v} outside 1..N = 1..{N}; reference times must satisfy 0 < t ≤ N")
+        if len(set(vals)) != len(vals):
+            dup = sorted({v for v in vals if vals.count(v) > 1})
+            raise ValueError(f"times[{i}] has duplicated times {dup}; list each reference time once")
+        if vals != sorted(vals):
+            raise ValueError(f"times[{i}] = {vals} is not sorted; give ψ^i in increasing order (4.1)")
+        out.append(vals)
+    return out
+
+
+def _z(times: list[list[int]], n_y: int, N: int) -> np.ndarray:
+    z = np.zeros(n_y * N)
+    for i, psi in enumerate(times, start=1):
+        for t in psi:
+            z[n_y * t - (n_y - i) - 1] = 1.0  # Ψ^i of (4.3), 1-based → 0-based
+    return z
+
+
+def extraction_vector(times, n_y: int, N: int) -> jax.Array:
+    """The 0/1 vector z (4.6) marking the reference points in a lifted output vector.
+
+    Args:
+        times: ``times[i]`` = ψ^i, the increasing reference times (ints in 1..N) of output
+            i (4.1); an output may have none (``[]``). For n_y = 1 a flat list is accepted.
+        n_y: number of outputs; N: batch length.
+
+    Returns:
+        (n_y N,) array; entry n_y t − (n_y − i) (1-based) is 1 for each t ∈ ψ^i (4.3).
+
+    Example (4.13):
+        >>> extraction_vector([[2, 4], [2, 5]], n_y=2, N=5)
+        Array([0., 0., 1., 1., 0., 0., 1., 0., 0., 1.], dtype=float64)
+    """
+    times = _check_times(times, n_y, N)
+    return jnp.asarray(_z(times, n_y, N))
+
+
+def extraction_matrix(times, n_y: int, N: int, t: int | None = None, p: int | None = None,
+                      *, pad_rows: int | None = None) -> jax.Array:
+    """Extraction matrix Z (4.8) or its horizon version Z^p(t+1) (4.7)–(4.8).
+
+    Z has one row per reference point, in lifted order, with a single 1 in the column
+    of that point: ``Z y`` picks the outputs at the reference points.
+    With ``t`` and ``p`` given, the rows/columns are restricted to the window
+    ``y(t+1), …, y(t+p)``: z^p(t+1) = [z_{n_y t+1} … z_{n_y t + n_y p}]; positions beyond
+    N (a window running past the end of the batch) count as no reference point.
+
+    Args:
+        times: reference times per output, as in :func:`extraction_vector`.
+        n_y, N: outputs and batch length.
+        t: current time (0 ≤ t ≤ N − 1), with p: prediction horizon (≥ 1).
+        pad_rows: if given, append zero rows to this many rows (static shapes across t;
+            zero rows add nothing to a quadratic cost). Must be ≥ the number of points.
+
+    Returns:
+        Z (n_pts, n_y N), or Z^p(t+1) (n_pts_in_window, n_y p).
+
+    Example (Example 4.1, (4.14) and (4.16)):
+        >>> extraction_matrix([[2, 4], [2, 5]], n_y=2, N=5).shape
+        (4, 10)
+        >>> extraction_matrix([[2, 4], [2, 5]], n_y=2, N=5, t=2, p=2)
+        Array([[0., 0., 1., 0.]], dtype=float64)
+    """
+    times = _check_times(times, n_y, N)
+    z = _z(times, n_y, N)
+    if (t is None) != (p is None):
+        raise ValueError("give both t and p for Z^p(t+1), or neither for the full Z")
+    if t is not None:
+        if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 0 <= t <= N - 1:
+            raise ValueError(f"t must be an integer time in 0..N−1 = 0..{N - 1}, got {t!r}")
+        p = as_positive_int(p, "p")
+        zp = np.zeros(n_y * p)
+        seg = z[n_y * t : n_y * (t + p)]
+        zp[: seg.shape[0]] = seg
+        z = zp
+    cols = np.flatnonzero(z)
+    rows = cols.shape[0] if pad_rows is None else int(pad_rows)
+    if rows < cols.shape[0]:
+        raise ValueError(f"pad_rows = {pad_rows} is smaller than the number of reference points ({cols.shape[0]})")
+    Z = np.zeros((rows, z.shape[0]))
+    Z[np.arange(cols.shape[0]), cols] = 1.0
+    return jnp.asarray(Z)
