@@ -39,6 +39,7 @@ from .systems import (  # noqa: E402,F401
 # --- estimation ---
 # --- ilc ---
 # --- plants ---
+from .plants import SemiBatchReactor  # noqa: E402,F401
 from .plants import SemiBatchReactor  # noqa: E402,F401  (ch4)
 # --- ilmpc, simulate ---
 # --- bvrt ---
