@@ -40,7 +40,6 @@ from .systems import (  # noqa: E402,F401
 # --- ilc ---
 # --- plants ---
 from .plants import SemiBatchReactor  # noqa: E402,F401
-from .plants import SemiBatchReactor  # noqa: E402,F401  (ch4)
 # --- ilmpc, simulate ---
 # --- bvrt ---
 # --- analysis ---
