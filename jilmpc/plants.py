@@ -51,6 +51,13 @@ class SemiBatchReactor(_eqx.Module):
     optional measurement-noise covariance (scalar, (2,) or (2, 2); default 0,
     as in the thesis). Implements the plant protocol of this module.
 
+    Deviation variables: with ``u_offset`` = u_s the protocol's input is u − u_s
+    (the reactor receives u + u_s), and with ``y_offset`` = y_s its outputs are
+    y − y_s. A controller on a linear deviation model (4.79), whose batch 0 is
+    u ≡ 0 and whose u(−1) = 0, then sees u_s as the input before the batch:
+    ``SemiBatchReactor(u_offset=[0, 298.15], y_offset=[298.15, 0])``. Both default
+    to zero (absolute variables).
+
     Example:
         >>> plant = SemiBatchReactor()
         >>> s = plant.reset(jax.random.key(0), 1)
@@ -68,6 +75,8 @@ class SemiBatchReactor(_eqx.Module):
     dH1_rhoCp: float = -28.5
     dH2_rhoCp: float = -20.5
     x0: _jax.Array = _eqx.field(default_factory=lambda: _jnp.array([298.0, 1.0, 0.0, 0.0, 50.0]))
+    u_offset: _jax.Array = _eqx.field(default_factory=lambda: _jnp.zeros(2))
+    y_offset: _jax.Array = _eqx.field(default_factory=lambda: _jnp.zeros(2))
     Rn_chol: _jax.Array = _eqx.field(default_factory=lambda: _jnp.zeros((2, 2)))
     N: int = _eqx.field(static=True, default=100)
     dt: float = _eqx.field(static=True, default=1.0)
@@ -79,7 +88,7 @@ class SemiBatchReactor(_eqx.Module):
     n_d: int = _eqx.field(static=True, default=0)
 
     def __init__(self, *, N: int = 100, dt: float = 1.0, feed_start: float = 31.0, x0=None, Rn=0.0,
-                 rtol: float = 1e-8, atol: float = 1e-8, **params):
+                 u_offset=None, y_offset=None, rtol: float = 1e-8, atol: float = 1e-8, **params):
         from ._checks import as_matrix, as_positive_int, as_weight
 
         self.N = as_positive_int(N, "N")
@@ -105,6 +114,10 @@ class SemiBatchReactor(_eqx.Module):
         if x0[0] <= 0 or x0[4] <= 0:
             raise ValueError("x0 must have a positive temperature T (K) and volume V (L)")
         self.x0 = _jnp.asarray(x0)
+        self.u_offset = _jnp.asarray(as_matrix(_np.zeros(2) if u_offset is None else u_offset,
+                                               "u_offset", shape=(2,), ndim=1))
+        self.y_offset = _jnp.asarray(as_matrix(_np.zeros(2) if y_offset is None else y_offset,
+                                               "y_offset", shape=(2,), ndim=1))
         Rn = as_weight(Rn, 2, "Rn")
         self.Rn_chol = _jnp.asarray(_np.linalg.cholesky(Rn + 1e-14 * _np.eye(2))
                                     if _np.any(Rn) else _np.zeros((2, 2)))
@@ -141,7 +154,7 @@ class SemiBatchReactor(_eqx.Module):
 
     def output(self, state, t):
         """(y_meas, y_true) at time t (0..N); y = [T, V·C_C]."""
-        y = self.output_map(state.x)
+        y = self.output_map(state.x) - self.y_offset
         return y + state.noise[t], y
 
     def measured_disturbance(self, state, t):
@@ -150,13 +163,14 @@ class SemiBatchReactor(_eqx.Module):
         return _jnp.zeros((0,), dtype=self.x0.dtype)
 
     def gated_input(self, u, t):
-        """The input the reactor receives on [t, t+1)·dt: Q_feed = 0 before ``feed_start``."""
-        u = _jnp.asarray(u, dtype=self.x0.dtype)
+        """The input the reactor receives on [t, t+1)·dt: u + u_offset, Q_feed = 0 before
+        ``feed_start``."""
+        u = _jnp.asarray(u, dtype=self.x0.dtype) + self.u_offset
         open_ = _jnp.asarray(t, dtype=self.x0.dtype) * self.dt >= self.feed_start - 1e-9
         return _jnp.stack([_jnp.where(open_, u[0], 0.0), u[1]])
 
     def step(self, state, u, t):
-        """Integrate (4.78) over [t·dt, (t+1)·dt] with u = [Q_feed, T_j] held."""
+        """Integrate (4.78) over [t·dt, (t+1)·dt] with [Q_feed, T_j] = u + u_offset held."""
         ug = self.gated_input(u, t)
         t0 = _jnp.asarray(t, dtype=self.x0.dtype) * self.dt
         sol = _dfx.diffeqsolve(

@@ -116,3 +116,14 @@ def test_linearisation_against_thesis_model():
     assert np.all(M_lin[1:, 1, 0] > 0) and np.all(M_th[1:, 1, 0] > 0)
     assert jl.systems.incremental_observable(jl.systems.minimal_realization(
         jl.systems.c2d(*cmp["continuous"], dt=1.0)))
+
+
+def test_deviation_offsets():
+    """u_offset/y_offset shift the protocol's input and output exactly."""
+    N = 40
+    u = jnp.stack([jnp.full(N, 1.0), jnp.full(N, 305.0)], axis=1)
+    ys = _batch(SemiBatchReactor(N=N), u)
+    off = SemiBatchReactor(N=N, u_offset=[0.0, 298.15], y_offset=[298.15, 0.0])
+    ys_dev = _batch(off, u - jnp.array([[0.0, 298.15]]))
+    np.testing.assert_allclose(np.asarray(ys_dev), np.asarray(ys - jnp.array([[298.15, 0.0]])),
+                               atol=1e-9)
