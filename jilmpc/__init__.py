@@ -42,6 +42,10 @@ from .systems import (  # noqa: E402,F401
 from .plants import SemiBatchReactor  # noqa: E402,F401
 # --- ilmpc, simulate ---
 # --- bvrt ---
+from . import bvrt  # noqa: E402,F401
+from .bvrt import (  # noqa: E402,F401
+    BVRTPlant, era, filtered_output, ili_update, okid_kalman_gain, okid_update, simulate_bvrt,
+)
 # --- analysis ---
 from . import analysis  # noqa: E402,F401
 
