@@ -1,0 +1,226 @@
+"""Point-to-point control (Chapter 4): the converged error e* (4.68), the open-loop
+PTP ILC baseline of ref. [16], and the PTP ILMPC in closed loop (points at every time
+= full reference, ILO y^e → 0, simulated error = e*, Theorem 4.3).
+
+References are independent: an explicit lifted iteration of the unconstrained PTP
+ILMPC law (4.57)–(4.61) written here with the thesis's incremental matrices, NumPy
+normal equations, and OSQP for the constrained ILC update.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jilmpc as jl
+from jilmpc.analysis import ptp_converged_error, ptp_points
+from jilmpc.ilc import ptp_ilc
+from jilmpc.lifted import difference_matrix, extraction_matrix, lifted
+from jilmpc.systems import StateSpace, incremental
+
+
+def _random_pair(seed, n_x, n_u, n_y, mismatch=0.15):
+    """A stable random plant and a perturbed model (same sizes), dt = 1."""
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.standard_normal((n_x, n_x)))
+    A = Q @ np.diag(rng.uniform(0.3, 0.85, n_x)) @ Q.T
+    B = rng.standard_normal((n_x, n_u))
+    C = rng.standard_normal((n_y, n_x))
+    plant = StateSpace(A, B, C)
+    model = StateSpace(A * (1 + mismatch * rng.uniform(-1, 1, A.shape)) / (1 + mismatch),
+                       B * (1 + mismatch * rng.uniform(-1, 1, B.shape)),
+                       C * (1 + mismatch * rng.uniform(-1, 1, C.shape)))
+    return plant, model
+
+
+def _points(rng, n_y, N, n_per):
+    pts = []
+    for _ in range(n_y):
+        ts = np.sort(rng.choice(np.arange(2, N + 1), size=n_per, replace=False))
+        pts.append([(int(t), float(v)) for t, v in zip(ts, rng.uniform(-2, 2, n_per), strict=True)])
+    return pts
+
+
+def _thesis_iteration(plant, model, points, N, Q, S, R, P, n_iter):
+    """Explicit lifted iteration of the unconstrained PTP ILMPC at t = 0, p = m = N.
+
+    (4.57)-(4.58) with P kept: H = I_Lᵀ G̃ᵀ Q̃ G̃ I_L + S + I_Lᵀ R I_L + P,
+    Δu_k = H⁻¹(I_Lᵀ G̃ᵀ Q̃ ẽ_{k−1} − S u_{k−1} − I_Lᵀ R I_L u_{k−1}), G̃ = Z G of the
+    incremental model (δu → y); the plant output ỹ = Z G_p I_L u (x(0) = 0).
+    """
+    n_u, n_y = model.n_u, model.n_y
+    times = [[t for t, _ in p] for p in points]
+    Z = np.asarray(extraction_matrix(times, n_y, N))
+    r = np.zeros(N * n_y)
+    for i, p in enumerate(points):
+        for t, v in p:
+            r[(t - 1) * n_y + i] = v
+    rt = Z @ r
+    Gm = Z @ np.asarray(lifted(incremental(model), N)[0])
+    Gp = Z @ np.asarray(lifted(incremental(plant), N)[0])
+    IL = np.asarray(difference_matrix(N, n_u))
+    Qm = Q * np.eye(rt.shape[0])
+    Sm, Rm, Pm = (w * np.eye(N * n_u) for w in (S, R, P))
+    H = IL.T @ Gm.T @ Qm @ Gm @ IL + Sm + IL.T @ Rm @ IL + Pm
+    u = np.zeros(N * n_u)
+    errs = []
+    for _ in range(n_iter):
+        e = rt - Gp @ IL @ u
+        errs.append(np.max(np.abs(e)))
+        u = u + np.linalg.solve(H, IL.T @ Gm.T @ Qm @ e - Sm @ u - IL.T @ Rm @ IL @ u)
+    return rt - Gp @ IL @ u, np.array(errs)
+
+
+@pytest.mark.parametrize("seed,n_x,n_u,n_y", [(0, 3, 1, 1), (1, 4, 2, 2), (2, 3, 2, 2)])
+def test_converged_error_matches_explicit_iteration(seed, n_x, n_u, n_y):
+    # 1e-8: the iteration contracts geometrically; 3000 sweeps leave < 1e-12.
+    N = 12
+    plant, model = _random_pair(seed, n_x, n_u, n_y)
+    pts = _points(np.random.default_rng(seed + 10), n_y, N, 3)
+    S, R, P = 1e-2, 5e-2, 1e-2
+    e_it, errs = _thesis_iteration(plant, model, pts, N, 1.0, S, R, P, 3000)
+    e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N, Q=1.0, S=S, R=R))
+    assert np.all(np.isfinite(errs)) and errs[-1] < 10 * errs[0]
+    np.testing.assert_allclose(e_star, e_it, atol=1e-8)
+    assert np.max(np.abs(e_star)) > 1e-4  # S, R > 0 leave an offset (Theorem 4.4)
+
+
+@pytest.mark.parametrize("seed,n_u,n_y", [(3, 1, 1), (4, 2, 2)])
+def test_converged_error_zero_without_S_R(seed, n_u, n_y):
+    """Theorem 4.3: S = R = 0 ⇒ ẽ* = 0 (for any P, model mismatch included)."""
+    N = 10
+    plant, model = _random_pair(seed, 3, n_u, n_y, mismatch=0.3)
+    pts = _points(np.random.default_rng(seed), n_y, N, 3)
+    e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N))
+    np.testing.assert_allclose(e_star, 0.0, atol=1e-10)
+    e_it, _ = _thesis_iteration(plant, model, pts, N, 1.0, 0.0, 0.0, 1e-2, 2000)
+    np.testing.assert_allclose(e_it, 0.0, atol=1e-8)
+
+
+def test_converged_error_free_response_and_u_prev():
+    """x0 ≠ 0 and u(−1) ≠ 0: ẽ* equals the fixed point of the explicit law with both."""
+    N = 8
+    plant, model = _random_pair(7, 2, 1, 1)
+    pts = [[(3, 1.0), (8, -0.5)]]
+    x0, up = np.array([0.4, -0.2]), np.array([0.3])
+    S, R = 0.05, 0.1
+    Gp, Fp = (np.asarray(a) for a in lifted(plant, N))
+    Gm = np.asarray(lifted(model, N)[0])
+    _, rows, rt = ptp_points(pts, 1, N)
+    IL = np.asarray(difference_matrix(N, 1))
+    Ia = np.zeros(N)
+    Ia[0] = 1.0
+    H = Gm[rows].T @ Gm[rows] + S * np.eye(N) + R * IL.T @ IL + 0.1 * np.eye(N)
+    u = np.zeros(N)
+    for _ in range(4000):
+        e = rt - (Gp @ u + Fp @ x0)[rows]
+        du = np.linalg.solve(H, Gm[rows].T @ e - S * u - R * IL.T @ (IL @ u - Ia * up[0]))
+        u = u + du
+    e_star, u_inf = ptp_converged_error(plant, model, pts, N=N, S=S, R=R, x0=x0, u_prev=up,
+                                        return_input=True)
+    np.testing.assert_allclose(np.asarray(e_star), e, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(u_inf)[:, 0], u, atol=1e-8)
+
+
+def test_converged_error_is_differentiable_and_validates():
+    from jilmpc.analysis import ptp_converged_error_lifted
+
+    N = 6
+    plant, model = _random_pair(5, 2, 1, 1)
+    Gp, Gm = np.asarray(lifted(plant, N)[0]), np.asarray(lifted(model, N)[0])
+    rows = np.array([2, 5])
+    rt = jnp.array([1.0, -1.0])
+
+    def f(s):
+        e = ptp_converged_error_lifted(Gp, Gm, rows, rt, jnp.eye(2), s * jnp.eye(N),
+                                       0.01 * jnp.eye(N))
+        return jnp.sum(e**2)
+
+    g = jax.grad(f)(0.1)
+    fd = (f(0.1 + 1e-6) - f(0.1 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
+    with pytest.raises(ValueError, match="outside"):
+        ptp_converged_error(plant, model, [[(7, 1.0)]], N=N)
+    with pytest.raises(ValueError, match="twice"):
+        ptp_converged_error(plant, model, [[(2, 1.0), (2, 0.0)]], N=N)
+
+
+# --- open-loop PTP ILC (ref. [16]) ------------------------------------------------------
+
+
+def test_ptp_ilc_update_and_fixed_point():
+    """Unconstrained update = normal equations; its limit = e* of (4.68) with R = 0."""
+    N = 10
+    plant, model = _random_pair(11, 3, 2, 2)
+    pts = _points(np.random.default_rng(1), 2, N, 2)
+    S, P = 1e-2, 1e-2
+    ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
+    Gp = np.asarray(lifted(plant, N)[0])
+    Gm = np.asarray(lifted(model, N)[0])
+    _, rows, rt = ptp_points(pts, 2, N)
+    state = ilc.init()
+    update = jax.jit(type(ilc).update)  # the design is a pytree argument: no recompiles
+    u_ref = np.zeros(N * 2)
+    for _ in range(400):
+        y = Gp @ np.asarray(state.u).reshape(-1)
+        e = rt - y[rows]
+        u_ref = u_ref + np.linalg.solve(Gm[rows].T @ Gm[rows] + (S + P) * np.eye(2 * N),
+                                        Gm[rows].T @ e - S * u_ref)
+        state = update(ilc, state, jnp.asarray(y.reshape(N, 2)))
+        np.testing.assert_allclose(np.asarray(state.u).reshape(-1), u_ref, atol=1e-9)
+    e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N, S=S, R=0.0))
+    np.testing.assert_allclose(rt - (Gp @ u_ref)[rows], e_star, atol=1e-8)
+    assert int(state.k) == 400
+
+
+def test_ptp_ilc_constrained_update_matches_osqp():
+    """One constrained update (hard u, δu bounds; soft y bounds, weight E) vs OSQP on the
+    explicit-slack QP of (4.24)–(4.29) (t = 0, p = m = N). Tolerance 1e-5 (OSQP, polished)."""
+    osqp = pytest.importorskip("osqp")
+    import scipy.sparse as sp
+
+    N = 12
+    plant, model = _random_pair(13, 2, 1, 1)
+    pts = [[(4, 2.0), (8, -2.0), (12, 0.0)]]
+    E = 1e3
+    ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-3.0, 3.0), du_bounds=(-1.5, 1.5),
+                  y_bounds=(-1.2, 1.5), E=E)
+    u_k = 0.5 * np.sin(np.arange(N))
+    state = ilc.init(u_k[:, None])
+    y_k = np.asarray(lifted(plant, N)[0]) @ u_k
+    new = ilc.update(state, jnp.asarray(y_k[:, None]))
+    assert int(new.status) == 0
+    # explicit slack QP over z = [Δu; ε]
+    G = np.asarray(lifted(model, N)[0])
+    _, rows, rt = ptp_points(pts, 1, N)
+    e = rt - y_k[rows]
+    H = G[rows].T @ G[rows] + 1e-3 * np.eye(N)
+    f = -G[rows].T @ e
+    IL = np.asarray(difference_matrix(N, 1))
+    Hz = sp.csc_matrix(np.block([[H, np.zeros((N, N))], [np.zeros((N, N)), E * np.eye(N)]]))
+    fz = np.concatenate([f, np.zeros(N)])
+    I, O = np.eye(N), np.zeros((N, N))
+    A = np.block([[I, O], [IL, O], [G, -I], [G, I], [O, I]])
+    du_k = IL @ u_k
+    lo = np.concatenate([-3 - u_k, -1.5 - du_k, np.full(N, -np.inf), -1.2 - y_k, np.zeros(N)])
+    hi = np.concatenate([3 - u_k, 1.5 - du_k, 1.5 - y_k, np.full(N, np.inf), np.full(N, np.inf)])
+    prob = osqp.OSQP()
+    prob.setup(Hz, fz, sp.csc_matrix(A), lo, hi, eps_abs=1e-10, eps_rel=1e-10, polishing=True,
+               verbose=False, max_iter=200000)
+    ref = prob.solve().x[:N]
+    np.testing.assert_allclose(np.asarray(new.u)[:, 0], u_k + ref, atol=1e-5)
+    # the unconstrained step would have violated the bounds (the test is not vacuous)
+    free = ptp_ilc(model, pts, N=N, P=1e-3).update(state, jnp.asarray(y_k[:, None]))
+    assert np.max(np.abs(np.asarray(free.u) - np.asarray(new.u))) > 1e-2
+
+
+def test_ptp_ilc_validation():
+    model = StateSpace([[0.9]], [[1.0]], [[1.0]])
+    with pytest.raises(ValueError, match="singular"):
+        ptp_ilc(model, [[(3, 1.0)]], N=5)
+    with pytest.raises(ValueError, match="lo > hi"):
+        ptp_ilc(model, [[(3, 1.0)]], N=5, P=1e-3, u_bounds=(1.0, -1.0))
+    ilc = ptp_ilc(model, [[(3, 1.0)]], N=5, P=1e-3)
+    with pytest.raises(ValueError, match="must be"):
+        ilc.update(ilc.init(), jnp.zeros((4, 1)))
+    assert jl.__version__
