@@ -37,6 +37,10 @@ from .systems import (  # noqa: E402,F401
 
 # --- qp ---
 # --- estimation ---
+from . import estimation  # noqa: E402,F401
+from .estimation import (  # noqa: E402,F401
+    ILO, KalmanFilter, Noise, dare, incremental_kalman_gain, kalman_gain,
+)
 # --- ilc ---
 # --- plants ---
 from .plants import SemiBatchReactor  # noqa: E402,F401
