@@ -42,6 +42,22 @@ from .estimation import (  # noqa: E402,F401
     ILO, KalmanFilter, Noise, dare, incremental_kalman_gain, kalman_gain,
 )
 # --- ilc ---
+from .ilc import (  # noqa: E402,F401
+    ILCLaw,
+    ILCState,
+    LiftedRecord,
+    amann_law,
+    arimoto_law,
+    general_law,
+    higher_order_law,
+    lee_law,
+    pid_law,
+    pid_matrix,
+    run_lifted,
+    tao_law,
+    tao_matrices,
+    togai_yamano_law,
+)
 # --- plants ---
 from .plants import SemiBatchReactor  # noqa: E402,F401
 # --- ilmpc, simulate ---

@@ -4,6 +4,396 @@ of Chapter 4, each a pure (init, update) pair over lifted vectors."""
 from __future__ import annotations
 
 # --- Chapter 1 laws ------------------------------------------------------------
+#
+# Every law is a pair of pure functions bundled in an :class:`ILCLaw` (as optax's
+# GradientTransformation): ``state = law.init(u1)`` and
+# ``u_next, state = law.update(e_k, state)``, over lifted vectors
+# u = [u(0); …; u(N−1)] (N n_u,) and e = [e(1); …; e(N)] (N n_y,), e = r − y.
+# Gains may be traced: build the law inside ``jit``/``vmap``/``grad`` to batch or
+# differentiate over them. :func:`run_lifted` is the batch loop (``lax.scan``).
+
+# isort: split
+from collections.abc import Callable as _Callable  # noqa: E402
+from typing import NamedTuple as _NamedTuple  # noqa: E402
+
+import equinox as _eqx1  # noqa: E402
+import jax as _jax1  # noqa: E402
+import jax.numpy as _jnp1  # noqa: E402
+import numpy as _np1  # noqa: E402
+
+
+class ILCState(_eqx1.Module):
+    """State of a Chapter 1 law between batches.
+
+    u: (N n_u,) input to apply in the next batch; memory: law-specific pytree (the
+    past inputs and errors of higher-order ILC, else ``()``); k: int32 number of
+    updates so far.
+    """
+
+    u: _jax1.Array
+    memory: tuple
+    k: _jax1.Array
+
+
+class ILCLaw(_NamedTuple):
+    """An ILC law as a pure (init, update) pair.
+
+    init(u1) -> ILCState, with u1 the (N n_u,) lifted input of batch 1;
+    update(e_k, state) -> (u_{k+1}, state), with e_k the (N n_y,) lifted error of batch k.
+    """
+
+    init: _Callable
+    update: _Callable
+
+
+class LiftedRecord(_eqx1.Module):
+    """Batch-wise record of :func:`run_lifted`: u (K, N n_u), y and e (K, N n_y),
+    error_norm (K,) = ‖e_k‖₂ (batch k = 1..K is row k − 1)."""
+
+    u: _jax1.Array
+    y: _jax1.Array
+    e: _jax1.Array
+    error_norm: _jax1.Array
+
+
+def _f64(x):
+    return _jnp1.asarray(x, dtype=_jnp1.result_type(float))
+
+
+def _is_concrete(*xs) -> bool:
+    return not any(isinstance(x, _jax1.core.Tracer) for x in xs)
+
+
+def _gain(value, shape: tuple[int, int], name: str):
+    """Scalar (times I, square only), vector (diagonal) or matrix gain of ``shape``."""
+    g = _f64(value)
+    if g.ndim == 0:
+        if shape[0] != shape[1]:
+            raise ValueError(f"{name} must be a {shape} matrix (a scalar only fits a square gain)")
+        return g * _jnp1.eye(shape[0])
+    if g.ndim == 1:
+        if shape[0] != shape[1] or g.shape[0] != shape[0]:
+            raise ValueError(f"{name} as a vector must have length {shape[0]} (a diagonal gain)")
+        return _jnp1.diag(g)
+    if g.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(g.shape)}")
+    if _is_concrete(g) and not bool(_np1.all(_np1.isfinite(_np1.asarray(g)))):
+        raise ValueError(f"{name} contains NaN or inf")
+    return g
+
+
+def _lifted_weight1(value, n: int, name: str, *, definite: bool = False):
+    """Lifted weight (scalar, (n,) or (n, n)); PSD (PD if ``definite``) checked when concrete."""
+    W = _gain(value, (n, n), name)
+    if _is_concrete(W):
+        from ._checks import as_weight
+
+        as_weight(_np1.asarray(W), n, name, definite=definite)
+    return W
+
+
+def _plain_init(u1):
+    u1 = _f64(u1)
+    if u1.ndim != 1:
+        raise ValueError(f"u1 must be the lifted input (N n_u,), got shape {tuple(u1.shape)}")
+    return ILCState(u=u1, memory=(), k=_jnp1.int32(0))
+
+
+def _split(e, n_y: int, name: str = "e"):
+    e = _f64(e)
+    if e.ndim != 1 or e.shape[0] % n_y:
+        raise ValueError(f"{name} must be a lifted (N n_y,) vector with n_y = {n_y}, got shape {tuple(e.shape)}")
+    return e.reshape(-1, n_y)
+
+
+def general_law(T_u, T_e) -> ILCLaw:
+    """The general lifted law u_{k+1} = T_u u_k + T_e e_k (1.16).
+
+    Args:
+        T_u: (N n_u, N n_u) input filter (the identity for the classic laws).
+        T_e: (N n_u, N n_y) learning matrix.
+
+    Example (Example 1.1, law (1.23)):
+        >>> law = general_law(jnp.eye(N), jnp.linalg.pinv(G_model))
+    """
+    T_u, T_e = _f64(T_u), _f64(T_e)
+    if T_u.ndim != 2 or T_u.shape[0] != T_u.shape[1] or T_e.ndim != 2 or T_e.shape[0] != T_u.shape[0]:
+        raise ValueError(f"T_u must be (n, n) and T_e (n, m) with the same n; got {T_u.shape} and {T_e.shape}")
+
+    def update(e, state):
+        u = T_u @ state.u + T_e @ _f64(e)
+        return u, ILCState(u=u, memory=state.memory, k=state.k + 1)
+
+    return ILCLaw(_plain_init, update)
+
+
+def _timewise_law(step: _Callable, n_y: int) -> ILCLaw:
+    """u_{k+1}(t) = u_k(t) + step(E)(t), E = (N, n_y) errors e(1..N); step returns (N, n_u)."""
+
+    def update(e, state):
+        du = step(_split(e, n_y))
+        u = state.u + du.reshape(-1)
+        return u, ILCState(u=u, memory=state.memory, k=state.k + 1)
+
+    return ILCLaw(_plain_init, update)
+
+
+def pid_law(Phi=None, Gamma=None, Psi=None, *, n_u: int | None = None, n_y: int | None = None,
+            dt: float = 1.0, e0=None) -> ILCLaw:
+    """Arimoto's PID-type law (1.4) in discrete time.
+
+    Each term is taken one step ahead, since e(t+1) is the first error u(t) affects:
+
+        u_{k+1}(t) = u_k(t) + Φ e_k(t+1) + Γ (e_k(t+1) − e_k(t))/dt + Ψ dt Σ_{τ=1}^{t+1} e_k(τ),
+
+    for t = 0..N−1, with e_k(0) = ``e0`` (default 0: the initial state is reset to the
+    reference). Lifted: T_e = :func:`pid_matrix` (a (1.16) law with T_u = I).
+
+    Args:
+        Phi, Gamma, Psi: (n_u, n_y) gains (``None`` = 0; scalars/vectors allowed when
+            n_u = n_y). Give ``n_u``/``n_y`` if all are scalars.
+        dt: sampling interval of the derivative and integral.
+        e0: (n_y,) error at t = 0.
+    """
+    gains = [g for g in (Phi, Gamma, Psi) if g is not None]
+    if not gains:
+        raise ValueError("give at least one of Phi, Gamma, Psi")
+    shape = None
+    for g in gains:
+        if _jnp1.ndim(g) == 2:
+            shape = tuple(_jnp1.shape(g))
+    if shape is None:
+        if n_u is None and n_y is None:
+            ref = max(gains, key=_jnp1.ndim)
+            n = _jnp1.shape(ref)[0] if _jnp1.ndim(ref) == 1 else 1
+            shape = (n, n)
+        else:
+            shape = (n_u or n_y, n_y or n_u)
+    P, D, In = (_gain(g, shape, nm) if g is not None else _jnp1.zeros(shape)
+                for g, nm in ((Phi, "Phi"), (Gamma, "Gamma"), (Psi, "Psi")))
+    ny = shape[1]
+    E0 = _jnp1.zeros(ny) if e0 is None else _f64(e0).reshape(ny)
+    dt = _f64(dt)
+
+    def step(E):
+        Eprev = _jnp1.concatenate([E0[None], E[:-1]], axis=0)
+        Ecum = _jnp1.cumsum(E, axis=0)
+        return E @ P.T + ((E - Eprev) / dt) @ D.T + (dt * Ecum) @ In.T
+
+    return _timewise_law(step, ny)
+
+
+def arimoto_law(Gamma, *, dt: float = 1.0, e0=None) -> ILCLaw:
+    """Arimoto's D-type law (1.2) in discrete time: u_{k+1}(t) = u_k(t) + Γ (e_k(t+1) − e_k(t))/dt.
+
+    e_k(0) = ``e0`` (default 0). Convergence needs ρ(I − CBΓ/dt) < 1, the discrete
+    counterpart of (1.3). See :func:`pid_law` for the shapes.
+    """
+    return pid_law(Gamma=Gamma, dt=dt, e0=e0)
+
+
+def pid_matrix(N: int, Phi=None, Gamma=None, Psi=None, *, n_u: int = 1, n_y: int = 1,
+               dt: float = 1.0):
+    """Lifted learning matrix T_e (N n_u, N n_y) of :func:`pid_law` (with e0 = 0)."""
+    from .lifted import cumulative_matrix, difference_matrix
+
+    shape = (n_u, n_y)
+    for g in (Phi, Gamma, Psi):
+        if g is not None and _jnp1.ndim(g) == 2:
+            shape = tuple(_jnp1.shape(g))
+    P, D, In = (_gain(g, shape, nm) if g is not None else _jnp1.zeros(shape)
+                for g, nm in ((Phi, "Phi"), (Gamma, "Gamma"), (Psi, "Psi")))
+    I_N = _jnp1.eye(N)
+    Dm = difference_matrix(N, 1)
+    Cm = cumulative_matrix(N, 1)
+    return _jnp1.kron(I_N, P) + _jnp1.kron(Dm, D) / dt + dt * _jnp1.kron(Cm, In)
+
+
+def togai_yamano_law(B, *, method: str = "steepest", K=1.0) -> ILCLaw:
+    """Togai–Yamano's optimal learning law (1.6)–(1.10): u_{k+1}(t) = u_k(t) + G_t e_k(t+1).
+
+    With e = r − y (this library's sign; the thesis prints the signs of e = y − r) the
+    gains that decrease ½ e(t+1)ᵀ e(t+1) are
+
+    * ``"steepest"`` (1.8): G = K Bᵀ (K a scalar or (n_u, n_u) step size);
+    * ``"newton"`` (1.9): G_t = α_t Bᵀ with the exact line-search step
+      α_t = ‖Bᵀe(t+1)‖² / ‖B Bᵀ e(t+1)‖² (the thesis prints ‖e‖²/‖BᵀBe‖², which is not
+      dimensionally consistent; this is the minimiser of ‖e − α BBᵀe‖ it stands for);
+    * ``"gauss_newton"`` (1.10): G = (BᵀB)⁻¹Bᵀ (the pseudo-inverse).
+
+    Args:
+        B: (n_y, n_u) one-step input-to-output map: B when C = I as in [22], C B in general.
+    """
+    B = _f64(B)
+    if B.ndim == 1:
+        B = B.reshape(-1, 1)
+    if B.ndim != 2:
+        raise ValueError(f"B must be an (n_y, n_u) matrix, got shape {tuple(B.shape)}")
+    n_y, n_u = B.shape
+    if method == "steepest":
+        G = _gain(K, (n_u, n_u), "K") @ B.T
+
+        def step(E):
+            return E @ G.T
+    elif method == "newton":
+
+        def step(E):
+            g = E @ B                                 # rows: (Bᵀ e)ᵀ
+            Bg = g @ B.T
+            num = _jnp1.sum(g * g, axis=1)
+            den = _jnp1.sum(Bg * Bg, axis=1)
+            alpha = _jnp1.where(den > 0, num / _jnp1.where(den > 0, den, 1.0), 0.0)
+            return alpha[:, None] * g
+    elif method == "gauss_newton":
+        G = _jnp1.linalg.pinv(B)
+
+        def step(E):
+            return E @ G.T
+    else:
+        raise ValueError(f"method must be 'steepest', 'newton' or 'gauss_newton', got {method!r}")
+    return _timewise_law(step, n_y)
+
+
+def tao_law(B, Q=1.0, R=0.0) -> ILCLaw:
+    """Tao et al.'s input-penalised law (1.11).
+
+    u_{k+1}(t) minimises ½ e_{k+1}(t+1)ᵀQ e_{k+1}(t+1) + ½ u_{k+1}(t)ᵀR u_{k+1}(t) with the
+    one-step prediction e_{k+1}(t+1) = e_k(t+1) − B (u_{k+1}(t) − u_k(t)):
+
+        u_{k+1}(t) = (BᵀQB + R)⁻¹ (BᵀQB u_k(t) + BᵀQ e_k(t+1)).
+
+    A (1.16) law with T_u ≠ I: for R > 0 the error does not go to zero, see (1.17).
+
+    Args:
+        B: (n_y, n_u) one-step map (C B); Q: (n_y)² weight; R: (n_u)² weight, BᵀQB + R ≻ 0.
+    """
+    B = _f64(B)
+    if B.ndim == 1:
+        B = B.reshape(-1, 1)
+    n_y, n_u = B.shape
+    Qm = _lifted_weight1(Q, n_y, "Q")
+    Rm = _lifted_weight1(R, n_u, "R")
+    H = B.T @ Qm @ B + Rm
+    if _is_concrete(H) and _np1.linalg.eigvalsh(_np1.asarray(H)).min() <= 1e-12 * max(1.0, float(_jnp1.abs(H).max())):
+        raise ValueError("BᵀQB + R must be positive definite: increase R or check B")
+    Ku = _jnp1.linalg.solve(H, B.T @ Qm @ B)
+    Ke = _jnp1.linalg.solve(H, B.T @ Qm)
+
+    def update(e, state):
+        E = _split(e, n_y)
+        U = state.u.reshape(-1, n_u)
+        u = (U @ Ku.T + E @ Ke.T).reshape(-1)
+        return u, ILCState(u=u, memory=state.memory, k=state.k + 1)
+
+    return ILCLaw(_plain_init, update)
+
+
+def tao_matrices(N: int, B, Q=1.0, R=0.0):
+    """Lifted (T_u, T_e) of :func:`tao_law` over N steps, for the (1.16)/(1.17) analysis."""
+    B = _f64(B)
+    if B.ndim == 1:
+        B = B.reshape(-1, 1)
+    n_y, n_u = B.shape
+    Qm = _lifted_weight1(Q, n_y, "Q")
+    Rm = _lifted_weight1(R, n_u, "R")
+    H = B.T @ Qm @ B + Rm
+    I_N = _jnp1.eye(N)
+    return (_jnp1.kron(I_N, _jnp1.linalg.solve(H, B.T @ Qm @ B)),
+            _jnp1.kron(I_N, _jnp1.linalg.solve(H, B.T @ Qm)))
+
+
+def amann_law(G, Q=1.0, R=1.0) -> ILCLaw:
+    """Amann et al.'s law (1.15): u_{k+1} = u_k + R⁻¹GᵀQ e_k.
+
+    Args:
+        G: (N n_y, N n_u) lifted model (1.13); Q: lifted output weight; R: lifted input-
+            change weight (positive definite). Scalars, vectors (diagonals) or matrices.
+    """
+    G = _f64(G)
+    Qm = _lifted_weight1(Q, G.shape[0], "Q")
+    Rm = _lifted_weight1(R, G.shape[1], "R", definite=True)
+    return general_law(_jnp1.eye(G.shape[1]), _jnp1.linalg.solve(Rm, G.T @ Qm))
+
+
+def lee_law(G, Q=1.0, R=0.0) -> ILCLaw:
+    """Lee et al.'s Q-ILC law (1.15): u_{k+1} = u_k + (GᵀQG + R)⁻¹GᵀQ e_k, the minimiser of
+    (1.14) with the model e_{k+1} = e_k − G Δu.
+
+    Args:
+        G: (N n_y, N n_u) lifted model; Q, R: lifted weights with GᵀQG + R ≻ 0.
+    """
+    G = _f64(G)
+    Qm = _lifted_weight1(Q, G.shape[0], "Q")
+    Rm = _lifted_weight1(R, G.shape[1], "R")
+    H = G.T @ Qm @ G + Rm
+    if _is_concrete(H) and _np1.linalg.eigvalsh(_np1.asarray(0.5 * (H + H.T))).min() <= 1e-12 * max(1.0, float(_jnp1.abs(H).max())):
+        raise ValueError("GᵀQG + R must be positive definite: give R > 0 or a G of full column rank")
+    return general_law(_jnp1.eye(G.shape[1]), _jnp1.linalg.solve(H, G.T @ Qm))
+
+
+def higher_order_law(Lambdas, Gammas) -> ILCLaw:
+    """Higher-order ILC (1.18): u_{k+1} = Σ_{j=0}^{n} Λ_{k−j} u_{k−j} + Σ_{j=0}^{n} Γ_{k−j} e_{k−j}.
+
+    Args:
+        Lambdas: (n+1, N n_u, N n_u), Lambdas[j] multiplies u_{k−j}.
+        Gammas: (n+1, N n_u, N n_y), Gammas[j] multiplies e_{k−j}.
+
+    Before batch 1 the past inputs are taken equal to u_1 and the past errors as zero.
+    With n = 0 this is :func:`general_law` (T_u = Λ_0, T_e = Γ_0).
+    """
+    L, Gm = _f64(Lambdas), _f64(Gammas)
+    if L.ndim != 3 or Gm.ndim != 3 or L.shape[0] != Gm.shape[0] or L.shape[1] != Gm.shape[1] \
+            or L.shape[1] != L.shape[2]:
+        raise ValueError(f"Lambdas must be (n+1, N n_u, N n_u) and Gammas (n+1, N n_u, N n_y); "
+                         f"got {L.shape} and {Gm.shape}")
+    depth, m = L.shape[0], Gm.shape[2]
+
+    def init(u1):
+        s = _plain_init(u1)
+        return ILCState(u=s.u, memory=(_jnp1.tile(s.u, (depth, 1)), _jnp1.zeros((depth, m))), k=s.k)
+
+    def update(e, state):
+        hu, he = state.memory
+        he = _jnp1.concatenate([_f64(e)[None], he[:-1]], axis=0)
+        u = _jnp1.einsum("jab,jb->a", L, hu) + _jnp1.einsum("jab,jb->a", Gm, he)
+        hu = _jnp1.concatenate([u[None], hu[:-1]], axis=0)
+        return u, ILCState(u=u, memory=(hu, he), k=state.k + 1)
+
+    return ILCLaw(init, update)
+
+
+def run_lifted(law: ILCLaw, G, r, n_batches: int, *, u1=None, d=None) -> LiftedRecord:
+    """Run ``law`` on the lifted plant y_k = G u_k + d for ``n_batches`` batches (``lax.scan``).
+
+    Args:
+        law: an :class:`ILCLaw`.
+        G: (N n_y, N n_u) lifted plant (1.13) (T_s of (1.16)).
+        r: (N n_y,) lifted reference r(1..N).
+        n_batches: K (static).
+        u1: (N n_u,) input of batch 1 (default 0).
+        d: (N n_y,) free response F x(0) plus any repetitive disturbance (default 0).
+
+    Returns:
+        :class:`LiftedRecord` with u_k, y_k, e_k = r − y_k and ‖e_k‖₂ for k = 1..K.
+        Pure: ``jax.vmap`` over r, d, u1 or gains (built inside the mapped function).
+    """
+    G, r = _f64(G), _f64(r)
+    if G.ndim != 2 or r.shape != (G.shape[0],):
+        raise ValueError(f"G must be (N n_y, N n_u) and r (N n_y,); got {G.shape} and {r.shape}")
+    u1 = _jnp1.zeros(G.shape[1]) if u1 is None else _f64(u1)
+    d = _jnp1.zeros(G.shape[0]) if d is None else _f64(d)
+    if u1.shape != (G.shape[1],) or d.shape != (G.shape[0],):
+        raise ValueError(f"u1 must be ({G.shape[1]},) and d ({G.shape[0]},); got {u1.shape} and {d.shape}")
+
+    def batch(state, _):
+        y = G @ state.u + d
+        e = r - y
+        _, new = law.update(e, state)
+        return new, (state.u, y, e)
+
+    _, (U, Y, E) = _jax1.lax.scan(batch, law.init(u1), None, length=int(n_batches))
+    return LiftedRecord(u=U, y=Y, e=E, error_norm=_jnp1.linalg.norm(E, axis=1))
+
 
 # --- Chapter 4: open-loop point-to-point ILC (thesis reference [16]) -----------
 
