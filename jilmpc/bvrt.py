@@ -306,9 +306,9 @@ def era(g: jax.Array, n: int, alpha: int | None = None, beta: int | None = None)
     H0, H1 = hankel(0), hankel(1)
     Uh, s, Vt = jnp.linalg.svd(H0, full_matrices=False)
     Un, Vn, sn = Uh[:, :n], Vt[:n].T, jnp.sqrt(s[:n])
-    A = (Un / sn).T @ H1 @ (Vn / sn)
+    A = (Un / sn[None, :]).T @ H1 @ (Vn / sn[None, :])
     B = (sn[:, None] * Vn.T)[:, :m]
-    C = (Un * sn)[:q, :]
+    C = (Un * sn[None, :])[:q, :]
     return A, B, C
 
 
