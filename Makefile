@@ -29,7 +29,7 @@ demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
 test: $(STAMP_TEST)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --durations=15
 
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py
