@@ -59,6 +59,7 @@ from .ilc import (  # noqa: E402,F401
     togai_yamano_law,
 )
 # --- plants ---
+from .plants import Disturbance, LinearPlant, LinearPlantState, from_batch  # noqa: E402,F401
 from .plants import SemiBatchReactor  # noqa: E402,F401
 # --- ilmpc, simulate ---
 # --- bvrt ---
@@ -71,5 +72,15 @@ from . import analysis  # noqa: E402,F401
 
 # --- sweep, tune ---
 from .sweep import SweepStats, grid, plot_sweep, sweep, sweep_stats  # noqa: E402,F401
+from .tune import (  # noqa: E402,F401
+    CHOLESKY,
+    LOG,
+    SOFTPLUS,
+    TuneResult,
+    closed_loop_loss,
+    tracking_loss,
+    tune,
+    with_weights,
+)
 # --- plotting ---
 from . import plotting  # noqa: E402,F401
