@@ -1,0 +1,314 @@
+"""Gradient-based tuning of controller weights through the differentiable closed loop.
+
+``tune(loss, init, steps=...)`` minimises ``loss(weights)`` (or
+``loss(weights, key)``) with an optax optimiser over an unconstrained
+parametrisation ``θ`` of the weights, so that weights stay positive:
+
+- ``LOG``:       w = exp(θ)                  (scalars, vectors: diagonal weights)
+- ``SOFTPLUS``:  w = log(1 + exp(θ))         (gentler far from 0)
+- ``CHOLESKY``:  W = L Lᵀ, L = tril(θ, −1) + diag(exp(diag θ))  (full SPD matrices)
+- ``IDENTITY``:  w = θ                       (unconstrained entries)
+
+``transform`` is one of these for every leaf, or a pytree prefix of ``init``
+assigning one per subtree (e.g. ``{"Q": LOG, "W": CHOLESKY}``).
+
+A closed-loop loss is typically built with ``closed_loop_loss``: design the
+controller from the weights → simulate several batches for several
+realisations → mean over realisations of Σ_k ‖e_k‖² + λ·Σ_k Σ_t ‖u_k(t) − u_k(t−1)‖².
+Gradients pass through the QP by its implicit (KKT) VJP. ``remat=True`` wraps
+each realisation's simulation in ``jax.checkpoint`` so the backward pass
+recomputes the forward instead of storing every intermediate (less memory for
+long runs, about twice the compile time; off by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "Transform", "LOG", "SOFTPLUS", "CHOLESKY", "IDENTITY", "TuneResult", "tune",
+    "to_unconstrained", "from_unconstrained", "tracking_loss", "closed_loop_loss",
+    "cholesky_to_theta", "theta_to_spd", "with_weights",
+]
+
+
+def _softplus_inv(w):
+    w = jnp.asarray(w)
+    return w + jnp.log(-jnp.expm1(-w))  # log(exp(w) - 1), stable for large w
+
+
+def theta_to_spd(theta):
+    """(n, n) unconstrained θ → SPD matrix L Lᵀ with L = tril(θ, −1) + diag(exp(diag θ))."""
+    theta = jnp.asarray(theta)
+    L = jnp.tril(theta, -1) + jnp.diag(jnp.exp(jnp.diag(theta)))
+    return L @ L.T
+
+
+def cholesky_to_theta(M):
+    """Inverse of ``theta_to_spd``: θ = tril(L, −1) + diag(log diag L), L = chol(M)."""
+    M = jnp.asarray(M)
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise ValueError(f"CHOLESKY needs a square matrix weight, got shape {M.shape}")
+    L = jnp.linalg.cholesky(M)
+    return jnp.tril(L, -1) + jnp.diag(jnp.log(jnp.diag(L)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Transform:
+    """Bijection between a positive weight (``to_weight(θ)``) and its free parameter θ."""
+
+    name: str
+    to_theta: Callable
+    to_weight: Callable
+
+    def __repr__(self) -> str:
+        return f"Transform({self.name})"
+
+
+LOG = Transform("log", jnp.log, jnp.exp)
+SOFTPLUS = Transform("softplus", _softplus_inv, jax.nn.softplus)
+CHOLESKY = Transform("cholesky", cholesky_to_theta, theta_to_spd)
+IDENTITY = Transform("identity", lambda w: jnp.asarray(w), lambda t: t)
+
+
+def _is_tr(x) -> bool:
+    return isinstance(x, Transform)
+
+
+def _check_init(init, transform) -> None:
+    def chk(tr, sub):
+        for leaf in jax.tree.leaves(sub):
+            arr = np.asarray(leaf, dtype=np.float64)
+            if tr in (LOG, SOFTPLUS) and not np.all(arr > 0):
+                raise ValueError(
+                    f"tune: initial weights under the {tr.name} transform must be > 0, got {arr}"
+                )
+            if tr is CHOLESKY and (arr.ndim != 2 or np.any(np.linalg.eigvalsh(arr) <= 0)):
+                raise ValueError("tune: a CHOLESKY weight must be a symmetric positive definite "
+                                 "matrix")
+        return None
+
+    jax.tree.map(chk, transform, init, is_leaf=_is_tr)
+
+
+def to_unconstrained(weights, transform=LOG):
+    """Weights pytree → free parameters θ (``transform`` a Transform or a prefix tree of them)."""
+    return jax.tree.map(lambda tr, sub: jax.tree.map(tr.to_theta, sub), transform, weights,
+                        is_leaf=_is_tr)
+
+
+def from_unconstrained(theta, transform=LOG):
+    """Free parameters θ → weights pytree (inverse of ``to_unconstrained``)."""
+    return jax.tree.map(lambda tr, sub: jax.tree.map(tr.to_weight, sub), transform, theta,
+                        is_leaf=_is_tr)
+
+
+class TuneResult(NamedTuple):
+    """Outcome of ``tune``.
+
+    weights: final weights; best_weights: those with the lowest recorded loss;
+    loss: (steps + 1,) loss at every iterate, the last after the final update;
+    weights_history: weights pytree with a leading (steps + 1) axis;
+    grad_norm: (steps,) ‖∂loss/∂θ‖₂ at each step; grads: ∂loss/∂θ (θ pytree with a
+    leading (steps,) axis); theta: final free parameters.
+    """
+
+    weights: Any
+    best_weights: Any
+    loss: np.ndarray
+    weights_history: Any
+    grad_norm: np.ndarray
+    grads: Any
+    theta: Any
+
+
+def tune(
+    loss: Callable,
+    init,
+    *,
+    optimizer=None,
+    steps: int,
+    key=None,
+    transform=LOG,
+    resample: bool = False,
+    jit: bool = True,
+    progress: bool = False,
+    callback: Callable | None = None,
+) -> TuneResult:
+    """Minimise ``loss`` over positive weights by gradient descent with optax.
+
+    Args:
+        loss: ``loss(weights) -> scalar`` or, when ``key`` is given,
+            ``loss(weights, key) -> scalar``; differentiable in ``weights``.
+        init: initial weights (pytree of positive scalars / arrays).
+        optimizer: an ``optax.GradientTransformation`` acting on θ
+            (default ``optax.adam(0.05)``, i.e. ≈ 5 % relative steps under LOG).
+        steps: number of optimiser updates.
+        key: PRNG key passed to ``loss``. With ``resample=False`` (default) the
+            same key is used every step: a fixed set of training realisations,
+            so the loss is deterministic. With ``resample=True`` step s uses
+            ``jax.random.fold_in(key, s)`` (stochastic gradient descent).
+        transform: ``LOG``, ``SOFTPLUS``, ``CHOLESKY``, ``IDENTITY`` or a prefix
+            tree of them over ``init`` (module docstring).
+        jit: compile the value-and-gradient step (once).
+        progress: show a tqdm bar with the current loss.
+        callback: ``callback(step, weights, loss_value)`` after each step, on host.
+
+    Returns:
+        TuneResult (losses, weights history, gradient norms).
+
+    Example:
+        >>> res = tune(lambda w: (w["q"] - 2.0) ** 2, {"q": 1.0}, steps=200,
+        ...            optimizer=optax.adam(0.1))
+        >>> float(res.weights["q"])   # ≈ 2.0
+    """
+    import optax
+    from tqdm.auto import tqdm
+
+    steps = int(steps)
+    if steps < 0:
+        raise ValueError(f"tune: steps must be >= 0, got {steps}")
+    init = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(float)), init)
+    _check_init(init, transform)
+    optimizer = optax.adam(0.05) if optimizer is None else optimizer
+    theta = to_unconstrained(init, transform)
+
+    def objective(th, k):
+        w = from_unconstrained(th, transform)
+        return loss(w) if k is None else loss(w, k)
+
+    vg = jax.value_and_grad(objective)
+    val_only = objective
+
+    def step_fn(th, opt_state, k):
+        val, g = vg(th, k)
+        updates, opt_state = optimizer.update(g, opt_state, th)
+        th = optax.apply_updates(th, updates)
+        gnorm = jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g)))
+        return th, opt_state, val, gnorm, g
+
+    if jit:
+        step_fn = jax.jit(step_fn)
+
+    def key_at(s):
+        if key is None:
+            return None
+        return jax.random.fold_in(key, s) if resample else key
+
+    opt_state = optimizer.init(theta)
+    losses, gnorms, hist, grads = [], [], [theta], []
+    bar = tqdm(range(steps), disable=not progress, desc="tune")
+    for s in bar:
+        theta, opt_state, val, gn, g = step_fn(theta, opt_state, key_at(s))
+        val = float(val)
+        if not np.isfinite(val):
+            raise FloatingPointError(f"tune: loss is {val} at step {s}; lower the learning rate "
+                                     "or check the closed loop (QP status) at these weights")
+        losses.append(val)
+        gnorms.append(float(gn))
+        grads.append(g)
+        hist.append(theta)
+        if progress:
+            bar.set_postfix(loss=f"{val:.5g}")
+        if callback is not None:
+            callback(s, from_unconstrained(hist[-2], transform), val)
+    if jit:  # the compiled step's loss output at the final θ (no second compilation)
+        losses.append(float(step_fn(theta, opt_state, key_at(steps))[2]))
+    else:
+        losses.append(float(val_only(theta, key_at(steps))))
+    losses = np.asarray(losses)
+    w_hist = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]),
+                          *[from_unconstrained(t, transform) for t in hist])
+    best = int(np.argmin(losses))
+    best_w = jax.tree.map(lambda a: a[best], w_hist)
+    final_w = jax.tree.map(lambda a: a[-1], w_hist)
+    g_hist = (jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *grads) if grads
+              else jax.tree.map(lambda a: np.zeros((0,) + np.shape(a)), theta))
+    return TuneResult(final_w, best_w, losses, w_hist, np.asarray(gnorms), g_hist, theta)
+
+
+_WEIGHT_SIZE = {"Q": "n_y", "S": "n_u", "R": "n_u", "P": "n_u", "W": "n_u", "E": "n_y"}
+
+
+def with_weights(ctrl, **weights):
+    """Copy of an ``jl.ILMPC`` with weights replaced (traceable; no validation).
+
+    Each of Q, S, R, P, W may be a scalar (× I), a vector (diagonal) or a
+    matrix, as in ``jl.ILMPC``; E a scalar or an (n_y,) vector. Use inside a
+    loss: the controller's offline design runs in JAX when it is simulated,
+    so gradients reach the weights.
+
+    Example:
+        >>> loss = lambda w: jnp.sum(jl.simulate(plant, with_weights(ctrl, W=w["W"]), 5, key).e ** 2)
+    """
+    import equinox as eqx
+
+    names, vals = [], []
+    for name, w in weights.items():
+        if name not in _WEIGHT_SIZE:
+            raise ValueError(f"with_weights: unknown weight {name!r}; valid: {sorted(_WEIGHT_SIZE)}")
+        n = getattr(ctrl, _WEIGHT_SIZE[name])
+        w = jnp.asarray(w, dtype=jnp.result_type(float))
+        if name == "E":
+            val = jnp.broadcast_to(w, (n,)) if w.ndim == 0 else w
+            if val.shape != (n,):
+                raise ValueError(f"with_weights: E must be a scalar or ({n},), got {w.shape}")
+        elif w.ndim == 0:
+            val = w * jnp.eye(n)
+        elif w.ndim == 1:
+            val = jnp.diag(w)
+        else:
+            val = w
+        if name != "E" and val.shape != (n, n):
+            raise ValueError(f"with_weights: {name} must be a scalar, ({n},) or ({n}, {n}), "
+                             f"got {w.shape}")
+        names.append(name)
+        vals.append(val)
+    if not names:
+        return ctrl
+    return eqx.tree_at(lambda c: tuple(getattr(c, nm) for nm in names), ctrl, tuple(vals))
+
+
+def tracking_loss(rec, roughness: float = 0.0):
+    """Σ_k ‖e_k‖² + λ·Σ_k Σ_{t≥1} ‖u_k(t) − u_k(t−1)‖² for one simulated record.
+
+    rec: a record with ``e`` (K, N, n_y) and ``u`` (K, N, n_u) (``jl.simulate``).
+    """
+    e = jnp.asarray(rec.e)
+    val = jnp.sum(e * e)
+    if roughness:
+        u = jnp.asarray(rec.u)
+        du = u[:, 1:, :] - u[:, :-1, :]
+        val = val + roughness * jnp.sum(du * du)
+    return val
+
+
+def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations: int = 1,
+                     roughness: float = 0.0, remat: bool = False,
+                     simulate: Callable | None = None) -> Callable:
+    """Build ``loss(weights, key)``: mean over realisations of ``tracking_loss``.
+
+    design: ``weights -> controller`` (traceable: the controller design is JAX).
+    Realisation i uses ``jax.random.split(key, n_realisations)[i]``, so a fixed
+    key is a fixed training set and another key gives held-out realisations.
+    """
+    if simulate is None:
+        from .simulate import simulate
+
+    def one(weights, k):
+        return tracking_loss(simulate(plant, design(weights), n_batches, k), roughness)
+
+    if remat:
+        one = jax.checkpoint(one)
+
+    def loss(weights, key):
+        keys = jax.random.split(key, n_realisations)
+        return jnp.mean(jax.vmap(one, in_axes=(None, 0))(weights, keys))
+
+    return loss

@@ -1,0 +1,146 @@
+"""jl.tune: positivity transforms, convergence on a closed-form problem, and the
+closed-loop tuning gradient against central finite differences (float64)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jilmpc as jl
+from jilmpc.estimation import Noise
+from jilmpc.ilmpc import ILMPC
+from jilmpc.simulate import simulate
+from jilmpc.tune import (
+    CHOLESKY,
+    IDENTITY,
+    LOG,
+    SOFTPLUS,
+    closed_loop_loss,
+    from_unconstrained,
+    to_unconstrained,
+    tune,
+    with_weights,
+)
+
+
+def test_transforms_round_trip_and_positive():
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(3, 3))
+    M = M @ M.T + 0.5 * np.eye(3)
+    w = {"q": jnp.asarray(0.3), "v": jnp.asarray([1e-3, 2.0, 40.0]), "M": jnp.asarray(M)}
+    tr = {"q": LOG, "v": SOFTPLUS, "M": CHOLESKY}
+    th = to_unconstrained(w, tr)
+    back = from_unconstrained(th, tr)
+    for name in w:
+        np.testing.assert_allclose(back[name], w[name], rtol=1e-12, atol=1e-14)
+    # any θ maps to a positive weight / SPD matrix
+    th2 = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=np.shape(a)) * 5.0), th)
+    w2 = from_unconstrained(th2, tr)
+    assert float(w2["q"]) > 0 and np.all(np.asarray(w2["v"]) > 0)
+    assert np.min(np.linalg.eigvalsh(np.asarray(w2["M"]))) > 0
+    np.testing.assert_array_equal(from_unconstrained(jnp.asarray(-2.0), IDENTITY), -2.0)
+
+
+def test_tune_converges_to_closed_form_optimum():
+    # loss(q, r) = (q - 2)^2 + (log r - log 0.5)^2 : optimum q = 2, r = 0.5
+    loss = lambda w: (w["q"] - 2.0) ** 2 + (jnp.log(w["r"]) - jnp.log(0.5)) ** 2
+    res = tune(loss, {"q": 1.0, "r": 3.0}, optimizer=optax.adam(0.05), steps=300)
+    assert res.loss.shape == (301,) and res.grad_norm.shape == (300,)
+    assert res.weights_history["q"].shape == (301,)
+    np.testing.assert_allclose(float(res.weights["q"]), 2.0, rtol=1e-3)
+    np.testing.assert_allclose(float(res.weights["r"]), 0.5, rtol=1e-3)
+    assert res.loss[-1] < 1e-5 < res.loss[0]
+    assert float(res.best_weights["q"]) == pytest.approx(float(res.weights["q"]), rel=1e-3)
+
+
+def test_tune_rejects_nonpositive_init_and_uses_keys():
+    with pytest.raises(ValueError, match="must be > 0"):
+        tune(lambda w: w ** 2, -1.0, steps=1)
+    seen = []
+    res = tune(lambda w, k: w * jax.random.normal(k, ()) ** 2, 1.0, steps=3, key=jax.random.key(0),
+               resample=True, jit=False, callback=lambda s, w, v: seen.append(v))
+    assert len(seen) == 3 and len(set(seen)) == 3  # fresh key per step
+    fixed = tune(lambda w, k: w * jax.random.normal(k, ()) ** 2, 1.0, steps=2,
+                 key=jax.random.key(0), optimizer=optax.sgd(0.0))
+    assert fixed.loss[0] == fixed.loss[1] == fixed.loss[2]  # same training realisation each step
+    assert res.loss.shape == (4,)
+
+
+# --- closed loop: small constrained ILMPC on a mismatched plant with noise ------------------
+
+
+class _TinyPlant(eqx.Module):
+    """Linear plant x+ = A x + B u, y = C x + d + v (v ~ N(0, σ²) per sample and batch)."""
+
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    d: jax.Array
+    sigma: float
+    N: int = eqx.field(static=True)
+    n_u: int = eqx.field(static=True)
+    n_y: int = eqx.field(static=True)
+    n_d: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+
+    def reset(self, key, k):
+        return (jnp.zeros(self.A.shape[0]),
+                self.sigma * jax.random.normal(key, (self.N + 1, self.n_y)))
+
+    def output(self, s, t):
+        y = self.C @ s[0] + self.d
+        return y + s[1][t], y
+
+    def measured_disturbance(self, s, t):
+        return jnp.zeros((0,))
+
+    def step(self, s, u, t):
+        return (self.A @ s[0] + self.B @ u, s[1])
+
+
+def _case():
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    B = np.array([[0.0], [1.0]])
+    C = np.array([[1.0, 0.0]])
+    N = 10
+    plant = _TinyPlant(jnp.asarray(1.05 * A), jnp.asarray(B), jnp.asarray(C), jnp.array([0.1]),
+                       0.01, N, 1, 1, 0, 1.0)
+    r = np.sin(np.linspace(0.0, 3.0, N))[:, None]
+    ctrl = ILMPC(jl.StateSpace(A, B, C, dt=1.0), reference=r, p=4, m=2, W=0.1, S=0.01,
+                    E=100.0, u_bounds=(-0.6, 0.6), noise=Noise(Qx=0.1, Qu=1e-4, Rn=1e-3))
+    return plant, ctrl
+
+
+def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss():
+    plant, ctrl = _case()
+    design = lambda w: with_weights(ctrl, W=w["W"], S=w["S"])
+    loss = closed_loop_loss(design, plant, 3, n_realisations=2, roughness=0.1)
+    key = jax.random.key(1)
+    w0 = {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
+    res = tune(loss, w0, key=key, steps=3, optimizer=optax.adam(0.3))
+    assert res.loss[-1] < res.loss[0]  # a run lowers the training loss
+    assert np.all(np.asarray(res.weights_history["W"]) > 0)
+
+    # the same loss written out by hand (vmap over the two realisations), plus max |u|
+    @jax.jit
+    def f(th):
+        w = from_unconstrained(th, LOG)
+        recs = jax.vmap(lambda k: simulate(plant, design(w), 3, k))(jax.random.split(key, 2))
+        du = recs.u[:, :, 1:] - recs.u[:, :, :-1]
+        val = (jnp.sum(recs.e ** 2) + 0.1 * jnp.sum(du ** 2)) / 2
+        return val, jnp.max(jnp.abs(recs.u)), jnp.max(recs.status)
+
+    th0 = to_unconstrained(w0, LOG)
+    val0, umax, status = f(th0)
+    assert float(umax) == pytest.approx(0.6, abs=1e-6)  # the input bound is active: constrained
+    assert int(status) == 0
+    assert float(val0) == pytest.approx(res.loss[0], rel=1e-12)
+    # gradient at step 0 (w.r.t. θ = log w) against central differences
+    for name in w0:
+        h = 1e-4  # step in log-weight: truncation O(h^2) ~ 1e-8 relative, rounding ~ 1e-16/h
+        tp = dict(th0, **{name: th0[name] + h})
+        tm = dict(th0, **{name: th0[name] - h})
+        fd = (f(tp)[0] - f(tm)[0]) / (2 * h)
+        np.testing.assert_allclose(float(res.grads[name][0]), float(fd), rtol=1e-4)
