@@ -1,0 +1,659 @@
+"""ILMPC and point-to-point ILMPC: one QP for Chapters 2, 3 and 4.
+
+The decision variable at time t of batch k is the batch-wise input change over
+the control horizon, Δu^m_k(t) = [Δu_k(t); …; Δu_k(t+m−1)], Δu_k(τ) = u_k(τ) − u_{k−1}(τ).
+The prediction model (2.28)/(2.60)/(4.17) of the incremental model (2.2) is
+
+    ŷ^p_k(t+1|t) = y^p_{k−1}(t+1) + G Δδu^m + F Δx̂_k(t|t) + G_d Δd^{p_d}_k(t),
+    Δδu^m = I_L Δu^m − I_a Δu_k(t−1)                       (3.3), I_L of (3.4)
+
+and the cost carries every weight of the thesis (DESIGN.md):
+
+    J = ½‖r̃ − ŷ‖²_Q̃ + ½‖u^m‖²_S + ½‖δu^m‖²_R + ½‖Δu^m‖²_P + ½‖Δδu^m‖²_W + ½‖ε‖²_E
+
+* Ch. 4 (4.20): Q̃ = Z^p(t+1)(I_p ⊗ Q)Z^p(t+1)ᵀ on the reference points, S, R, P, E.
+* Ch. 3 (3.1): all points; its R is R here, its S (on Δu) is P here.
+* Ch. 2 (2.31), (2.41): all points; its R (on Δδu) is W here, its S (on the slack) is E.
+
+Constraints (2.43), (3.12), (4.29) are lo ≤ A Δu^m ≤ hi with blocks for u, δu, Δu and
+the soft output bounds; the slack ε of (2.41) is eliminated: a soft row with weight E
+in :mod:`jilmpc.qp` costs ½E·dist(ŷ, [y_min, y_max])², which is the optimal value of
+the explicit slack form. The reported slack is max dist over the horizon.
+
+Offline (``ILMPC.prepare``, pure JAX in the weights): for every t = 0..N−1 the
+horizon-clipped matrices of the shrinking horizons (2.25), p_t = min(p0, N−t),
+m_t = min(m0, N−t), kept at the fixed sizes p0, m0 by masking (masked variables get
+an identity Hessian block and no coupling, masked rows get ±inf bounds and no
+weight), the Hessian, the QP preparation ``jax.vmap(qp.prepare)`` and the
+unconstrained gain, stacked along t. Online (``step``): the linear term, the QP (or
+the precomputed gain when there are no constraints), the first move, and the
+batch-difference filter (2.34) (or the iterative learning observer (4.31)–(4.33)).
+
+Batch 0 convention: batch 1 has no previous batch, so batch 0 is the zero-input batch
+of the plant (u_0 ≡ 0); :func:`jilmpc.simulate` runs it and hands its measured
+outputs to ``init``. Before t = 0 of every batch u_k(−1) = 0, Δu_k(−1) = 0 and
+Δx̂_k(0|−1) = 0 (identical initial conditions).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ._checks import as_bounds, as_matrix, as_positive_int, as_weight
+
+__all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "StepInfo", "reference_from_points"]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def reference_from_points(points, n_y: int, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reference (N, n_y) and 0/1 mask (N, n_y) from points (4.1)–(4.6).
+
+    points: one list per output of ``(t, value)`` pairs with integer t in 1..N
+    (ψ^i and r̃^i of (4.1)). Row t−1 of the result is time t. Unspecified entries
+    are zero with mask 0, as in (4.2)/(4.5); the mask is z of (4.6) reshaped (N, n_y).
+
+    Example:
+        >>> r, z = reference_from_points([[(2, 1.0), (4, 0.5)], [(2, 0.0), (5, 1.0)]], 2, 5)
+    """
+    if not isinstance(points, (list, tuple)) or len(points) != n_y:
+        raise ValueError(f"points must be a list with one list of (t, value) per output ({n_y})")
+    r = np.zeros((N, n_y))
+    z = np.zeros((N, n_y))
+    for i, pts in enumerate(points):
+        if not isinstance(pts, (list, tuple)):
+            raise TypeError(f"points[{i}] must be a list of (t, value) pairs")
+        for pair in pts:
+            try:
+                t, v = pair
+            except (TypeError, ValueError):
+                raise TypeError(f"points[{i}] entries must be (t, value) pairs, got {pair!r}") from None
+            if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
+                raise TypeError(f"points[{i}]: time {t!r} must be an integer in 1..{N}")
+            if not 1 <= int(t) <= N:
+                raise ValueError(f"points[{i}]: time {t} outside 1..N = 1..{N}")
+            if z[int(t) - 1, i]:
+                raise ValueError(f"points[{i}]: time {t} given twice")
+            if not np.isfinite(float(v)):
+                raise ValueError(f"points[{i}]: value at time {t} is not finite")
+            r[int(t) - 1, i] = float(v)
+            z[int(t) - 1, i] = 1.0
+    if not z.any():
+        raise ValueError("points: give at least one reference point")
+    return r, z
+
+
+def _markov_blocks(A, B, C, n):
+    """[C A^i B for i = 0..n-1] as (n, n_y, n_u) (numpy, concrete)."""
+    out = []
+    Ai = np.eye(A.shape[0])
+    for _ in range(n):
+        out.append(C @ Ai @ B)
+        Ai = A @ Ai
+    return np.stack(out)
+
+
+def _toeplitz(A, B, C, p, m):
+    """(2.29)/(2.61): lower block-Toeplitz (p n_y, m n_w) with blocks C A^{i-j} B."""
+    ny, nw = C.shape[0], B.shape[1]
+    mk = _markov_blocks(A, B, C, p)
+    G = np.zeros((p * ny, m * nw))
+    for i in range(p):
+        for j in range(min(i + 1, m)):
+            G[i * ny:(i + 1) * ny, j * nw:(j + 1) * nw] = mk[i - j]
+    return G
+
+
+def _free(A, C, p):
+    """F of (2.29): [CA; CA²; …; CA^p]."""
+    rows, Ai = [], A
+    for _ in range(p):
+        rows.append(C @ Ai)
+        Ai = A @ Ai
+    return np.concatenate(rows, axis=0)
+
+
+def _lifted_horizon(Aa, Ba, Ca, p, m):
+    try:  # the foundation's implementation when present
+        from .lifted import horizon_matrices
+        from .systems import StateSpace
+
+        G, F = horizon_matrices(StateSpace(Aa, Ba, Ca), p, m)
+        return np.asarray(G), np.asarray(F)
+    except ImportError:  # pragma: no cover - before the foundation lands
+        return _toeplitz(Aa, Ba, Ca, p, m), _free(Aa, Ca, p)
+
+
+def _spectral_radius(M) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+
+
+def _model_arrays(model):
+    """(Ā, B̄, C̄, B̄d, dt) from a StateSpace-like object."""
+    for name in ("A", "B", "C"):
+        if not hasattr(model, name):
+            raise TypeError("model must be a jl.StateSpace (discrete, D = 0) with A, B, C")
+    A = as_matrix(model.A, "model.A")
+    B = as_matrix(model.B, "model.B")
+    C = as_matrix(model.C, "model.C")
+    n = A.shape[0]
+    if A.shape != (n, n) or B.shape[0] != n or C.shape[1] != n:
+        raise ValueError(f"model shapes do not fit: A {A.shape}, B {B.shape}, C {C.shape}")
+    Bd = getattr(model, "Bd", None)
+    Bd = np.zeros((n, 0)) if Bd is None else np.asarray(Bd, dtype=np.float64).reshape(n, -1)
+    return A, B, C, Bd, float(getattr(model, "dt", 1.0))
+
+
+# --------------------------------------------------------------------------- runtime pytrees
+
+
+class StepInfo(eqx.Module):
+    """Per-step diagnostics: slack = max dist(ŷ, [y_min, y_max]) over the horizon,
+    QP status (qp.SOLVED = 0, …) and iterations (0 and 0 without a QP)."""
+
+    slack: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+
+
+class ILMPCMemory(eqx.Module):
+    """What batch k keeps from batch k−1: measured outputs y (N+1, n_y), inputs
+    u (N, n_u), measured disturbances d (N+1, n_d), QP solutions qx (N, n_z) and
+    duals qy (N, n_rows) for warm starts, and for the ILO the estimates xh (N+1, n_x)
+    and the learning input v (N, n_x) of (4.33)."""
+
+    y: jax.Array
+    u: jax.Array
+    d: jax.Array
+    qx: jax.Array
+    qy: jax.Array
+    xh: jax.Array
+    v: jax.Array
+
+
+class ILMPCBatch(eqx.Module):
+    """In-batch state: this batch's y, u, d so far; Δx̂(t−1|t−1); Δu(t−1), Δu(t−2);
+    u(t−1); QP solutions; absolute estimates xh (ILO)."""
+
+    y: jax.Array
+    u: jax.Array
+    d: jax.Array
+    dx: jax.Array
+    du1: jax.Array
+    du2: jax.Array
+    u_last: jax.Array
+    qx: jax.Array
+    qy: jax.Array
+    xh: jax.Array
+
+
+# --------------------------------------------------------------------------- controller
+
+
+class ILMPC(eqx.Module):
+    """ILMPC / PTP ILMPC controller of Chapters 2–4 (one QP, see the module docstring).
+
+    Args:
+        model: ``jl.StateSpace`` (discrete, D = 0) of the plant model (2.1); its
+            incremental form (2.2) is built here (must be observable, Prop. 2.1).
+        reference: (N, n_y) (or (N,) for one output) r(1..N); or
+        points: one list per output of (t, value), t in 1..N (4.1); needs ``N``.
+        p, m: initial prediction and control horizons p0, m0 (2.25), 1 ≤ m ≤ p ≤ N.
+        Q, S, R, P, W: weights (scalar, vector or matrix; symmetric PSD) on the
+            error per output (n_y), on u, δu, Δu and Δδu per input (n_u).
+        E: soft output-bound weight per output (scalar or (n_y,), > 0); the slack weight.
+        u_bounds, du_bounds, Du_bounds, y_bounds: ``(lo, hi)`` scalars or vectors,
+            ±inf allowed; bounds on u, δu (time increment), Δu (batch increment), y (soft).
+        noise: ``jl.Noise(Qx, Qu, Rn)`` → steady-state gain (2.63) of the augmented
+            model (2.58); or ``K`` (n_x + n_u, n_y) directly.
+        observer: "kalman" (2.34) on batch differences, or "ilo" (4.31)–(4.33) with
+            ILO gain ``L`` (default Cᵀ(CCᵀ)⁻¹ of the augmented model).
+        Bd: (n_x, n_d) measured-disturbance input matrix (default: ``model.Bd``); pd:
+            disturbance horizon p_d of (2.61)–(2.62); future disturbances are held at d_k(t).
+        qp_settings: ``jl.qp.QPSettings`` for the constrained QP.
+
+    Shapes: n_x here is the incremental state size n̄_x + n_u.
+
+    Example:
+        >>> ctrl = ILMPC(model, reference=r, p=80, m=10, W=0.1,
+        ...              noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
+        >>> rec = jl.simulate(plant, ctrl, 20, jax.random.key(0))
+    """
+
+    # incremental model (2.2), (2.58) and its horizon matrices (2.29), (2.61)
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    Bd: jax.Array
+    G0: jax.Array
+    F0: jax.Array
+    Gd0: jax.Array
+    K: jax.Array
+    L: jax.Array
+    reference: jax.Array
+    mask: jax.Array
+    Q: jax.Array
+    S: jax.Array
+    R: jax.Array
+    P: jax.Array
+    W: jax.Array
+    E: jax.Array
+    u_lo: jax.Array
+    u_hi: jax.Array
+    du_lo: jax.Array
+    du_hi: jax.Array
+    Du_lo: jax.Array
+    Du_hi: jax.Array
+    y_lo: jax.Array
+    y_hi: jax.Array
+    qp_settings: object
+    N: int = eqx.field(static=True)
+    p: int = eqx.field(static=True)
+    m: int = eqx.field(static=True)
+    n_u: int = eqx.field(static=True)
+    n_y: int = eqx.field(static=True)
+    n_x: int = eqx.field(static=True)
+    n_d: int = eqx.field(static=True)
+    pd: int = eqx.field(static=True)
+    observer: str = eqx.field(static=True)
+    blocks: tuple = eqx.field(static=True)  # which constraint blocks exist: subset of u, du, Du, y
+    dt: float = eqx.field(static=True)
+
+    def __init__(self, model, reference=None, *, points=None, N=None, p=None, m=None,
+                 Q=1.0, R=0.0, S=0.0, P=0.0, W=0.0, E=100.0, u_bounds=None, du_bounds=None,
+                 Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", L=None,
+                 Bd=None, pd=1, qp_settings=None):
+        Ab, Bb, Cb, Bdb, dt = _model_arrays(model)
+        nxb, nu, ny = Ab.shape[0], Bb.shape[1], Cb.shape[0]
+        if Bd is not None:
+            Bdb = as_matrix(Bd, "Bd")
+            if Bdb.shape[0] != nxb:
+                raise ValueError(f"Bd must have {nxb} rows (the model's states), got {Bdb.shape}")
+        nd = Bdb.shape[1]
+        # reference / points
+        if (reference is None) == (points is None):
+            raise ValueError("give exactly one of reference=(N, n_y) array or points=[[(t, v), ...]]")
+        if reference is not None:
+            r = np.asarray(reference, dtype=np.float64)
+            if r.ndim == 1 and ny == 1:
+                r = r[:, None]
+            if r.ndim != 2 or r.shape[1] != ny:
+                raise ValueError(f"reference must have shape (N, n_y={ny}), got {r.shape}")
+            if not np.all(np.isfinite(r)):
+                raise ValueError("reference contains NaN or inf")
+            if N is not None and as_positive_int(N, "N") != r.shape[0]:
+                raise ValueError(f"N={N} does not match reference length {r.shape[0]}")
+            N = r.shape[0]
+            z = np.ones_like(r)
+        else:
+            if N is None:
+                raise ValueError("points= needs N= (the number of samples)")
+            N = as_positive_int(N, "N")
+            r, z = reference_from_points(points, ny, N)
+        if p is None:
+            raise ValueError("give the prediction horizon p (1 ≤ p ≤ N)")
+        p = as_positive_int(p, "p")
+        m = as_positive_int(p if m is None else m, "m")
+        if p > N:
+            raise ValueError(f"p={p} exceeds N={N}; use p ≤ N (horizons shrink near N, (2.25))")
+        if m > p:
+            raise ValueError(f"m={m} exceeds p={p}; the control horizon must satisfy m ≤ p")
+        pd = as_positive_int(pd, "pd")
+        if pd > p:
+            raise ValueError(f"pd={pd} exceeds p={p}")
+        # incremental model (2.2)
+        Aa = np.block([[Ab, Bb], [np.zeros((nu, nxb)), np.eye(nu)]])
+        Ba = np.vstack([Bb, np.eye(nu)])
+        Ca = np.hstack([Cb, np.zeros((ny, nu))])
+        Bda = np.vstack([Bdb, np.zeros((nu, nd))])
+        nx = nxb + nu
+        obs = np.linalg.matrix_rank(np.vstack([Ca @ np.linalg.matrix_power(Aa, i) for i in range(nx)]))
+        if obs < nx:
+            raise ValueError(
+                "the incremental model (2.2) is not observable (Prop. 2.1): (C̄, Ā) must be "
+                "observable and [[Ā−I, B̄], [C̄, 0]] of full column rank (n_u ≤ n_y)")
+        G0, F0 = _lifted_horizon(Aa, Ba, Ca, p, m)
+        Gd0 = _toeplitz(Aa, Bda, Ca, p, pd) if nd else np.zeros((p * ny, 0))
+        # weights
+        Qm = as_weight(Q, ny, "Q")
+        Sm, Rm, Pm, Wm = (as_weight(v, nu, nm) for v, nm in ((S, "S"), (R, "R"), (P, "P"), (W, "W")))
+        Ev = np.asarray(E, dtype=np.float64)
+        if Ev.ndim == 0:
+            Ev = np.full(ny, float(Ev))
+        if Ev.shape != (ny,) or not np.all(np.isfinite(Ev)) or np.any(Ev <= 0):
+            raise ValueError(f"E must be a positive finite scalar or ({ny},) vector (diagonal slack weight)")
+        # bounds
+        bnds, blocks = {}, []
+        for name, b, n in (("u", u_bounds, nu), ("du", du_bounds, nu), ("Du", Du_bounds, nu),
+                           ("y", y_bounds, ny)):
+            lo, hi = as_bounds(b, n, f"{name}_bounds")
+            bnds[name] = (lo, hi)
+            if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
+                blocks.append(name)
+        # observer gain
+        if observer not in ("kalman", "ilo"):
+            raise ValueError(f"observer must be 'kalman' or 'ilo', got {observer!r}")
+        if (noise is None) == (K is None):
+            raise ValueError("give exactly one of noise=jl.Noise(Qx, Qu, Rn) or K=(n_x+n_u, n_y) gain")
+        if K is None:
+            from .estimation import incremental_kalman_gain
+
+            Km = np.asarray(incremental_kalman_gain(model, noise), dtype=np.float64)
+        else:
+            Km = as_matrix(K, "K")
+        if Km.shape != (nx, ny):
+            raise ValueError(f"K must have shape ({nx}, {ny}) for the incremental model, got {Km.shape}")
+        rho = _spectral_radius(Aa - Km @ Ca @ Aa)
+        if rho >= 1.0:
+            raise ValueError(f"K does not stabilise the filter: ρ(A − KCA) = {rho:.4g} ≥ 1")
+        if observer == "ilo":
+            Lm = np.linalg.pinv(Ca) if L is None else as_matrix(L, "L", shape=(nx, ny))
+            if L is None:
+                Lm = Ca.T @ np.linalg.inv(Ca @ Ca.T)
+            rl = _spectral_radius(np.eye(ny) - Ca @ Lm)
+            if rl >= 1.0:
+                raise ValueError(f"ILO gain L must satisfy ρ(I − CL) < 1 (Theorem 4.1), got {rl:.4g}")
+        else:
+            if L is not None:
+                raise ValueError("L is the ILO gain: pass observer='ilo' to use it")
+            Lm = np.zeros((nx, ny))
+        if qp_settings is None and blocks:
+            from .qp import QPSettings
+
+            qp_settings = QPSettings()
+        f = jnp.asarray
+        self.A, self.B, self.C, self.Bd = f(Aa), f(Ba), f(Ca), f(Bda)
+        self.G0, self.F0, self.Gd0 = f(G0), f(F0), f(Gd0)
+        self.K, self.L = f(Km), f(Lm)
+        self.reference, self.mask = f(r), f(z)
+        self.Q, self.S, self.R, self.P, self.W, self.E = f(Qm), f(Sm), f(Rm), f(Pm), f(Wm), f(Ev)
+        self.u_lo, self.u_hi = f(bnds["u"][0]), f(bnds["u"][1])
+        self.du_lo, self.du_hi = f(bnds["du"][0]), f(bnds["du"][1])
+        self.Du_lo, self.Du_hi = f(bnds["Du"][0]), f(bnds["Du"][1])
+        self.y_lo, self.y_hi = f(bnds["y"][0]), f(bnds["y"][1])
+        self.qp_settings = qp_settings
+        self.N, self.p, self.m, self.n_u, self.n_y, self.n_x, self.n_d = N, p, m, nu, ny, nx, nd
+        self.pd, self.observer, self.blocks, self.dt = pd, observer, tuple(blocks), dt
+        # design-time check: every per-step Hessian positive definite
+        H = np.asarray(_hessians(self))
+        eig = np.min(np.linalg.eigvalsh(H))
+        if not np.isfinite(eig) or eig <= 1e-12 * max(1.0, float(np.max(np.abs(H)))):
+            raise ValueError(
+                "the QP Hessian is singular at some time step: add weight on the input "
+                "(W on Δδu, P on Δu, R on δu or S on u)")
+
+    # -- static sizes
+    @property
+    def n_z(self) -> int:
+        return self.m * self.n_u
+
+    @property
+    def n_rows(self) -> int:
+        sizes = {"u": self.m * self.n_u, "du": self.m * self.n_u, "Du": self.m * self.n_u,
+                 "y": self.p * self.n_y}
+        return sum(sizes[b] for b in self.blocks)
+
+    @property
+    def constrained(self) -> bool:
+        return bool(self.blocks)
+
+    def prepare(self) -> ILMPCRunner:
+        """Offline design (pure JAX; differentiable in the weights): returns the runner."""
+        return _prepare(self)
+
+
+@eqx.filter_jit
+def _prepare(c: ILMPC) -> ILMPCRunner:
+    H, mats, gains, Acon, soft = _design(c)
+    prep = None
+    if c.constrained:
+        from . import qp
+
+        settings = c.qp_settings
+        prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
+    return ILMPCRunner(c, mats, gains, Acon, prep)
+
+
+def _masks(N, p0, m0, ny, nu):
+    t = np.arange(N)
+    pt, mt = np.minimum(p0, N - t), np.minimum(m0, N - t)
+    row = np.repeat(np.arange(p0)[None, :] < pt[:, None], ny, axis=1).astype(np.float64)
+    col = np.repeat(np.arange(m0)[None, :] < mt[:, None], nu, axis=1).astype(np.float64)
+    # window index of y(t+1+j) in the (N, ·) arrays whose row i is time i+1: t + j (pad beyond N)
+    win = t[:, None] + np.arange(p0)[None, :]
+    return row, col, win
+
+
+def _design(c: ILMPC):
+    """Stacked per-step design: H (N, n_z, n_z), linear-term maps, unconstrained gains,
+    constraint matrices (N, n_rows, n_z) and soft weights (n_rows,)."""
+    N, p0, m0, nu, ny = c.N, c.p, c.m, c.n_u, c.n_y
+    nz = m0 * nu
+    row, col, win = _masks(N, p0, m0, ny, nu)
+    mpad = jnp.concatenate([c.mask, jnp.zeros((p0, ny))], axis=0)
+    zq = mpad[win].reshape(N, p0 * ny) * jnp.asarray(row)
+    IL = np.eye(nz) - np.eye(nz, k=-nu)  # (3.4)
+    Ia = np.eye(nz, nu)
+
+    def per_t(ry, cu, z):
+        Gt = c.G0 * ry[:, None] * cu[None, :]
+        Ft = c.F0 * ry[:, None]
+        Gdt = c.Gd0 * ry[:, None]
+        ILt = IL * cu[:, None] * cu[None, :]
+        Qt = jnp.kron(jnp.eye(p0), c.Q) * z[:, None] * z[None, :]
+
+        def blk(Wn):
+            return jnp.kron(jnp.eye(m0), Wn) * cu[:, None] * cu[None, :]
+
+        S_, R_, P_, W_ = blk(c.S), blk(c.R), blk(c.P), blk(c.W)
+        GL = Gt @ ILt
+        GQ = GL.T @ Qt
+        H = GQ @ GL + S_ + ILt.T @ R_ @ ILt + P_ + ILt.T @ W_ @ ILt + jnp.diag(1.0 - cu)
+        H = 0.5 * (H + H.T)
+        mats = dict(
+            e=-GQ,                                   # e^p_{k-1}(t+1)      (p0 n_y)
+            x=GQ @ Ft,                               # Δx̂_k(t|t)           (n_x)
+            du=-GQ @ (Gt @ Ia) - ILt.T @ W_ @ Ia,    # Δu_k(t−1)           (n_u)
+            um=S_ + ILt.T @ R_ @ ILt,                # u^m_{k−1}(t)        (m0 n_u)
+            ul=-ILt.T @ R_ @ Ia,                     # u_k(t−1)            (n_u)
+            d=GQ @ Gdt,                              # Δd^{pd}_k(t)        (pd n_d)
+        )
+        first = jnp.linalg.solve(H, jnp.asarray(Ia)).T  # (n_u, n_z) first rows of H⁻¹
+        gains = {k: -first @ v for k, v in mats.items()}
+        rows = []
+        for b in c.blocks:
+            rows.append({"u": jnp.diag(cu), "du": ILt, "Du": jnp.diag(cu), "y": GL}[b])
+        Acon = jnp.concatenate(rows, axis=0) if rows else jnp.zeros((0, nz))
+        extra = dict(G=Gt, F=Ft, Gd=Gdt, IL=ILt)
+        return H, mats, gains, Acon, extra
+
+    H, mats, gains, Acon, extra = jax.vmap(per_t)(jnp.asarray(row), jnp.asarray(col), zq)
+    mats = {**mats, **extra, "row": jnp.asarray(row), "col": jnp.asarray(col)}
+    soft = []
+    for b in c.blocks:
+        soft.append(jnp.full(m0 * nu, jnp.inf) if b != "y" else jnp.tile(c.E, p0))
+    soft = jnp.concatenate(soft) if soft else jnp.zeros((0,))
+    return H, mats, gains, Acon, soft
+
+
+@eqx.filter_jit
+def _hessians(c):
+    return _design(c)[0]
+
+
+def _window(a, t, length):
+    """Rows t..t+length−1 of a zero-padded copy of a (T, n) → flat (length n,)."""
+    pad = jnp.concatenate([a, jnp.zeros((length, a.shape[1]), a.dtype)], axis=0)
+    return lax.dynamic_slice_in_dim(pad, t, length, axis=0).reshape(-1)
+
+
+class ILMPCRunner(eqx.Module):
+    """Prepared ILMPC (offline design stacked along t) implementing the controller
+    protocol of :mod:`jilmpc.simulate`: ``init``, ``begin``, ``step``, ``end``."""
+
+    ctrl: ILMPC
+    mats: dict
+    gains: dict
+    Acon: jax.Array
+    prep: object
+
+    @property
+    def reference(self):
+        return self.ctrl.reference
+
+    @property
+    def mask(self):
+        return self.ctrl.mask
+
+    # ---- observer pieces
+    def _ilo_pass(self, y, u, d, v):
+        """Absolute ILO estimates x̂(t|t), t = 0..N, of one batch (4.31) (used for batch 0)."""
+        c = self.ctrl
+        du = jnp.diff(jnp.concatenate([jnp.zeros((1, c.n_u)), u], axis=0), axis=0)
+
+        def body(x, t):
+            pred = c.A @ x + c.B @ du[t - 1] + c.Bd @ d[t - 1]
+            pred = jnp.where(t == 0, jnp.zeros_like(x), pred)
+            vt = jnp.where(t == 0, jnp.zeros(c.n_x), v[jnp.maximum(t - 1, 0)])
+            xn = pred + c.K @ (y[t] - c.C @ pred) - vt
+            return xn, xn
+
+        _, xs = lax.scan(body, jnp.zeros(c.n_x), jnp.arange(c.N + 1))
+        return xs
+
+    def _ilo_learn(self, v, y, xh):
+        """(4.33): v_{k+1}(t) = v_k(t) − L y^e_k(t+1), y^e = y − C x̂(t|t)."""
+        c = self.ctrl
+        ye = y[1:] - xh[1:] @ c.C.T
+        return v - ye @ c.L.T
+
+    # ---- protocol
+    def init(self, y0, d0) -> ILMPCMemory:
+        """Memory after batch 0 (u ≡ 0): y0 (N+1, n_y) measured, d0 (N+1, n_d)."""
+        c = self.ctrl
+        u0 = jnp.zeros((c.N, c.n_u))
+        v0 = jnp.zeros((c.N, c.n_x))
+        if c.observer == "ilo":
+            xh = self._ilo_pass(y0, u0, d0, v0)
+            v = self._ilo_learn(v0, y0, xh)
+        else:
+            xh = jnp.zeros((0, c.n_x))
+            v = jnp.zeros((0, c.n_x))
+        return ILMPCMemory(y=jnp.asarray(y0, float), u=u0, d=jnp.asarray(d0, float).reshape(c.N + 1, c.n_d),
+                           qx=jnp.zeros((c.N, c.n_z)), qy=jnp.zeros((c.N, c.n_rows)), xh=xh, v=v)
+
+    def begin(self, mem: ILMPCMemory) -> ILMPCBatch:
+        c = self.ctrl
+        z = jnp.zeros
+        return ILMPCBatch(y=z((c.N + 1, c.n_y)), u=z((c.N, c.n_u)), d=z((c.N + 1, c.n_d)),
+                          dx=z(c.n_x), du1=z(c.n_u), du2=z(c.n_u), u_last=z(c.n_u),
+                          qx=z((c.N, c.n_z)), qy=z((c.N, c.n_rows)), xh=z(mem.xh.shape))
+
+    def _estimate(self, mem, bs, t, y, d):
+        """Δx̂_k(t|t) by (2.34) (Kalman) or x̂_k(t|t) − x̂_{k−1}(t|t) with the ILO (4.31)."""
+        c = self.ctrl
+        tm = jnp.maximum(t - 1, 0)
+        first = t == 0
+        if c.observer == "kalman":
+            ddu = bs.du1 - bs.du2                      # Δδu_k(t−1)
+            ddist = bs.d[tm] - mem.d[tm]               # Δd_k(t−1)
+            pred = c.A @ bs.dx + c.B @ ddu + c.Bd @ ddist
+            pred = jnp.where(first, jnp.zeros_like(pred), pred)
+            dx = pred + c.K @ (y - mem.y[t] - c.C @ pred)
+            return dx, bs.xh
+        du_prev = bs.u_last - jnp.where(t >= 2, bs.u[jnp.maximum(t - 2, 0)], 0.0)  # δu_k(t−1)
+        pred = c.A @ bs.xh[tm] + c.B @ du_prev + c.Bd @ bs.d[tm]
+        pred = jnp.where(first, jnp.zeros_like(pred), pred)
+        vt = jnp.where(first, jnp.zeros(c.n_x), mem.v[tm])
+        x = pred + c.K @ (y - c.C @ pred) - vt
+        return x - mem.xh[t], bs.xh.at[t].set(x)
+
+    def step(self, mem: ILMPCMemory, bs: ILMPCBatch, t, y, d):
+        """Time t of batch k: measure y_k(t) (n_y,) and d_k(t) (n_d,), return (bs, u_k(t), info)."""
+        c = self.ctrl
+        nu, p0, m0 = c.n_u, c.p, c.m
+        y = jnp.asarray(y, float)
+        d = jnp.asarray(d, float).reshape(c.n_d)
+        bs = eqx.tree_at(lambda b: (b.y, b.d), bs, (bs.y.at[t].set(y), bs.d.at[t].set(d)))
+        dx, xh = self._estimate(mem, bs, t, y, d)
+        e_prev = c.reference - mem.y[1:]
+        vec = dict(
+            e=_window(e_prev, t, p0),
+            x=dx,
+            du=bs.du1,
+            um=_window(mem.u, t, m0),
+            ul=bs.u_last,
+            d=(d[None, :] - lax.dynamic_slice_in_dim(
+                jnp.concatenate([mem.d, jnp.zeros((c.pd, c.n_d))], axis=0), t, c.pd, axis=0)).reshape(-1),
+        )
+        if not c.constrained:
+            g = jax.tree.map(lambda a: a[t], self.gains)
+            du = sum(g[k] @ vec[k] for k in vec)
+            info = StepInfo(jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+            qx, qy = bs.qx, bs.qy
+        else:
+            from . import qp
+
+            M = jax.tree.map(lambda a: a[t], self.mats)
+            f = sum(M[k] @ vec[k] for k in ("e", "x", "du", "um", "ul", "d"))
+            lo, hi, ysl = self._bounds(M, vec, _window(mem.y[1:], t, p0))
+            prep = jax.tree.map(lambda a: a[t], self.prep)
+            sol = qp.solve_prepared(prep, f, lo, hi, x0=mem.qx[t], y0=mem.qy[t])
+            du = sol.x[:nu]
+            Ax = self.Acon[t] @ sol.x
+            dist = jnp.maximum(lo - Ax, 0.0) + jnp.maximum(Ax - hi, 0.0)
+            slack = jnp.max(jnp.where(ysl, dist, 0.0)) if c.n_rows else jnp.zeros(())
+            info = StepInfo(slack, jnp.asarray(sol.status, jnp.int32), jnp.asarray(sol.iterations, jnp.int32))
+            qx, qy = bs.qx.at[t].set(sol.x), bs.qy.at[t].set(sol.y)
+        u = mem.u[t] + du
+        bs = ILMPCBatch(y=bs.y, u=bs.u.at[t].set(u), d=bs.d, dx=dx, du1=du, du2=bs.du1, u_last=u,
+                        qx=qx, qy=qy, xh=xh)
+        return bs, u, info
+
+    def _bounds(self, M, vec, yprev):
+        """lo, hi (n_rows,) of (2.43)/(3.12)/(4.29) and the mask of soft output rows."""
+        c = self.ctrl
+        nu, m0, p0 = c.n_u, c.m, c.p
+        cu = M["col"] > 0
+        ry = M["row"] > 0
+        inf = jnp.inf
+        los, his, ys = [], [], []
+        um = vec["um"]
+        for b in c.blocks:
+            if b == "u":
+                lo, hi = jnp.tile(c.u_lo, m0) - um, jnp.tile(c.u_hi, m0) - um
+                mk = cu
+            elif b == "du":
+                base = M["IL"] @ um - jnp.asarray(np.eye(m0 * nu, nu)) @ vec["ul"]
+                lo, hi = jnp.tile(c.du_lo, m0) - base, jnp.tile(c.du_hi, m0) - base
+                mk = cu
+            elif b == "Du":
+                lo, hi = jnp.tile(c.Du_lo, m0), jnp.tile(c.Du_hi, m0)
+                mk = cu
+            else:
+                base = (yprev - M["G"][:, :nu] @ vec["du"] + M["F"] @ vec["x"]
+                        + M["Gd"] @ vec["d"])
+                lo, hi = jnp.tile(c.y_lo, p0) - base, jnp.tile(c.y_hi, p0) - base
+                mk = ry
+            los.append(jnp.where(mk, lo, -inf))
+            his.append(jnp.where(mk, hi, inf))
+            ys.append(jnp.full(lo.shape, b == "y"))
+        return jnp.concatenate(los), jnp.concatenate(his), jnp.concatenate(ys)
+
+    def end(self, mem: ILMPCMemory, bs: ILMPCBatch, y, d) -> ILMPCMemory:
+        """After the last input: measure y_k(N), d_k(N); return the memory for batch k+1."""
+        c = self.ctrl
+        yN = jnp.asarray(y, float)
+        Y = bs.y.at[c.N].set(yN)
+        D = bs.d.at[c.N].set(jnp.asarray(d, float).reshape(c.n_d))
+        xh, v = mem.xh, mem.v
+        if c.observer == "ilo":
+            bs2 = eqx.tree_at(lambda b: (b.y, b.d), bs, (Y, D))
+            _, xh = self._estimate(mem, bs2, c.N, yN, D[c.N])
+            v = self._ilo_learn(mem.v, Y, xh)
+        return ILMPCMemory(y=Y, u=bs.u, d=D, qx=bs.qx, qy=bs.qy, xh=xh, v=v)
