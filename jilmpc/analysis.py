@@ -13,22 +13,25 @@ import numpy as np
 # --- Chapter 1: lifted ILC error maps ---------------------------------------
 
 
-def spectral_radius(M, *, block: int | None = None) -> jax.Array:
+def spectral_radius(M, *, block: int | None = None, tri_tol: float = 1e-12) -> jax.Array:
     """ρ(M) = max |λ_i(M)| of a square matrix (asymptotic convergence iff ρ < 1).
 
     Lifted ILC maps are (block) lower triangular with repeated diagonal blocks, whose
     eigenvalues ``eigvals`` computes only to about eps^(1/N). So: with ``block = b`` M is
     taken as block lower triangular with b × b diagonal blocks (checked when concrete)
-    and ρ comes from those blocks; without it, a concrete exactly lower-triangular M
-    uses its diagonal; anything else goes through ``jnp.linalg.eigvals``.
+    and ρ comes from those blocks; without it, a concrete M that is lower triangular up
+    to ``tri_tol`` · max|M| (rounding, e.g. from a pseudo-inverse) uses its diagonal;
+    anything else goes through ``jnp.linalg.eigvals``.
     """
     M = jnp.asarray(M)
     if M.ndim != 2 or M.shape[0] != M.shape[1]:
         raise ValueError(f"M must be square, got shape {tuple(M.shape)}")
     n = M.shape[0]
     concrete = not isinstance(M, jax.core.Tracer)
-    if block is None and concrete and n and bool(np.all(np.triu(np.asarray(M), 1) == 0)):
-        block = 1
+    if block is None and concrete and n:
+        Mn = np.asarray(M)
+        if np.max(np.abs(np.triu(Mn, 1)), initial=0.0) <= tri_tol * max(1.0, np.max(np.abs(Mn))):
+            block = 1
     if block is not None:
         b = int(block)
         if b < 1 or n % b:
@@ -37,7 +40,7 @@ def spectral_radius(M, *, block: int | None = None) -> jax.Array:
         if concrete:
             Mn = np.asarray(M).reshape(nb, b, nb, b)
             upper = np.triu(np.ones((nb, nb), dtype=bool), 1)
-            if np.any(Mn.transpose(0, 2, 1, 3)[upper] != 0):
+            if np.any(np.abs(Mn.transpose(0, 2, 1, 3)[upper]) > tri_tol * max(1.0, np.max(np.abs(Mn)))):
                 raise ValueError("M is not block lower triangular with the given block size")
         diag = M.reshape(nb, b, nb, b)[np.arange(nb), :, np.arange(nb), :]  # (nb, b, b)
         if b == 1:
