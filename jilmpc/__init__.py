@@ -62,6 +62,8 @@ from .ilc import (  # noqa: E402,F401
 from .plants import Disturbance, LinearPlant, LinearPlantState, from_batch  # noqa: E402,F401
 from .plants import SemiBatchReactor  # noqa: E402,F401
 # --- ilmpc, simulate ---
+from .ilmpc import ILMPC, ILMPCRunner, StepInfo, reference_from_points  # noqa: E402,F401
+from .simulate import Record, run_batch, simulate  # noqa: E402,F401
 # --- bvrt ---
 from . import bvrt  # noqa: E402,F401
 from .bvrt import (  # noqa: E402,F401
