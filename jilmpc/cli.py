@@ -1,0 +1,237 @@
+"""The ``jilmpc`` command: list, run and reproduce the thesis experiments.
+
+    jilmpc list
+    jilmpc run NAME [--out DIR] [--batches K] [--set key=value ...] [--quick] [--svg]
+    jilmpc run NAME --help          # the experiment's parameters, defaults and help
+    jilmpc reproduce [--quick] [--only NAME ...] [--out results] [--svg]
+
+Every run enables float64 (``jax_enable_x64``) and writes
+``OUT/NAME/summary.json`` (schema version, configuration, package versions,
+results) and PNG figures (and SVG with ``--svg``). ``reproduce`` runs every
+registered experiment with a progress display and writes ``OUT/report.md``
+and a self-contained ``OUT/report.html``. Mistakes (unknown experiment,
+unknown or malformed ``--set``) exit with status 2 and a one-line message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+
+_BATCH_KEYS = ("n_batches", "batches", "n_iterations", "iterations", "K")
+
+
+class CLIError(Exception):
+    """A user mistake: printed as one line, exit status 2."""
+
+
+def _registry():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import experiments
+    from experiments import registry
+
+    return experiments, registry
+
+
+def _parse_sets(name: str, pairs: Sequence[str] | None) -> dict[str, str]:
+    out = {}
+    for item in pairs or ():
+        key, sep, val = item.partition("=")
+        if not sep or not key.strip():
+            raise CLIError(f"{name}: --set expects key=value, got {item!r}")
+        out[key.strip()] = val
+    return out
+
+
+def _experiment(registry, name: str):
+    if name not in registry.REGISTRY:
+        raise CLIError(f"unknown experiment {name!r}; valid: {', '.join(sorted(registry.REGISTRY))}"
+                       " (see `jilmpc list`)")
+    return registry.REGISTRY[name]
+
+
+def _overrides(registry, exp, sets: dict[str, str], batches: int | None, quick: bool) -> dict:
+    if batches is not None:
+        key = next((k for k in _BATCH_KEYS if k in exp.params), None)
+        if key is None:
+            raise CLIError(f"{exp.name}: --batches is not supported (no batch-count parameter; "
+                           f"valid parameters: {', '.join(sorted(exp.params))})")
+        if batches < 1:
+            raise CLIError(f"{exp.name}: --batches must be a positive integer, got {batches}")
+        sets = {key: str(batches), **sets}
+    try:
+        registry.resolve(exp.name, sets, quick=quick)  # validate before running anything
+    except (KeyError, ValueError) as exc:
+        raise CLIError(str(exc.args[0] if exc.args else exc)) from None
+    return sets
+
+
+@contextlib.contextmanager
+def _also_svg(enabled: bool):
+    """While active, every PNG a matplotlib figure saves is also saved as SVG beside it."""
+    if not enabled:
+        yield
+        return
+    from matplotlib.figure import Figure
+
+    orig = Figure.savefig
+
+    def savefig(self, fname, *args, **kwargs):
+        res = orig(self, fname, *args, **kwargs)
+        if isinstance(fname, (str, Path)) and str(fname).lower().endswith(".png"):
+            kw = {k: v for k, v in kwargs.items() if k not in ("dpi", "format")}
+            orig(self, Path(fname).with_suffix(".svg"), *args, **kw)
+        return res
+
+    Figure.savefig = savefig
+    try:
+        yield
+    finally:
+        Figure.savefig = orig
+
+
+def _experiment_help(exp) -> str:
+    lines = [f"usage: jilmpc run {exp.name} [--out DIR] [--batches K] [--set key=value ...] "
+             "[--quick] [--svg]", "", exp.description, "", "parameters (--set key=value):"]
+    width = max((len(k) for k in exp.params), default=0)
+    for key, default in exp.params.items():
+        quick = f" [quick: {exp.quick[key]!r}]" if key in exp.quick else ""
+        hint = exp.help.get(key, "")
+        lines.append(f"  {key:<{width}}  default {default!r}{quick}" + (f"  — {hint}" if hint else ""))
+    if exp.assumptions:
+        lines += ["", "assumptions:"] + [f"  - {a}" for a in exp.assumptions]
+    return "\n".join(lines)
+
+
+def _cmd_list(args) -> int:
+    _, registry = _registry()
+    names = sorted(registry.REGISTRY)
+    width = max((len(n) for n in names), default=0)
+    for n in names:
+        print(f"{n:<{width}}  {registry.REGISTRY[n].description}")
+    return 0
+
+
+def _cmd_run(args, parser_run) -> int:
+    if args.name is None:
+        if args.help:
+            parser_run.print_help()
+            return 0
+        raise CLIError("run: give an experiment name (see `jilmpc list`)")
+    _, registry = _registry()
+    exp = _experiment(registry, args.name)
+    if args.help:
+        print(_experiment_help(exp))
+        return 0
+    sets = _overrides(registry, exp, _parse_sets(exp.name, args.set), args.batches, args.quick)
+    if args.svg and "svg" in exp.params:
+        sets.setdefault("svg", "true")
+    with _also_svg(args.svg):
+        summary = registry.run_experiment(exp.name, args.out, sets, quick=args.quick)
+    out_dir = Path(args.out) / exp.name
+    print(f"{exp.name}: done in {summary['elapsed_s']:.1f} s -> {out_dir / 'summary.json'}")
+    from experiments._report import thesis_rows
+
+    rows = thesis_rows(exp, summary["results"])
+    if rows:
+        w = max(len(r[0]) for r in rows)
+        for q, thesis, ours, _ in rows:
+            print(f"  {q:<{w}}  thesis {thesis:>12}   jilmpc {ours}")
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from tqdm.auto import tqdm
+
+    _, registry = _registry()
+    from experiments._report import write_report
+
+    names = sorted(registry.REGISTRY)
+    if args.only:
+        for n in args.only:
+            _experiment(registry, n)
+        names = [n for n in names if n in set(args.only)]
+    out = Path(args.out)
+    entries = []
+    t_all = time.perf_counter()
+    bar = tqdm(names, desc="reproduce", unit="exp", file=sys.stderr, disable=not args.progress)
+    for name in bar:
+        bar.set_postfix_str(name)
+        exp = registry.REGISTRY[name]
+        t0 = time.perf_counter()
+        summary, err = None, None
+        try:
+            with _also_svg(args.svg):
+                summary = registry.run_experiment(name, out, quick=args.quick)
+        except Exception as exc:  # one failing experiment must not stop the report
+            err = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            (out / name).mkdir(parents=True, exist_ok=True)
+            (out / name / "error.txt").write_text(traceback.format_exc())
+        dt = time.perf_counter() - t0
+        entries.append({"experiment": exp, "summary": summary, "error": err, "elapsed_s": dt})
+        tqdm.write(f"{'ok    ' if err is None else 'FAILED'} {name} ({dt:.1f} s)"
+                   + ("" if err is None else f": {err}"), file=sys.stderr)
+    total = time.perf_counter() - t_all
+    md, page = write_report(out, entries, quick=args.quick, elapsed_s=total)
+    n_fail = sum(e["error"] is not None for e in entries)
+    print(f"reproduced {len(entries) - n_fail}/{len(entries)} experiments in {total:.1f} s "
+          f"-> {md}, {page}")
+    return 1 if n_fail else 0
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
+    parser = argparse.ArgumentParser(
+        prog="jilmpc", description="Iterative learning MPC (thesis reproduction) in JAX.")
+    sub = parser.add_subparsers(dest="command", metavar="{list,run,reproduce}")
+    sub.add_parser("list", help="list the registered experiments")
+    run = sub.add_parser("run", help="run one experiment", add_help=False,
+                         description="Run one experiment; `jilmpc run NAME --help` lists its "
+                                     "parameters.")
+    run.add_argument("name", nargs="?", metavar="NAME")
+    run.add_argument("-h", "--help", action="store_true", help="show help (of NAME if given)")
+    run.add_argument("--out", default="results", help="output root (default: results)")
+    run.add_argument("--batches", type=int, default=None, help="number of batches K")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="override a parameter (repeatable)")
+    run.add_argument("--quick", action="store_true", help="the experiment's quick configuration")
+    run.add_argument("--svg", action="store_true", help="also write SVG figures")
+    rep = sub.add_parser("reproduce", help="run every experiment and write the report")
+    rep.add_argument("--quick", action="store_true", help="fewer batches (minutes, not hours)")
+    rep.add_argument("--only", nargs="+", metavar="NAME", help="only these experiments")
+    rep.add_argument("--out", default="results", help="output root (default: results)")
+    rep.add_argument("--svg", action="store_true", help="also write SVG figures")
+    rep.add_argument("--no-progress", dest="progress", action="store_false",
+                     help="no progress bar")
+    return parser, run
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``jilmpc`` console script; returns the exit status."""
+    parser, parser_run = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "list":
+            return _cmd_list(args)
+        if args.command == "run":
+            return _cmd_run(args, parser_run)
+        if args.command == "reproduce":
+            return _cmd_reproduce(args)
+        parser.print_help()
+        return 0
+    except CLIError as exc:
+        print(f"jilmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jilmpc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
