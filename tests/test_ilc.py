@@ -217,3 +217,17 @@ def test_law_validation():
         lee_law(np.zeros((3, 3)), R=0.0)
     with pytest.raises(ValueError, match="r"):
         run_lifted(lee_law(_G(), R=0.1), _G(), np.ones(N + 1), 2)
+
+
+def test_run_lifted_compiles_once():
+    G = jnp.asarray(_G())
+    traces = []
+
+    @jax.jit
+    def run(r, R):
+        traces.append(1)
+        return run_lifted(lee_law(G, R=R), G, r, 4).error_norm
+
+    run(jnp.asarray(_ref()), 0.1)
+    out = run(2 * jnp.asarray(_ref()), 0.2)
+    assert len(traces) == 1 and out.shape == (4,)

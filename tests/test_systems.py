@@ -340,3 +340,27 @@ def test_markov_parameters_explicit_powers():
     A, B, C = (np.asarray(X) for X in (sys.A, sys.B, sys.C))
     for i in range(6):
         np.testing.assert_allclose(M[i], C @ np.linalg.matrix_power(A, i) @ B, atol=1e-14)
+
+
+def test_c2d_and_lifted_are_differentiable():
+    # d/da of the ZOH gain b_d = (e^{a dt} − 1)/a · b at a = −1, dt = 0.5 (closed form)
+    from jilmpc.lifted import lifted
+
+    def bd(a):
+        return c2d(jnp.reshape(a, (1, 1)), [[2.0]], [[1.0]], 0.5).B[0, 0]
+
+    a, dt = -1.0, 0.5
+    exact = 2.0 * (dt * np.exp(a * dt) * a - (np.exp(a * dt) - 1.0)) / a**2
+    np.testing.assert_allclose(jax.grad(bd)(a), exact, rtol=1e-10)
+    # gradient of a lifted-matrix entry w.r.t. A: d(C A² B)/dA = Cᵀ (A B)ᵀ + (Cᵀ C A ... ) by FD
+    sys = StateSpace([[0.5, 0.1], [0.0, 0.3]], [[1.0], [0.5]], [[1.0, -1.0]])
+    f = lambda A: lifted(StateSpace(A, sys.B, sys.C), 4)[0][3, 1]  # noqa: E731  C A² B
+    g = np.asarray(jax.grad(f)(sys.A))
+    h = 1e-6
+    fd = np.zeros((2, 2))
+    for i in range(2):
+        for j in range(2):
+            E = np.zeros((2, 2))
+            E[i, j] = h
+            fd[i, j] = (f(sys.A + E) - f(sys.A - E)) / (2 * h)
+    np.testing.assert_allclose(g, fd, atol=1e-8)
