@@ -141,6 +141,131 @@ def hoilc_companion(T_s, Lambdas, Gammas) -> jax.Array:
 
 # --- Chapters 2 and 3: ILMPC convergence matrix and converged error ---------
 
+
+def _plant_lifted_np(plant_sys, N):
+    """Lifted original-input plant matrix (N n_y, N n_u): y = G_p u (zero initial state)."""
+    from .lifted import lifted as _lifted
+
+    if hasattr(plant_sys, "A") and hasattr(plant_sys, "B") and hasattr(plant_sys, "C"):
+        from .systems import StateSpace
+
+        sys = plant_sys if isinstance(plant_sys, StateSpace) else StateSpace(
+            np.asarray(plant_sys.A), np.asarray(plant_sys.B), np.asarray(plant_sys.C))
+        return np.asarray(_lifted(sys, N)[0])
+    raise TypeError("plant must be a jl.StateSpace or a plant with A, B, C (e.g. jl.LinearPlant)")
+
+
+def ilmpc_batch_map(ctrl, plant) -> np.ndarray:
+    """Φ of (2.55): e_k = Φ e_{k−1} for the unconstrained ILMPC on a linear plant.
+
+    Follows (2.44)–(2.55) with the controller's own per-step gains (shrinking horizons
+    (2.25) give a different learning gain H_t at every t): the law is
+    Δu_k(t) = H^e_t e^p_{k−1}(t+1) + H^x_t Δx̂_k(t|t) + H^u_t Δu_k(t−1), the filter (2.44)
+    Δx̂(t|t) = Σ A_K^i B_K Δδu(t−1−i) + Σ A_K^i K Δy(t−i), A_K = A − KCA, B_K = B − KCB,
+    and Δy_k = G_p Δu_k (identical initial conditions, no noise). Lifting gives
+    Δu_k = M e_{k−1} and Φ = I − G_p M, the same matrix as (2.55).
+
+    Args:
+        ctrl: ``jl.ILMPC`` with observer "kalman", no constraints and R = S = 0 (the law
+            must depend on the previous batch only through e_{k−1}: Ch. 2's weights Q, W,
+            plus P on Δu).
+        plant: ``jl.StateSpace`` (or anything with A, B, C) of the true plant.
+
+    Returns:
+        Φ (N n_y, N n_y) as NumPy.
+
+    Example:
+        >>> Phi = ilmpc_batch_map(ctrl, plant_sys); rho = spectral_radius(Phi)
+    """
+    if ctrl.constrained:
+        raise ValueError("Φ (2.55) is for the unconstrained ILMPC: build the controller without bounds")
+    if ctrl.observer != "kalman":
+        raise ValueError("Φ (2.55) is derived for the Kalman filter (2.34); observer must be 'kalman'")
+    if np.any(np.asarray(ctrl.R)) or np.any(np.asarray(ctrl.S)):
+        raise ValueError("with R or S nonzero the batch map depends on u_{k−1}, not only e_{k−1}: "
+                         "use converged_error (3.26) instead")
+    N, nu, ny, nx, p0 = ctrl.N, ctrl.n_u, ctrl.n_y, ctrl.n_x, ctrl.p
+    runner = ctrl.prepare()
+    g = {k: np.asarray(v) for k, v in runner.gains.items()}
+    A, B, C, K = (np.asarray(a) for a in (ctrl.A, ctrl.B, ctrl.C, ctrl.K))
+    AK, BK = A - K @ C @ A, B - K @ C @ B
+    Gp = _plant_lifted_np(plant, N)
+    if Gp.shape != (N * ny, N * nu):
+        raise ValueError(f"plant lifted matrix {Gp.shape} does not fit the controller ({N * ny}, {N * nu})")
+    Ge = np.zeros((N * nu, N * ny))
+    Gx = np.zeros((N * nu, N * nx))
+    Gu = np.zeros((N * nu, N * nu))
+    for t in range(N):
+        for j in range(p0):
+            if t + j < N:
+                Ge[t * nu:(t + 1) * nu, (t + j) * ny:(t + j + 1) * ny] = g["e"][t][:, j * ny:(j + 1) * ny]
+        Gx[t * nu:(t + 1) * nu, t * nx:(t + 1) * nx] = g["x"][t]
+        if t:
+            Gu[t * nu:(t + 1) * nu, (t - 1) * nu:t * nu] = g["du"][t]
+    # Δx̂(t|t), t = 0..N−1, from Δδu(0..t−1) and Δy(1..t)   (2.45)
+    pw = [np.linalg.matrix_power(AK, i) for i in range(N)]
+    Mxu = np.zeros((N * nx, N * nu))
+    Mxy = np.zeros((N * nx, N * ny))
+    for t in range(N):
+        for tau in range(t):
+            Mxu[t * nx:(t + 1) * nx, tau * nu:(tau + 1) * nu] = pw[t - 1 - tau] @ BK
+        for s in range(1, t + 1):
+            Mxy[t * nx:(t + 1) * nx, (s - 1) * ny:s * ny] = pw[t - s] @ K
+    D = np.eye(N * nu) - np.eye(N * nu, k=-nu)  # Δδu = D Δu
+    M = np.linalg.solve(np.eye(N * nu) - Gx @ (Mxu @ D + Mxy @ Gp) - Gu, Ge)
+    return np.eye(N * ny) - Gp @ M
+
+
+def batch_map_norms(Phi) -> dict:
+    """ρ(Φ) (Theorem 2.1) and ‖Φ‖_{1,2,∞} (Theorem 2.2) as floats: keys rho, 1, 2, inf."""
+    Phi = np.asarray(Phi)
+    return {"rho": float(np.max(np.abs(np.linalg.eigvals(Phi)))),
+            "1": float(np.linalg.norm(Phi, 1)), "2": float(np.linalg.norm(Phi, 2)),
+            "inf": float(np.linalg.norm(Phi, np.inf))}
+
+
+def ilmpc_converged_error(ctrl, plant, r=None, *, free=None) -> np.ndarray:
+    """Converged error e* of (3.26) for the ILMPC with t = 0, m = p = N.
+
+    e* = {I − G_p I_L (I − H_1 + H_2 G_p I_L)⁻¹ H_2}(r − y_free), with
+    ℋ = I_Lᵀ Gᵀ Q G I_L + I_Lᵀ R I_L + S (3.18) (S on u, Ch. 4's; Ch. 3's S on Δu — P
+    here — does not change e*), H_1 = I − ℋ⁻¹(I_Lᵀ R I_L + S), H_2 = ℋ⁻¹ I_Lᵀ Gᵀ Q (3.22),
+    G the model's incremental lifted matrix (N, N), G_p I_L the plant's lifted matrix.
+    Q is masked to the reference points for a PTP controller. ``free`` (N, n_y) is the
+    plant's zero-input output y_free(1..N) (initial state, repetitive disturbance).
+
+    Returns:
+        e* (N, n_y) (NumPy); converged error for t = 1..N.
+
+    Example:
+        >>> e_star = ilmpc_converged_error(ctrl, plant_sys)   # → 0 when R = 0 (Theorem 3.2)
+    """
+    from .lifted import lifted as _lifted
+    from .systems import StateSpace
+
+    N, nu, ny = ctrl.N, ctrl.n_u, ctrl.n_y
+    G = np.asarray(_lifted(StateSpace(np.asarray(ctrl.A), np.asarray(ctrl.B), np.asarray(ctrl.C)), N)[0])
+    GpIL = _plant_lifted_np(plant, N)
+    IL = np.eye(N * nu) - np.eye(N * nu, k=-nu)
+    z = np.asarray(ctrl.mask).reshape(-1)
+    Qb = np.kron(np.eye(N), np.asarray(ctrl.Q)) * z[:, None] * z[None, :]
+    Rb = np.kron(np.eye(N), np.asarray(ctrl.R))
+    Sb = np.kron(np.eye(N), np.asarray(ctrl.S))
+    GL = G @ IL
+    Hc = GL.T @ Qb @ GL + IL.T @ Rb @ IL + Sb
+    H1 = np.eye(N * nu) - np.linalg.solve(Hc, IL.T @ Rb @ IL + Sb)
+    H2 = np.linalg.solve(Hc, GL.T @ Qb)
+    rr = np.asarray(ctrl.reference if r is None else r, dtype=float).reshape(-1)
+    if free is not None:
+        rr = rr - np.asarray(free, dtype=float).reshape(-1)
+    u_inf = np.linalg.solve(np.eye(N * nu) - H1 + H2 @ GpIL, H2 @ rr)
+    return (z * (rr - GpIL @ u_inf)).reshape(N, ny)
+
+
+def converged_error_scalar(G, Gp, Q, R, r):
+    """(3.29): e* = (1 − G G_p Q / (G G_p Q + R)) r for N = 1, SISO (G model, G_p plant)."""
+    return (1.0 - G * Gp * Q / (G * Gp * Q + R)) * r
+
 # --- Chapter 4: point-to-point converged error ------------------------------
 
 

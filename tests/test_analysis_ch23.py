@@ -1,0 +1,90 @@
+"""Ch. 2–3 analysis: Φ (2.55) predicts the simulated batch-to-batch error map; e* (3.26)
+equals the simulated converged error; (3.29) is (3.26) at N = 1.
+
+Tolerances: Φ is exact linear algebra on the same closed loop → 1e-9 relative to ‖e‖;
+e* after enough batches with ρ well below 1 → 1e-8.
+"""
+
+import jax
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+import jilmpc as jl
+from jilmpc import analysis
+
+
+def kalman(A, B, C, q=0.1, rn=1e-2):
+    nx, nu = B.shape
+    ny = C.shape[0]
+    Aa = np.block([[A, B], [np.zeros((nu, nx)), np.eye(nu)]])
+    Ca = np.hstack([C, np.zeros((ny, nu))])
+    X = sla.solve_discrete_are(Aa.T, Ca.T, q * np.eye(nx + nu), rn * np.eye(ny))
+    return X @ Ca.T @ np.linalg.inv(Ca @ X @ Ca.T + rn * np.eye(ny))
+
+
+def pair(seed, nu=1, ny=1):
+    rng = np.random.default_rng(seed)
+    A = np.diag(rng.uniform(0.4, 0.85, 2)) + 0.05 * rng.standard_normal((2, 2))
+    B = rng.standard_normal((2, nu))
+    C = rng.standard_normal((ny, 2))
+    Ap = A + 0.04 * rng.standard_normal((2, 2))
+    Bp = B * (1 + 0.2 * rng.standard_normal(B.shape))
+    return (A, B, C), (Ap, Bp, C)
+
+
+@pytest.mark.parametrize("seed,p,m,P", [(0, 6, 3, 0.0), (1, 12, 12, 0.0), (2, 5, 2, 0.05)])
+def test_phi_predicts_simulated_error_map(seed, p, m, P):
+    N = 12
+    (A, B, C), (Ap, Bp, Cp) = pair(seed)
+    model, plant_sys = jl.StateSpace(A, B, C), jl.StateSpace(Ap, Bp, Cp)
+    r = np.sin(np.linspace(0.2, 3.0, N))[:, None]
+    ctrl = jl.ILMPC(model, reference=r, p=p, m=m, W=0.2, P=P, K=kalman(A, B, C))
+    Phi = analysis.ilmpc_batch_map(ctrl, plant_sys)
+    rec = jl.simulate(jl.LinearPlant(plant_sys, N=N), ctrl, 5, jax.random.key(0))
+    e = np.asarray(rec.e[:, :, 0])
+    for k in range(1, 5):
+        np.testing.assert_allclose(e[k], Phi @ e[k - 1], rtol=0, atol=1e-9 * np.linalg.norm(e[k - 1]))
+    nrm = analysis.batch_map_norms(Phi)
+    assert np.isclose(nrm["rho"], np.max(np.abs(np.linalg.eigvals(Phi))))
+    assert np.isclose(nrm["2"], np.linalg.svd(Phi, compute_uv=False)[0])
+    assert np.isclose(nrm["1"], np.abs(Phi).sum(0).max()) and np.isclose(nrm["inf"], np.abs(Phi).sum(1).max())
+    assert nrm["rho"] <= nrm["2"] + 1e-12
+
+
+def test_phi_rejects_non_ch2_weights():
+    (A, B, C), _ = pair(0)
+    ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=np.ones((6, 1)), p=3, R=0.1, P=0.1,
+                    K=kalman(A, B, C))
+    with pytest.raises(ValueError, match="depends on u"):
+        analysis.ilmpc_batch_map(ctrl, jl.StateSpace(A, B, C))
+
+
+@pytest.mark.parametrize("R", [0.1, 0.01, 0.0])
+def test_estar_matches_simulation(R):
+    N = 8
+    (A, B, C), (Ap, Bp, Cp) = pair(3)
+    model, plant_sys = jl.StateSpace(A, B, C), jl.StateSpace(Ap, Bp, Cp)
+    r = np.linspace(0.2, 1.0, N)[:, None]
+    ctrl = jl.ILMPC(model, reference=r, p=N, m=N, R=R, P=0.01, K=kalman(A, B, C))
+    rec = jl.simulate(jl.LinearPlant(plant_sys, N=N), ctrl, 120, jax.random.key(0))
+    e_star = analysis.ilmpc_converged_error(ctrl, plant_sys)
+    np.testing.assert_allclose(np.asarray(rec.e[-1]), e_star, rtol=0, atol=1e-8)
+    if R == 0.0:
+        assert np.max(np.abs(e_star)) < 1e-12
+    else:
+        assert np.max(np.abs(e_star)) > 1e-3
+
+
+def test_scalar_estar_is_326_at_N1():
+    """(3.29) equals (3.26) for N = 1, SISO (G = CB of model, G_p = CB of plant)."""
+    A, B, C = np.array([[0.7]]), np.array([[0.8]]), np.array([[1.0]])
+    Ap, Bp = np.array([[0.6]]), np.array([[1.1]])
+    for R in (0.0, 0.05, 1.0):
+        ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=np.array([[2.0]]), p=1, Q=1.5, R=R,
+                        P=0.1, K=kalman(A, B, C))
+        e = analysis.ilmpc_converged_error(ctrl, jl.StateSpace(Ap, Bp, C))
+        np.testing.assert_allclose(e[0, 0], analysis.converged_error_scalar(0.8, 1.1, 1.5, R, 2.0),
+                                   rtol=1e-12, atol=1e-14)
+    # R → ∞ leaves e* → r (3.29)
+    assert abs(analysis.converged_error_scalar(0.8, 1.1, 1.0, 1e12, 2.0) - 2.0) < 1e-9
