@@ -60,6 +60,10 @@ from .ilc import (  # noqa: E402,F401
 )
 # --- plants ---
 from .plants import Disturbance, LinearPlant, LinearPlantState, from_batch  # noqa: E402,F401
+from .plants import (  # noqa: E402,F401
+    ARXModel, BatchReactor, BatchReactorState, arx_second_order, identify_second_order,
+    reactor_model_thesis,
+)
 from .plants import SemiBatchReactor  # noqa: E402,F401
 # --- ilmpc, simulate ---
 from .ilmpc import ILMPC, ILMPCRunner, StepInfo, reference_from_points  # noqa: E402,F401

@@ -186,6 +186,80 @@ class Disturbance(eqx.Module):
         return out + s
 
 
+
+def _assemble_disturbances(disturbances, N, dt, n_x, n_y, Bd):
+    """Responses of the disturbances (zero batch rules applied later) and their batch rules."""
+    out, out_rules, st, st_rules, meas, meas_rules = [], [], [], [], [], []
+    bd_col = 0
+    for i, d in enumerate(disturbances):
+        s = d.response(N, dt)  # (N+1,)
+        if d.channel == "output":
+            dirn = jnp.ones(n_y) if d.direction is None else d.direction
+            if dirn.shape != (n_y,):
+                raise ValueError(f"disturbances[{i}].direction must have n_y = {n_y} entries for an "
+                                 f"output disturbance, got shape {dirn.shape}")
+            out.append(s[:, None] * dirn[None, :])
+            out_rules.append(d.batches)
+        else:
+            if d.direction is None:
+                if bd_col >= Bd.shape[1]:
+                    raise ValueError(
+                        f"disturbances[{i}] is a state disturbance without direction, but the plant's "
+                        f"Bd has only {Bd.shape[1]} column(s); pass direction=(n_x,) or a sys with Bd")
+                dirn = Bd[:, bd_col]
+                bd_col += 1
+            else:
+                dirn = d.direction
+            if dirn.shape != (n_x,):
+                raise ValueError(f"disturbances[{i}].direction must have n_x = {n_x} entries for a "
+                                 f"state disturbance, got shape {dirn.shape}")
+            st.append(s[:-1, None] * dirn[None, :])
+            st_rules.append(d.batches)
+        if d.measured:
+            meas.append(s)
+            meas_rules.append(d.batches)
+    return (jnp.stack(out) if out else jnp.zeros((0, N + 1, n_y)), tuple(out_rules),
+            jnp.stack(st) if st else jnp.zeros((0, N, n_x)), tuple(st_rules),
+            jnp.stack(meas) if meas else jnp.zeros((0, N + 1)), tuple(meas_rules))
+
+
+def _noise_factors(noise, n_x, n_u, n_y):
+    """(noisy, Sx, Su, Sn) with S Sᵀ = Q_x, Q_u, R_n of a Noise (zeros for None)."""
+    if noise is None:
+        return False, jnp.zeros((n_x, n_x)), jnp.zeros((n_u, n_u)), jnp.zeros((n_y, n_y))
+    if not isinstance(noise, Noise):
+        raise TypeError(f"noise must be a jilmpc.Noise or None, got {type(noise).__name__}")
+    Qx, Qu, Rn = noise.resolve(n_x, n_u, n_y)
+    return True, _sqrt_psd(Qx), _sqrt_psd(Qu), _sqrt_psd(Rn)
+
+
+def _mix(rules, resp, k):
+    if not rules:
+        return jnp.zeros(resp.shape[1:], resp.dtype)
+    act = jnp.stack([_active(r, k) for r in rules]).astype(resp.dtype)
+    return jnp.tensordot(act, resp, axes=1)
+
+
+def _draw_batch(plant, key, k):
+    """Everything random or batch-switched of batch k: (y_dist, y_noise, x_add, u_noise, d_meas)."""
+    N, n_x, n_u, n_y = plant.N, plant.Sx.shape[0], plant.Su.shape[0], plant.Sn.shape[0]
+    if plant.noisy:
+        kx, ku, kn = jax.random.split(key, 3)
+        wx = jax.random.normal(kx, (N, n_x)) @ plant.Sx.T
+        wu = jax.random.normal(ku, (N, n_u)) @ plant.Su.T
+        vn = jax.random.normal(kn, (N + 1, n_y)) @ plant.Sn.T
+    else:
+        wx, wu, vn = jnp.zeros((N, n_x)), jnp.zeros((N, n_u)), jnp.zeros((N + 1, n_y))
+    y_dist = _mix(plant.out_rules, plant.out_resp, k)
+    x_add = _mix(plant.state_rules, plant.state_resp, k) + wx
+    if plant.meas_rules:
+        act = jnp.stack([_active(r, k) for r in plant.meas_rules]).astype(plant.meas_resp.dtype)
+        d_meas = (act[:, None] * plant.meas_resp).T
+    else:
+        d_meas = jnp.zeros((N + 1, 0))
+    return y_dist, vn, x_add, wu, d_meas
+
+
 class LinearPlantState(eqx.Module):
     """State of one batch of :class:`LinearPlant` (everything drawn at reset).
 
@@ -290,48 +364,9 @@ class LinearPlant(eqx.Module):
             if not isinstance(d, Disturbance):
                 raise TypeError(f"disturbances[{i}] must be a jilmpc.Disturbance, got {type(d).__name__}")
         self.disturbances = disturbances
-        out, out_rules, st, st_rules, meas, meas_rules = [], [], [], [], [], []
-        bd_col = 0
-        for i, d in enumerate(disturbances):
-            s = d.response(self.N, self.dt)  # (N+1,)
-            if d.channel == "output":
-                dirn = jnp.ones(n_y) if d.direction is None else d.direction
-                if dirn.shape != (n_y,):
-                    raise ValueError(f"disturbances[{i}].direction must have n_y = {n_y} entries for an "
-                                     f"output disturbance, got shape {dirn.shape}")
-                out.append(s[:, None] * dirn[None, :])
-                out_rules.append(d.batches)
-            else:
-                if d.direction is None:
-                    if bd_col >= sys.n_d:
-                        raise ValueError(
-                            f"disturbances[{i}] is a state disturbance without direction, but the plant's "
-                            f"Bd has only {sys.n_d} column(s); pass direction=(n_x,) or a sys with Bd")
-                    dirn = sys.Bd[:, bd_col]
-                    bd_col += 1
-                else:
-                    dirn = d.direction
-                if dirn.shape != (n_x,):
-                    raise ValueError(f"disturbances[{i}].direction must have n_x = {n_x} entries for a "
-                                     f"state disturbance, got shape {dirn.shape}")
-                st.append(s[:-1, None] * dirn[None, :])
-                st_rules.append(d.batches)
-            if d.measured:
-                meas.append(s)
-                meas_rules.append(d.batches)
-        self.out_resp = jnp.stack(out) if out else jnp.zeros((0, self.N + 1, n_y))
-        self.state_resp = jnp.stack(st) if st else jnp.zeros((0, self.N, n_x))
-        self.meas_resp = jnp.stack(meas) if meas else jnp.zeros((0, self.N + 1))
-        self.out_rules, self.state_rules, self.meas_rules = tuple(out_rules), tuple(st_rules), tuple(meas_rules)
-        if noise is None:
-            self.noisy = False
-            self.Sx, self.Su, self.Sn = jnp.zeros((n_x, n_x)), jnp.zeros((n_u, n_u)), jnp.zeros((n_y, n_y))
-        else:
-            if not isinstance(noise, Noise):
-                raise TypeError(f"noise must be a jilmpc.Noise or None, got {type(noise).__name__}")
-            Qx, Qu, Rn = noise.resolve(n_x, n_u, n_y)
-            self.noisy = True
-            self.Sx, self.Su, self.Sn = _sqrt_psd(Qx), _sqrt_psd(Qu), _sqrt_psd(Rn)
+        (self.out_resp, self.out_rules, self.state_resp, self.state_rules, self.meas_resp,
+         self.meas_rules) = _assemble_disturbances(disturbances, self.N, self.dt, n_x, n_y, sys.Bd)
+        self.noisy, self.Sx, self.Su, self.Sn = _noise_factors(noise, n_x, n_u, n_y)
 
     @property
     def n_x(self) -> int:
@@ -354,30 +389,10 @@ class LinearPlant(eqx.Module):
         """The plant's (A, B, C, Bd) as a StateSpace."""
         return StateSpace(self.A, self.B, self.C, dt=self.dt, Bd=self.Bd if self.Bd.shape[1] else None)
 
-    def _mix(self, rules, resp, k):
-        if not rules:
-            return jnp.zeros(resp.shape[1:], resp.dtype)
-        act = jnp.stack([_active(r, k) for r in rules]).astype(resp.dtype)
-        return jnp.tensordot(act, resp, axes=1)
-
     def reset(self, key, k) -> LinearPlantState:
         """State at t = 0 of batch k (1-based, may be traced): draws this batch's noise."""
         k = jnp.asarray(k, dtype=jnp.int32)
-        N, n_x, n_u, n_y = self.N, self.n_x, self.n_u, self.n_y
-        if self.noisy:
-            kx, ku, kn = jax.random.split(key, 3)
-            wx = jax.random.normal(kx, (N, n_x)) @ self.Sx.T
-            wu = jax.random.normal(ku, (N, n_u)) @ self.Su.T
-            vn = jax.random.normal(kn, (N + 1, n_y)) @ self.Sn.T
-        else:
-            wx, wu, vn = jnp.zeros((N, n_x)), jnp.zeros((N, n_u)), jnp.zeros((N + 1, n_y))
-        y_dist = self._mix(self.out_rules, self.out_resp, k)
-        x_add = self._mix(self.state_rules, self.state_resp, k) + wx
-        if self.meas_rules:
-            act = jnp.stack([_active(r, k) for r in self.meas_rules]).astype(self.meas_resp.dtype)
-            d_meas = (act[:, None] * self.meas_resp).T
-        else:
-            d_meas = jnp.zeros((N + 1, 0))
+        y_dist, vn, x_add, wu, d_meas = _draw_batch(self, key, k)
         return LinearPlantState(x=self.x0, y_dist=y_dist, y_noise=vn, x_add=x_add, u_noise=wu,
                                 d_meas=d_meas, k=k)
 
@@ -419,6 +434,324 @@ def _open_loop(plant, key, k, u):
 
 
 # --- batch reactor (2.72)-(2.73) and step-test identification ----------------
+
+# isort: split
+from typing import NamedTuple  # noqa: E402
+
+import diffrax  # noqa: E402
+
+KELVIN = 273.15
+
+
+class BatchReactorState(eqx.Module):
+    """State of one batch of :class:`BatchReactor`.
+
+    x (2,): [T (°C), C_A (mol/L)] at the current t; y_dist (N+1, 1): output disturbances;
+    y_noise (N+1, 1): measurement noise; x_add (N, 2): state noise (and state-channel
+    disturbances) added after each sampling interval; u_noise (N, 1): input noise; k: batch.
+    """
+
+    x: jax.Array
+    y_dist: jax.Array
+    y_noise: jax.Array
+    x_add: jax.Array
+    u_noise: jax.Array
+    d_meas: jax.Array
+    k: jax.Array
+
+
+class BatchReactor(eqx.Module):
+    """Jacketed batch reactor with a second-order exothermic reaction A → B, (2.72)-(2.73).
+
+    ``dT/dt = −(UA/MC_p)(T − T_j) − (ΔHV/MC_p) k_0 e^{−E/(R T_K)} C_A²``,
+    ``dC_A/dt = −k_0 e^{−E/(R T_K)} C_A²``, T_K = T + 273.15 K. The thesis prints
+    e^{E/RT}; e^{−E/RT} is meant. Input u = T_j (jacket temperature, °C, manipulated
+    directly), output y = T (reactor temperature, °C), minutes. Each :meth:`step`
+    integrates the ODE over one sampling interval with T_j held (ZOH) by diffrax:
+    ``solver="tsit5"`` (default; explicit 5th order, adaptive PID steps: the reaction is
+    fast only while C_A lasts and measured non-stiff at these parameters) or ``"kvaerno5"``
+    (implicit, for much hotter regimes). Implements the plant protocol of this module.
+
+    Deviation variables: the protocol's input is u = T_j − ``u_offset`` and its output
+    y = T − ``y_offset`` (both default 0 °C: absolute temperatures). With
+    ``u_offset = y_offset = 25`` the signals match the identified model (2.74).
+    Disturbances (e.g. Case 3's signal through 1/(2s+1) added to the output) and noise
+    work as in :class:`LinearPlant` (Qx on [T, C_A] after each interval, Qu on T_j, Rn on T).
+
+    Args:
+        N: batch length (samples); dt: sampling interval (min, default 1).
+        UA: UA/(M C_p) (1/min, 0.09); dHV: ΔH V/(M C_p) (K L/mol, −1.64);
+        k0: (L/(mol min), 2.53e19); E_R: E/R (K, 13 550 as in (2.73); (3.31) prints 13 500);
+        T0: T(0) (°C, 25); CA0: C_A(0) (mol/L, 0.9).
+
+    Example:
+        >>> plant = BatchReactor(N=100, u_offset=25.0, y_offset=25.0)
+        >>> s = plant.reset(jax.random.key(0), 1)
+        >>> s = plant.step(s, jnp.array([1.0]), 0)           # T_j = 26 °C for a minute
+        >>> y_meas, y_true = plant.output(s, 1)              # T − 25 °C
+    """
+
+    UA: jax.Array
+    dHV: jax.Array
+    k0: jax.Array
+    E_R: jax.Array
+    x0: jax.Array
+    u_offset: jax.Array
+    y_offset: jax.Array
+    disturbances: tuple
+    out_resp: jax.Array
+    state_resp: jax.Array
+    meas_resp: jax.Array
+    Sx: jax.Array
+    Su: jax.Array
+    Sn: jax.Array
+    out_rules: tuple = eqx.field(static=True)
+    state_rules: tuple = eqx.field(static=True)
+    meas_rules: tuple = eqx.field(static=True)
+    noisy: bool = eqx.field(static=True)
+    N: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    solver: str = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+
+    def __init__(self, N: int = 100, *, dt: float = 1.0, UA=0.09, dHV=-1.64, k0=2.53e19, E_R=13550.0,
+                 T0=25.0, CA0=0.9, u_offset=0.0, y_offset=0.0, disturbances=(),
+                 noise: Noise | None = None, solver: str = "tsit5", rtol: float = 1e-8,
+                 atol: float = 1e-8):
+        self.N = as_positive_int(N, "N")
+        if not float(dt) > 0:
+            raise ValueError(f"dt must be a positive sampling interval (min), got {dt}")
+        self.dt = float(dt)
+        vals = {}
+        for name, v in (("UA", UA), ("dHV", dHV), ("k0", k0), ("E_R", E_R), ("T0", T0), ("CA0", CA0),
+                        ("u_offset", u_offset), ("y_offset", y_offset)):
+            c = _concrete(v)
+            if c is not None and (c[0].ndim != 0 or not np.isfinite(c[0])):
+                raise ValueError(f"{name} must be a finite scalar, got {v!r}")
+            vals[name] = jnp.asarray(v, dtype=float)
+        for name in ("UA", "k0", "E_R", "CA0"):
+            c = _concrete(vals[name])
+            if c is not None and c[0] < 0:
+                raise ValueError(f"{name} must be ≥ 0, got {float(c[0])}")
+        c = _concrete(vals["T0"])
+        if c is not None and c[0] <= -KELVIN:
+            raise ValueError(f"T0 is in °C and must be above −273.15, got {float(c[0])}")
+        self.UA, self.dHV, self.k0, self.E_R = vals["UA"], vals["dHV"], vals["k0"], vals["E_R"]
+        self.x0 = jnp.stack([vals["T0"], vals["CA0"]])
+        self.u_offset, self.y_offset = vals["u_offset"], vals["y_offset"]
+        if solver not in ("tsit5", "kvaerno5"):
+            raise ValueError(f"solver must be 'tsit5' or 'kvaerno5', got {solver!r}")
+        self.solver = solver
+        self.rtol, self.atol = float(rtol), float(atol)
+        if isinstance(disturbances, Disturbance):
+            disturbances = (disturbances,)
+        disturbances = tuple(disturbances)
+        for i, d in enumerate(disturbances):
+            if not isinstance(d, Disturbance):
+                raise TypeError(f"disturbances[{i}] must be a jilmpc.Disturbance, got {type(d).__name__}")
+        self.disturbances = disturbances
+        (self.out_resp, self.out_rules, self.state_resp, self.state_rules, self.meas_resp,
+         self.meas_rules) = _assemble_disturbances(disturbances, self.N, self.dt, 2, 1, jnp.zeros((2, 0)))
+        self.noisy, self.Sx, self.Su, self.Sn = _noise_factors(noise, 2, 1, 1)
+
+    n_u = property(lambda self: 1)
+    n_y = property(lambda self: 1)
+    n_x = property(lambda self: 2)
+    n_d = property(lambda self: len(self.meas_rules))
+
+    # -- model --------------------------------------------------------------------
+    def rhs(self, x, Tj):
+        """dx/dt of (2.72) at x = [T (°C), C_A (mol/L)] and jacket temperature T_j (°C); per minute."""
+        T, CA = x[0], x[1]
+        r = self.k0 * jnp.exp(-self.E_R / (T + KELVIN)) * CA**2
+        return jnp.stack([-self.UA * (T - Tj) - self.dHV * r, -r])
+
+    def _interval(self, x, a, b):
+        """Integrate over one interval with T_j(s) moving linearly from a to b (a = b: ZOH)."""
+        dt = self.dt
+
+        def field(s, x_, args):
+            return self.rhs(x_, args[0] + (args[1] - args[0]) * (s / dt))
+
+        solver = diffrax.Tsit5() if self.solver == "tsit5" else diffrax.Kvaerno5()
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field), solver, t0=0.0, t1=dt, dt0=dt / 4.0, y0=x, args=(a, b),
+            stepsize_controller=diffrax.PIDController(rtol=self.rtol, atol=self.atol),
+            saveat=diffrax.SaveAt(t1=True), max_steps=4096,
+        )
+        return sol.ys[-1]
+
+    def simulate(self, u, *, hold: str = "zoh", u_before=None, x0=None) -> jax.Array:
+        """Noise/disturbance-free response y(t) = T(t) − y_offset, t = 0..n, to u (n,) or (n, 1).
+
+        ``hold="zoh"``: T_j = u(t) + u_offset on [t, t+1) (the plant protocol). ``hold="foh"``:
+        T_j moves linearly from u(t−1) at time t to u(t) at time t+1 (u(−1) = ``u_before``,
+        default u(0)) — a first-order hold one sample late, as when a step test's input is
+        interpolated linearly between samples; it reproduces the two equal numerator
+        coefficients of (2.74).
+        """
+        u = jnp.asarray(u, dtype=float).reshape(-1) + self.u_offset
+        if hold == "zoh":
+            a = u
+        elif hold == "foh":
+            ub = u[0] if u_before is None else jnp.asarray(u_before, dtype=float) + self.u_offset
+            a = jnp.concatenate([jnp.reshape(ub, (1,)), u[:-1]])
+        else:
+            raise ValueError(f"hold must be 'zoh' or 'foh', got {hold!r}")
+        x0 = self.x0 if x0 is None else jnp.asarray(x0, dtype=float)
+
+        def body(x, ab):
+            x1 = self._interval(x, ab[0], ab[1])
+            return x1, x1[0]
+
+        _, T = jax.lax.scan(body, x0, (a, u))
+        return jnp.concatenate([x0[:1], T]) - self.y_offset
+
+    # -- plant protocol -----------------------------------------------------------
+    def reset(self, key, k) -> BatchReactorState:
+        """State at t = 0 of batch k (1-based, may be traced): [T0, CA0] and this batch's draws."""
+        k = jnp.asarray(k, dtype=jnp.int32)
+        y_dist, vn, x_add, wu, d_meas = _draw_batch(self, key, k)
+        return BatchReactorState(x=self.x0, y_dist=y_dist, y_noise=vn, x_add=x_add, u_noise=wu,
+                                 d_meas=d_meas, k=k)
+
+    def output(self, state: BatchReactorState, t):
+        """(y_meas, y_true) at time t (0..N), each (1,): T − y_offset (°C) plus disturbances."""
+        y = state.x[:1] - self.y_offset + state.y_dist[t]
+        return y + state.y_noise[t], y
+
+    def measured_disturbance(self, state: BatchReactorState, t) -> jax.Array:
+        """Measured disturbances d(t) (n_d,)."""
+        return state.d_meas[t]
+
+    def step(self, state: BatchReactorState, u, t) -> BatchReactorState:
+        """Integrate (2.72) over [t dt, (t+1) dt] with T_j = u + u_offset held (ZOH)."""
+        Tj = jnp.asarray(u, dtype=float).reshape(-1)[0] + state.u_noise[t, 0] + self.u_offset
+        x = self._interval(state.x, Tj, Tj) + state.x_add[t]
+        return eqx.tree_at(lambda s: s.x, state, x)
+
+    def open_loop(self, key, k, u):
+        """Run batch k open loop with u (N, 1): (y_meas, y_true), each (N+1, 1)."""
+        return _open_loop(self, key, k, u)
+
+
+@eqx.filter_jit
+def _simulate_jit(plant, u, hold, u_before):
+    return plant.simulate(u, hold=hold, u_before=u_before)
+
+
+class ARXModel(NamedTuple):
+    """A discrete second-order model y(t) = (b1 z + b2)/(z² + a1 z + a2) u(t) from least squares.
+
+    num = (b1, b2), den = (1, a1, a2) in powers of z; dt the sampling interval; sys its
+    :class:`~jilmpc.systems.StateSpace` in controller canonical form
+    (A = [[−a1, −a2], [1, 0]], B = [1, 0]ᵀ, C = [b1, b2]); rms the fit's residual RMS.
+    """
+
+    num: tuple
+    den: tuple
+    dt: float
+    sys: StateSpace
+    rms: float
+
+    @property
+    def gain(self) -> float:
+        """Steady-state gain (b1 + b2)/(1 + a1 + a2)."""
+        return (self.num[0] + self.num[1]) / (1.0 + self.den[1] + self.den[2])
+
+
+def arx_second_order(u, y, dt: float = 1.0) -> ARXModel:
+    """Least-squares fit of y(t+1) = −a1 y(t) − a2 y(t−1) + b1 u(t) + b2 u(t−1).
+
+    Args:
+        u: (n,) input deviations u(0..n−1) (u(−1) = 0); y: (n+1,) output deviations
+            y(0..n) with y(0) = 0 (y(−1) = 0), e.g. a step response.
+        dt: sampling interval.
+
+    Returns:
+        :class:`ARXModel`.
+    """
+    u = np.asarray(u, dtype=np.float64).reshape(-1)
+    y = np.asarray(y, dtype=np.float64).reshape(-1)
+    n = u.size
+    if y.size != n + 1:
+        raise ValueError(f"y must have len(u) + 1 = {n + 1} samples, got {y.size}")
+    if n < 4:
+        raise ValueError("need at least 4 samples for a second-order fit")
+    yp = np.concatenate([[0.0], y])  # yp[t+1] = y(t), yp[0] = y(−1) = 0
+    up = np.concatenate([[0.0], u])
+    Phi = np.column_stack([-yp[1 : n + 1], -yp[0:n], up[1 : n + 1], up[0:n]])
+    theta, *_ = np.linalg.lstsq(Phi, y[1:], rcond=None)
+    a1, a2, b1, b2 = (float(v) for v in theta)
+    rms = float(np.sqrt(np.mean((Phi @ theta - y[1:]) ** 2)))
+    sys = StateSpace([[-a1, -a2], [1.0, 0.0]], [[1.0], [0.0]], [[b1, b2]], dt=float(dt))
+    return ARXModel(num=(b1, b2), den=(1.0, a1, a2), dt=float(dt), sys=sys, rms=rms)
+
+
+def identify_second_order(plant, step: float = 1.0, *, u0=None, n_samples: int = 40,
+                          hold: str = "foh", baseline: bool = True) -> ARXModel:
+    """Step-test identification of a second-order discrete model like (2.74).
+
+    Runs the plant from its initial state with the input held at ``u0`` + ``step`` from
+    t = 0 (the thesis: T_j stepped to 26 °C, i.e. by 1 °C from T(0) = 25 °C, 1-min
+    samples), forms deviations Δy (minus the response to u ≡ ``u0`` if ``baseline``, so
+    that the reaction's own heat release is not attributed to the input; else minus
+    y(0)), and fits :func:`arx_second_order` by least squares.
+
+    Args:
+        plant: a :class:`BatchReactor` (uses :meth:`BatchReactor.simulate` with ``hold``),
+            or a callable ``f(u) -> y`` mapping an (n,) input to the (n+1,) output.
+        step: step size in input units (°C for the reactor).
+        u0: input before/without the step (protocol units); default the reactor's T(0) in
+            input coordinates (25 °C − u_offset); required for a callable.
+        n_samples: number of samples n of the test (40 min at dt = 1).
+        hold: ``"foh"`` (default; the one-sample-late first-order hold of
+            :meth:`BatchReactor.simulate`, which reproduces (2.74)) or ``"zoh"``.
+        baseline: subtract the response to the constant input ``u0``.
+
+    Returns:
+        :class:`ARXModel` (``.num``, ``.den``, ``.sys``). The thesis's (2.74) is
+        (0.0436 z + 0.0425)/(z² − 0.9153 z + 0.0013).
+
+    Example:
+        >>> model = identify_second_order(BatchReactor(), step=1.0)
+        >>> model.num, model.den
+    """
+    n = as_positive_int(n_samples, "n_samples", minimum=4)
+    if isinstance(plant, BatchReactor):
+        if u0 is None:
+            u0 = float(np.asarray(plant.x0[0] - plant.u_offset))
+        dt = plant.dt
+
+        def f(u):
+            return _simulate_jit(plant, u, hold, float(u0))
+    elif callable(plant):
+        if u0 is None:
+            raise ValueError("u0 (the input without the step) is required when plant is a callable")
+        if hold != "zoh":
+            raise ValueError("a callable plant is driven sample by sample: use hold='zoh'")
+        f, dt = plant, 1.0
+    else:
+        raise TypeError("plant must be a BatchReactor or a callable f(u) -> y")
+    u_step = np.full(n, float(u0) + float(step))
+    y = np.asarray(f(jnp.asarray(u_step)), dtype=np.float64).reshape(-1)
+    if baseline:
+        y = y - np.asarray(f(jnp.full(n, float(u0))), dtype=np.float64).reshape(-1)
+    else:
+        y = y - y[0]
+    return arx_second_order(np.full(n, float(step)), y, dt)
+
+
+def reactor_model_thesis() -> StateSpace:
+    """The thesis's identified reactor model (2.74) in the realisation (3.32) (dt = 1 min).
+
+    ``A = [[0.9153, −0.0416], [0.0313, 0]]``, ``B = [1, 0]ᵀ``, ``C = [0.0436, 1.3600]``:
+    (0.0436 z + 0.0426)/(z² − 0.9153 z + 0.0013), deviation variables u = T_j − 25 °C,
+    y = T − 25 °C.
+    """
+    return StateSpace([[0.9153, -0.0416], [0.0313, 0.0]], [[1.0], [0.0]], [[0.0436, 1.3600]], dt=1.0)
+
 
 # --- semi-batch reactor (4.78) ----------------------------------------------
 

@@ -159,3 +159,116 @@ def test_protocol_under_jit_vmap_traced_batch():
     assert ys.shape == (2, 21)
     assert float(jnp.max(jnp.abs(ys[1] - ys[0]))) == 0.0  # d² starts at t = 40 > N = 20
     assert plant.n_u == 1 and plant.n_y == 1 and plant.n_d == 0 and plant.dt == 0.25 and plant.N == 20
+
+
+# --- batch reactor (2.72)-(2.73) ------------------------------------------------------------
+
+from scipy.integrate import solve_ivp  # noqa: E402
+
+from jilmpc.plants import (  # noqa: E402
+    BatchReactor,
+    arx_second_order,
+    identify_second_order,
+    reactor_model_thesis,
+)
+
+
+def _reactor_rhs(Tj, E_R=13550.0):
+    def f(_, x):
+        k = 2.53e19 * np.exp(-E_R / (x[0] + 273.15))
+        return [-0.09 * (x[0] - Tj) + 1.64 * k * x[1] ** 2, -k * x[1] ** 2]
+
+    return f
+
+
+def test_batch_reactor_matches_scipy_radau():
+    # ZOH jacket temperature profile over 30 min, Radau at rtol 1e-11 as the reference;
+    # diffrax Tsit5 at rtol = atol = 1e-8 per interval → tolerance 1e-6 °C / mol/L.
+    N = 30
+    plant = BatchReactor(N=N)
+    Tj = 25.0 + 15.0 * np.sin(np.arange(N) / 6.0)
+    run = jax.jit(lambda u: plant.open_loop(jax.random.key(0), 1, u))
+    ym, yt = run(jnp.asarray(Tj)[:, None])
+    x = np.array([25.0, 0.9])
+    ref = [x[0]]
+    for t in range(N):
+        x = solve_ivp(_reactor_rhs(Tj[t]), (0.0, 1.0), x, method="Radau", rtol=1e-11, atol=1e-12).y[:, -1]
+        ref.append(x[0])
+    np.testing.assert_allclose(yt[:, 0], ref, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(ym, yt)
+    # the reaction heats the reactor above the jacket at first (exothermic, e^{−E/RT})
+    assert float(yt[1, 0]) > 25.4
+
+
+def test_batch_reactor_deviation_variables_disturbance_and_noise_vmap():
+    # u_offset = y_offset = 25: protocol signals are deviations. Case 3's disturbance:
+    # a step through 1/(2s+1) added to the output from batch 8 on; Rn on the measurement.
+    N = 12
+    dist = Disturbance(1.0, at=3, through=([1], [2, 1]), batches=from_batch(8))
+    plant = BatchReactor(N=N, u_offset=25.0, y_offset=25.0, disturbances=(dist,), noise=Noise(Rn=1e-4))
+    u = jnp.ones((N, 1))  # T_j = 26 °C
+
+    @jax.jit
+    def batch(key, k):
+        return plant.open_loop(key, k, u)
+
+    keys = jax.random.split(jax.random.key(0), 3)
+    ym, yt = jax.vmap(batch)(keys, jnp.array([7, 8, 9], dtype=jnp.int32))
+    t = np.arange(N + 1)
+    bump = np.where(t >= 3, 1 - np.exp(-(t - 3) / 2.0), 0.0)
+    np.testing.assert_allclose(yt[1, :, 0] - yt[0, :, 0], bump, atol=1e-12)
+    np.testing.assert_allclose(yt[2], yt[1], atol=1e-12)
+    noise = np.asarray(ym - yt)
+    assert 0.003 < noise.std() < 0.02 and np.all(noise[0] != noise[1])
+    np.testing.assert_allclose(yt[0, :, 0], plant.simulate(u[:, 0]), atol=1e-12)
+
+
+def test_arx_second_order_recovers_exact_difference_equation():
+    a1, a2, b1, b2 = -1.2, 0.35, 0.3, 0.1
+    u = np.random.default_rng(0).normal(size=30)
+    y = np.zeros(31)
+    for t in range(30):
+        y[t + 1] = -a1 * y[t] - a2 * (y[t - 1] if t else 0) + b1 * u[t] + b2 * (u[t - 1] if t else 0)
+    m = arx_second_order(u, y, dt=1.0)
+    np.testing.assert_allclose(m.den, (1.0, a1, a2), atol=1e-10)
+    np.testing.assert_allclose(m.num, (b1, b2), atol=1e-10)
+    # its StateSpace has the same transfer function
+    z = 1.3 + 0.2j
+    sys = m.sys
+    G = (np.asarray(sys.C) @ np.linalg.solve(z * np.eye(2) - np.asarray(sys.A), np.asarray(sys.B)))[0, 0]
+    assert abs(G - (b1 * z + b2) / (z**2 + a1 * z + a2)) < 1e-12
+
+
+def test_identification_without_reaction_is_the_exact_foh_model():
+    # C_A(0) = 0 leaves dT/dt = −0.09 (T − T_j): with the one-sample-late FOH input the exact
+    # discrete model is (b1 z + b2)/(z (z − e^{−0.09})), b1 = 1 − (1 − e^{−0.09})/0.09,
+    # b2 = 1 − e^{−0.09} − b1 (tolerance 1e-7: integrator error).
+    m = identify_second_order(BatchReactor(CA0=0.0), step=1.0, n_samples=20)
+    p = np.exp(-0.09)
+    b1 = 1 - (1 - p) / 0.09
+    np.testing.assert_allclose(m.num, (b1, (1 - p) - b1), atol=1e-7)
+    np.testing.assert_allclose(m.den, (1.0, -p, 0.0), atol=1e-7)
+
+
+def test_identification_reproduces_thesis_model_2_74():
+    # Step of T_j from 25 °C to 26 °C (T(0) = 25 °C, C_A(0) = 0.9), 1-min samples, 40 samples,
+    # baseline (T_j ≡ 25 °C) subtracted, one-sample-late FOH input. We obtain
+    #   (0.0444 z + 0.0445) / (z² − 0.8978 z − 0.0130)      (ours)
+    #   (0.0436 z + 0.0425) / (z² − 0.9153 z + 0.0013)      (2.74)
+    # Same structure (b1 ≈ b2, one dominant pole ≈ e^{−0.09}, a second pole near 0, unit
+    # gain); the thesis's exact experiment (integrator, input interpolation, fit window) is
+    # not stated, so the tolerances are those differences (≤ 0.002 on b, ≤ 0.02 on a).
+    m = identify_second_order(BatchReactor(), step=1.0, n_samples=40)
+    thesis_num, thesis_den = (0.0436, 0.0425), (1.0, -0.9153, 0.0013)
+    assert abs(m.num[0] - thesis_num[0]) < 0.0015 and abs(m.num[1] - thesis_num[1]) < 0.0025
+    assert abs(m.den[1] - thesis_den[1]) < 0.02 and abs(m.den[2] - thesis_den[2]) < 0.02
+    assert abs(m.gain - 1.0) < 0.01
+    poles = np.roots(m.den)
+    assert abs(max(abs(poles)) - 0.9153) < 0.015 and min(abs(poles)) < 0.02
+    # the thesis model's realisation (3.32) has transfer function (2.74)
+    sys = reactor_model_thesis()
+    A, B, C = (np.asarray(v) for v in (sys.A, sys.B, sys.C))
+    np.testing.assert_allclose(np.poly(A), thesis_den, atol=2e-5)
+    # numerator c1 z + c2 a21 of C (zI − A)⁻¹ B: 0.0436 z + 1.36·0.0313 = 0.0436 z + 0.04257
+    num = [float(C[0, 0]), float(C[0, 1] * A[1, 0])]
+    np.testing.assert_allclose(num, thesis_num, atol=1.5e-4)
