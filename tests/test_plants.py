@@ -264,7 +264,8 @@ def test_identification_reproduces_thesis_model_2_74():
     assert abs(m.den[1] - thesis_den[1]) < 0.02 and abs(m.den[2] - thesis_den[2]) < 0.02
     assert abs(m.gain - 1.0) < 0.01
     poles = np.roots(m.den)
-    assert abs(max(abs(poles)) - 0.9153) < 0.015 and min(abs(poles)) < 0.02
+    # (2.74)'s poles are 0.9139 and 0.0014; ours 0.9120 and −0.0142
+    assert abs(max(abs(poles)) - 0.9139) < 0.005 and min(abs(poles)) < 0.02
     # the thesis model's realisation (3.32) has transfer function (2.74)
     sys = reactor_model_thesis()
     A, B, C = (np.asarray(v) for v in (sys.A, sys.B, sys.C))
