@@ -1,0 +1,103 @@
+"""Chapter 2, Case 2 (§2.4.2): constrained ILMPC on a 2×2 MIMO plant.
+
+Plant (2.69) with a disturbance 3/(200s²+30s+1) on both outputs in batch 11, model
+(2.70), N = 100 (sampling 1), p = 60, m = 8, Q = I, Ch. 2's R = 0.005 (W here),
+Q_x = Q_u = 0.01 I, R_n = 1e-4 I (2.71); −15 ≤ u_i ≤ 15, −5 ≤ δu_i ≤ 5 (2.68).
+Compared in batch 11 with open-loop Q-ILC (1.15) on the same model (Fig. 2.8's claim:
+rejected within the batch, gone two batches later).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.ch2_case1 import QILC
+from experiments.registry import register
+from jilmpc import plotting
+from jilmpc.estimation import Noise
+from jilmpc.ilmpc import ILMPC
+from jilmpc.plants import Disturbance, LinearPlant
+from jilmpc.simulate import simulate
+from jilmpc.systems import tf2ss
+
+PLANT_NUM = [[[1.9], [1.4]], [[1.2], [2.3]]]
+PLANT_DEN = [[[240.0, 31.0, 1.0], [130.0, 23.0, 1.0]], [[180.0, 28.0, 1.0], [96.0, 20.0, 1.0]]]
+MODEL_NUM = [[[2.3], [1.7]], [[1.7], [2.8]]]
+MODEL_DEN = [[[300.0, 35.0, 1.0], [110.0, 21.0, 1.0]], [[225.0, 30.0, 1.0], [117.0, 22.0, 1.0]]]
+
+
+def reference(N: int) -> np.ndarray:
+    """Assumed reference (N, 2): set-points 1 and 0.5 from t = 1 (a step at t = 0)."""
+    return np.tile(np.array([1.0, 0.5]), (N, 1))
+
+
+@register(
+    "ch2-case2",
+    description="Ch. 2 Case 2: constrained 2x2 MIMO ILMPC (2.68)-(2.71), disturbance in batch 11; "
+                "Figs 2.6-2.8",
+    params={"n_batches": 20, "N": 100, "p": 60, "m": 8, "W": 0.005, "d_size": 1.0, "t_dist": 30,
+            "batch_dist": 11, "seed": 0, "figures": True},
+    quick={"n_batches": 13, "figures": False},
+    help={"n_batches": "number of batches", "N": "batch length (samples, dt = 1)",
+          "p": "prediction horizon", "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)",
+          "d_size": "disturbance step size", "t_dist": "disturbance start sample",
+          "batch_dist": "batch with the disturbance", "seed": "PRNG seed", "figures": "write PNGs"},
+    assumptions=(
+        "Reference not given: set-points y1 = 1, y2 = 0.5 from t = 1 (the input bounds then "
+        "bind early in the batch, as Fig. 2.7 describes).",
+        "Disturbance of Fig. 2.6 not given: a unit step at t = 30 in batch 11, through "
+        "3/(200s²+30s+1), added to both outputs.",
+        "The plant is noise-free (the covariances of (2.71) design the Kalman filter).",
+        "Open-loop Q-ILC baseline: Lee's law (1.15) on model (2.70) with Q = I and W.",
+    ),
+)
+def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_dist, seed, figures):
+    dist = Disturbance(d_size, at=int(t_dist), through=([3.0], [200.0, 30.0, 1.0]), batches=batch_dist)
+    plant = LinearPlant((PLANT_NUM, PLANT_DEN, 1.0), N=N, disturbances=(dist,))
+    model = tf2ss(MODEL_NUM, MODEL_DEN, 1.0)
+    r = reference(N)
+    ctrl = ILMPC(model, reference=r, p=p, m=m, Q=1.0, W=W,
+                 noise=Noise(Qx=0.01, Qu=0.01, Rn=1e-4), u_bounds=(-15.0, 15.0), du_bounds=(-5.0, 5.0))
+    key = jax.random.key(seed)
+    rec = simulate(plant, ctrl, n_batches, key)
+    rec_q = simulate(plant, QILC.design(model, r, Q=1.0, R=W), n_batches, key)
+    res = {
+        "error_norm": {"ilmpc": rec.error_norm, "qilc": rec_q.error_norm},
+        "u_abs_max": jnp.max(jnp.abs(rec.u), axis=(1, 2)),
+        "du_abs_max": jnp.max(jnp.abs(rec.du), axis=(1, 2)),
+        "qp_status_max": int(jnp.max(rec.status)),
+        "iterations_mean": float(jnp.mean(rec.iterations)),
+    }
+    kd = batch_dist - 1
+    if 2 <= batch_dist <= n_batches:
+        res["disturbance_batch"] = {
+            "batch": batch_dist,
+            "ilmpc_increase": float(rec.error_norm[kd] - rec.error_norm[kd - 1]),
+            "qilc_increase": float(rec_q.error_norm[kd] - rec_q.error_norm[kd - 1])}
+    if figures:
+        import matplotlib.pyplot as plt
+
+        t = np.arange(N + 1, dtype=float)
+        tu = np.arange(N, dtype=float)
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        ax.step(t, np.where(np.arange(N + 1) >= t_dist, d_size, 0.0), where="post",
+                label=f"d (batch {batch_dist})")
+        ax.set_xlabel("time")
+        ax.set_ylabel("d")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        plotting.save(fig, out_dir / "fig2_6_disturbance")
+        kk = [k for k in (1, batch_dist - 1, batch_dist, batch_dist + 1) if 1 <= k <= n_batches]
+        fig, axs = plt.subplots(2, 2, figsize=(9.6, 6.0))
+        for i in range(2):
+            plotting.batch_lines(t, rec.y[..., i], kk, reference=np.r_[r[0, i], r[:, i]], ax=axs[0, i],
+                                 ylabel=f"y{i + 1}")
+            plotting.batch_lines(tu, rec.u[..., i], kk, ax=axs[1, i], ylabel=f"u{i + 1}", step=True,
+                                 bounds=(-15.0, 15.0))
+        fig.suptitle("Fig. 2.7 constrained MIMO ILMPC")
+        plotting.save(fig, out_dir / "fig2_7_outputs_inputs")
+        plotting.save(plotting.error_norms({"ILMPC": rec.error_norm, "open-loop Q-ILC": rec_q.error_norm},
+                                           title="Fig. 2.8 convergence"), out_dir / "fig2_8_error_norms")
+    return res
