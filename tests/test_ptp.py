@@ -224,3 +224,85 @@ def test_ptp_ilc_validation():
     with pytest.raises(ValueError, match="must be"):
         ilc.update(ilc.init(), jnp.zeros((4, 1)))
     assert jl.__version__
+
+
+# --- PTP ILMPC in closed loop (jl.ILMPC + jl.simulate) ----------------------------------
+
+
+def _closed_loop(plant, model, pts, N, n_batches, *, observer="kalman", **w):
+    from experiments._ch4_common import DisturbedLinearPlant
+
+    ctrl = jl.ILMPC(model, points=pts, N=N, p=N, m=N, noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01),
+                    observer=observer, **w)
+    rec = jl.simulate(DisturbedLinearPlant(plant, N), ctrl, n_batches, jax.random.key(0))
+    rows = np.flatnonzero(np.asarray(ctrl.mask).reshape(-1))
+    return ctrl, rec, np.asarray(rec.e).reshape(n_batches, -1)[:, rows]
+
+
+@pytest.mark.parametrize("seed,n_x,n_u,n_y", [(0, 3, 1, 1), (1, 4, 2, 2)])
+def test_closed_loop_error_equals_e_star(seed, n_x, n_u, n_y):
+    """p0 = m0 = N, no noise: the simulated point error → ẽ* of (4.68) to 1e-8 (both
+    observers), and → 0 with S = R = 0 (Theorem 4.3)."""
+    N = 12
+    plant, model = _random_pair(seed, n_x, n_u, n_y)
+    pts = _points(np.random.default_rng(seed + 10), n_y, N, 3)
+    S, R = 1e-2, 5e-2
+    e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N, S=S, R=R))
+    assert np.max(np.abs(e_star)) > 1e-3
+    for observer in ("kalman", "ilo"):
+        _, _, e = _closed_loop(plant, model, pts, N, 120, observer=observer, S=S, R=R, P=1e-2)
+        np.testing.assert_allclose(e[-1], e_star, atol=1e-8)
+    _, _, e0 = _closed_loop(plant, model, pts, N, 120, P=1e-2)
+    assert np.max(np.abs(e0[0])) > 1e-2
+    np.testing.assert_allclose(e0[-1], 0.0, atol=1e-8)
+
+
+def test_points_at_every_time_equal_full_reference():
+    """points = every (t, r(t)) gives exactly the ILMPC of reference = r (same QP)."""
+    N = 15
+    plant, model = _random_pair(21, 3, 2, 2)
+    r = np.stack([np.sin(np.arange(1, N + 1) / 3.0), np.cos(np.arange(1, N + 1) / 4.0)], axis=1)
+    pts = [[(t, float(r[t - 1, i])) for t in range(1, N + 1)] for i in range(2)]
+    from experiments._ch4_common import DisturbedLinearPlant
+
+    kw = dict(N=N, p=10, m=4, Q=1.0, R=1e-3, P=1e-2, noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01))
+    recs = [jl.simulate(DisturbedLinearPlant(plant, N), c, 6, jax.random.key(0))
+            for c in (jl.ILMPC(model, reference=r, **kw), jl.ILMPC(model, points=pts, **kw))]
+    np.testing.assert_allclose(np.asarray(recs[1].y), np.asarray(recs[0].y), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(recs[1].error_norm), np.asarray(recs[0].error_norm),
+                               atol=1e-12)
+
+
+def test_ilo_output_estimation_error_vanishes():
+    """ILO (4.31)-(4.33): y^e_k(t) = y_k(t) − C x̂_k(t|t) → 0 at every t, including the
+    first samples where the plain time-wise filter (4.30) leaves an error (plant–model
+    mismatch, x̂(0|−1) = 0)."""
+    from experiments._ch4_common import DisturbedLinearPlant
+    from jilmpc.simulate import _zero_batch, run_batch
+
+    N = 12
+    plant, model = _random_pair(1, 4, 2, 2)
+    pts = _points(np.random.default_rng(11), 2, N, 3)
+    ctrl = jl.ILMPC(model, points=pts, N=N, p=N, m=N, P=1e-2,
+                    noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01), observer="ilo")
+    pl = DisturbedLinearPlant(plant, N)
+    runner = ctrl.prepare()
+    y0, d0 = _zero_batch(pl, jax.random.key(0))
+    mem = runner.init(y0, d0)
+    step = jax.jit(lambda m, k: run_batch(pl, runner, m, jax.random.key(1), k)[0])
+    A, B, C, K = (np.asarray(a) for a in (ctrl.A, ctrl.B, ctrl.C, ctrl.K))
+    ye_ilo, ye_plain = [], []
+    for k in range(1, 41):
+        mem = step(mem, k)
+        y, u = np.asarray(mem.y), np.asarray(mem.u)
+        ye_ilo.append(np.max(np.abs(y - np.asarray(mem.xh) @ C.T)))
+        du = np.diff(np.concatenate([np.zeros((1, 2)), u]), axis=0)
+        x, errs = np.zeros(A.shape[0]), []
+        for t in range(N + 1):  # plain filter (4.30), same K, no iteration-wise input
+            pred = np.zeros_like(x) if t == 0 else A @ x + B @ du[t - 1]
+            x = pred + K @ (y[t] - C @ pred)
+            errs.append(np.max(np.abs(y[t] - C @ x)))
+        ye_plain.append(errs)
+    assert ye_ilo[0] > 1e-3
+    assert ye_ilo[-1] < 1e-8
+    assert max(ye_plain[-1][:3]) > 1e-3  # the plain filter's early-time error stays
