@@ -36,6 +36,7 @@ import json
 import math
 import os
 import re
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -50,6 +51,9 @@ __all__ = ["grid", "sweep", "sweep_stats", "SweepStats", "plot_sweep", "config_h
 
 DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes per chunk when chunk_size is not given
 _MAX_AUTO_CHUNK = 4096
+# fn -> {(key impl, has params, devices): jitted vmapped runner}: a repeated sweep of the
+# same fn reuses its compiled chunk function (XLA's cache is keyed by the jitted callable).
+_RUNNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def grid(axes: Mapping[str, Sequence[Any]]) -> dict[str, np.ndarray]:
@@ -247,10 +251,19 @@ def sweep(
     mesh = Mesh(np.array(devices), ("d",))
     shard = NamedSharding(mesh, PS("d"))
 
-    def one(kd, p):
-        return fn(jax.random.wrap_key_data(kd, impl=impl), p)
+    cache_key = (str(impl), params is None, tuple(devices))
+    try:
+        per_fn = _RUNNERS.setdefault(fn, {})
+    except TypeError:  # fn not weak-referenceable: no reuse across calls
+        per_fn = {}
+    if cache_key not in per_fn:
+        def one(kd, p):
+            return fn(jax.random.wrap_key_data(kd, impl=impl), p)
 
-    batched = jax.vmap(one, in_axes=(0, None if params is None else 0))
+        batched = jax.vmap(one, in_axes=(0, None if params is None else 0))
+        in_sh = (shard, None if params is None else shard)
+        per_fn[cache_key] = (batched, jax.jit(batched, in_shardings=in_sh, out_shardings=shard))
+    batched, run_chunk = per_fn[cache_key]
 
     if chunk_size is None:
         chunk = _auto_chunk(batched, key_data, params, n, n_dev, total, memory_budget)
@@ -260,9 +273,6 @@ def sweep(
             raise ValueError(f"sweep: chunk_size must be a positive integer, got {chunk_size}")
         chunk = -(-min(chunk, -(-total // n_dev) * n_dev) // n_dev) * n_dev
     n_chunks = -(-total // chunk)
-
-    in_sh = (shard, None if params is None else shard)
-    run_chunk = jax.jit(batched, in_shardings=in_sh, out_shardings=shard)
 
     ckpt = None
     chash = None
