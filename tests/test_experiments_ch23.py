@@ -1,0 +1,64 @@
+"""Smoke tests of the Ch. 2–3 experiments (quick configs) with the thesis's claims as numbers."""
+
+import numpy as np
+import pytest
+
+from experiments import run_experiment
+
+
+@pytest.fixture(scope="module")
+def case1(tmp_path_factory):
+    return run_experiment("ch2-case1", tmp_path_factory.mktemp("c1"), quick=True)["results"]
+
+
+def test_case1_learning_and_disturbance(case1):
+    en = np.asarray(case1["error_norm"]["unconstrained"])
+    # error norm falls batch over batch while nothing new disturbs (batches 1..10)
+    assert np.all(np.diff(en[:10]) < 0)
+    assert en[9] < 0.2 * en[0]
+    # d² in batch 11: rejected within the batch (much smaller rise than open-loop Q-ILC) ...
+    db = case1["disturbance_batch"]
+    assert db["ilmpc_increase"] < 0.5 * db["qilc_increase"]
+    assert db["ilmpc_norm"] < db["qilc_norm"]
+    # ... and its effect decays in the following batch
+    assert en[11] < en[10]
+
+
+def test_case1_constraints(case1):
+    c = case1["constrained"]
+    assert c["qp_status_max"] == 0
+    assert np.max(c["u_max"]) <= 1.5 + 1e-6
+    y_max, slack = np.asarray(c["y_max"]), np.asarray(c["slack_max"])
+    # y ≤ 1.05 up to the reported slack in every batch without a new (unmeasured) disturbance
+    for k in range(len(y_max)):
+        if k != 10:
+            assert y_max[k] <= 1.05 + slack[k] + 1e-6
+    assert np.asarray(case1["error_norm"]["constrained"])[9] < np.asarray(case1["error_norm"]["constrained"])[0]
+
+
+def test_case2_constraints_and_rejection(tmp_path):
+    res = run_experiment("ch2-case2", tmp_path, quick=True)["results"]
+    assert np.max(res["u_abs_max"]) <= 15 + 1e-6
+    assert np.max(res["du_abs_max"]) <= 5 + 1e-6
+    assert res["qp_status_max"] == 0
+    en = np.asarray(res["error_norm"]["ilmpc"])
+    assert np.all(np.diff(en[:10]) < 0)
+    db = res["disturbance_batch"]
+    assert db["ilmpc_increase"] < 0.1 * db["qilc_increase"]
+    assert en[12] < en[10]  # gone two batches later
+
+
+def test_ch3_example(tmp_path):
+    res = run_experiment("ch3-example", tmp_path, quick=True)["results"]
+    en = np.asarray(res["disturbance_run"]["error_norm"])
+    assert np.all(np.diff(en[:6]) < 0)
+    assert en[7] < en[6]  # the batch-7 disturbance's effect decays in batch 8
+    runs = res["R_runs"]
+    # nonzero R leaves a nonzero converged error equal to e* (3.26)
+    for name in ("R=0.1", "R=0.01"):
+        assert runs[name]["estar_norm"] > 0.1
+        assert runs[name]["final_vs_estar_max"] < 1e-4 * runs[name]["estar_norm"]  # 15 batches
+    # bigger R, bigger e* (3.29); R = 0: e* = 0 (Theorem 3.2) and the error keeps falling below it
+    assert runs["R=0.1"]["estar_norm"] > runs["R=0.01"]["estar_norm"] > runs["R=0.0"]["estar_norm"]
+    assert runs["R=0.0"]["estar_norm"] < 1e-9
+    assert runs["R=0.0"]["final_error_norm"] < runs["R=0.01"]["final_error_norm"]
