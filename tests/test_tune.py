@@ -144,3 +144,15 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
         tm = dict(th0, **{name: th0[name] - h})
         fd = (f(tp)[0] - f(tm)[0]) / (2 * h)
         np.testing.assert_allclose(float(res.grads[name][0]), float(fd), rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_experiment_tune_ch2_case1_quick(tmp_path):
+    from experiments import run_experiment
+
+    s = run_experiment("tune-ch2-case1", tmp_path, quick=True)
+    r = s["results"]
+    assert r["initial_weights"]["W"] == 0.1 and r["tuned_weights"]["W"] > 0
+    assert r["train_loss"]["after"] < r["train_loss"]["before"]
+    assert r["test_loss"]["after"] < r["test_loss"]["before"]  # held-out realisations improve
+    assert (tmp_path / "tune-ch2-case1" / "loss_per_step.png").exists()
