@@ -135,7 +135,7 @@ def write_report(out_root: str | Path, entries: Sequence[dict], *, quick: bool,
                                   + "</tr>" for r in rows)
                         + "</table>")
         if summary is not None:
-            cfg = json.dumps(summary.get("config", {}), separators=(", ", "="))
+            cfg = json.dumps(summary.get("config", {}))
             md += [f"Configuration: `{_md_cell(cfg)}` — {summary.get('elapsed_s', 0.0):.1f} s", ""]
             body.append(f"<p class='cfg'>Configuration: <code>{html.escape(cfg)}</code> — "
                         f"{summary.get('elapsed_s', 0.0):.1f} s</p>")
