@@ -62,3 +62,17 @@ def test_ch3_example(tmp_path):
     assert runs["R=0.1"]["estar_norm"] > runs["R=0.01"]["estar_norm"] > runs["R=0.0"]["estar_norm"]
     assert runs["R=0.0"]["estar_norm"] < 1e-9
     assert runs["R=0.0"]["final_error_norm"] < runs["R=0.01"]["final_error_norm"]
+
+
+def test_case3_reactor(tmp_path):
+    res = run_experiment("ch2-case3", tmp_path, quick=True)["results"]
+    en = np.asarray(res["error_norm"]["ilmpc"])
+    assert np.all(np.diff(en[:7]) < 0)  # batches 1..7: learning
+    assert en[7] > en[6]  # the repetitive disturbance appears in batch 8 ...
+    assert np.all(np.diff(en[7:13]) < 0)  # ... and is learned away (batches 8..13)
+    nb = res["nonrepetitive_batch"]
+    assert nb["ilmpc_increase"] < 0.2 * nb["qilc_increase"]  # rejected within batch 14
+    assert en[15] < en[14] < en[13]  # carried over to 15 (learning), decaying
+    num, den = res["model"]["num"], res["model"]["den"]
+    np.testing.assert_allclose(num, [0.0436, 0.0425], atol=3e-3)  # (2.74)
+    assert abs(den[1] + 0.9153) < 0.05
