@@ -1,0 +1,25 @@
+"""Dense convex QP solvers in JAX: exact, batched, differentiable, with status codes.
+
+minimise ½xᵀHx + fᵀx  s.t.  lo ≤ A x ≤ hi (equality, one-sided, inactive and soft rows).
+General A: OSQP-style ADMM (Ruiz scaling, over-relaxation, infeasibility certificates,
+a fixed ladder of cached Cholesky factors) plus active-set polish; box-only: FISTA plus
+the same polish. Gradients by the implicit function theorem (custom VJP).
+"""
+
+from .api import prepare, solve, solve_prepared
+from .kkt import residuals
+from .types import (
+    DUAL_INFEASIBLE,
+    MAX_ITER,
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    STATUS_NAMES,
+    Prepared,
+    QPSettings,
+    QPSolution,
+)
+
+__all__ = [
+    "solve", "prepare", "solve_prepared", "residuals", "QPSettings", "QPSolution", "Prepared",
+    "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE", "STATUS_NAMES",
+]

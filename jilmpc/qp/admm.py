@@ -1,0 +1,265 @@
+"""Dense OSQP-style ADMM with Ruiz scaling and a fixed ladder of cached factorisations.
+
+Step-size strategy: :func:`prepare_admm` factorises P̄ + σI + ρ_k ĀᵀĀ (dense Cholesky)
+for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
+``rho_ratio``). Every ``check_every`` iterations ADMM picks the rung nearest to OSQP's
+estimate ρ·sqrt((‖r_p‖/scale_p)/(‖r_d‖/scale_d)); nothing is refactorised at solve
+time, so one :func:`prepare` serves every right-hand side. Rows past a shrinking
+horizon (lo = −inf, hi = +inf) need no special ρ: their multiplier stays 0.
+After ADMM reaches a moderate tolerance, :func:`jilmpc.qp.kkt.polish` solves the
+active set's KKT system exactly; if that fails ADMM continues with a tighter
+tolerance (``polish_rounds`` rounds).
+
+Iteration (scaled problem, reduced KKT form of OSQP):
+    x̃ = (P̄ + σI + ρĀᵀĀ)⁻¹(σx − q̄ + Āᵀ(ρz − y)),  z̃ = Āx̃,
+    x ← αx̃ + (1−α)x,  v = αz̃ + (1−α)z + y/ρ,  z ← prox_g(v),  y ← ρ(v − z),
+with prox_g the projection onto [l̄, ū] on hard rows and, on soft rows,
+Π(v) + (v − Π(v))·ρ/(ρ + w̄) (the prox of ½w̄·dist²).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import kkt
+from .ipm import ipm
+from .types import DUAL_INFEASIBLE, MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
+
+_MIN_SCALE, _MAX_SCALE = 1e-4, 1e4
+
+
+def _limit(v):
+    return jnp.where(v < _MIN_SCALE, 1.0, jnp.minimum(v, _MAX_SCALE))
+
+
+def ruiz(H, A, iters):
+    """OSQP's modified Ruiz equilibration of [[H, Aᵀ], [A, 0]] plus cost scaling.
+
+    Returns (D, E, c, P̄ = c·DHD, Ā = EAD). Depends on H and A only.
+    """
+    n, m = H.shape[0], A.shape[0]
+    D = jnp.ones(n, H.dtype)
+    E = jnp.ones(m, H.dtype)
+    c = jnp.asarray(1.0, H.dtype)
+    P, As = H, A
+    for _ in range(iters):
+        colP = jnp.max(jnp.abs(P), axis=0)
+        colA = jnp.max(jnp.abs(As), axis=0, initial=0.0)
+        d = 1.0 / jnp.sqrt(_limit(jnp.maximum(colP, colA)))
+        e = 1.0 / jnp.sqrt(_limit(jnp.max(jnp.abs(As), axis=1, initial=0.0)))
+        P = P * d[:, None] * d[None, :]
+        As = As * e[:, None] * d[None, :]
+        D, E = D * d, E * e
+        mean_col = jnp.mean(jnp.max(jnp.abs(P), axis=0))
+        gamma = 1.0 / _limit(mean_col)
+        P = P * gamma
+        c = c * gamma
+    return D, E, c, P, As
+
+
+def prepare_admm(H, A, soft, settings):
+    """Scale, then factorise the ADMM matrix for every rung of the ρ ladder."""
+    n = H.shape[0]
+    D, E, c, P, As = ruiz(H, A, settings.scaling)
+    ws = c * soft / (E * E)
+    K = settings.n_rho
+    ks = jnp.arange(K, dtype=H.dtype) - (K // 2)
+    rhos = settings.rho * settings.rho_ratio ** ks
+    AtA = As.T @ As
+    eye = jnp.eye(n, dtype=H.dtype)
+    chol = jax.vmap(lambda r: jnp.linalg.cholesky(P + settings.sigma * eye + r * AtA))(rhos)
+    return D, E, c, P, As, ws, chol, rhos
+
+
+def _cho(L, b):
+    return jax.scipy.linalg.cho_solve((L, True), b)
+
+
+def _prox(v, l, u, rho, w):
+    p = jnp.clip(v, l, u)
+    return p + (v - p) * (rho / (rho + w))
+
+
+def _admm_step(P, q, As, l, u, w, L, rho, sigma, alpha, x, z, y):
+    rhs = sigma * x - q + As.T @ (rho * z - y)
+    xt = _cho(L, rhs)
+    zt = As @ xt
+    xn = alpha * xt + (1.0 - alpha) * x
+    zr = alpha * zt + (1.0 - alpha) * z
+    v = zr + y / rho
+    zn = _prox(v, l, u, rho, w)
+    yn = rho * (v - zn)
+    return xn, zn, yn
+
+
+def _admm_residuals(pp, q, x, z, y):
+    """Unscaled ADMM residuals: (prim, dual, prim_scale, dual_scale)."""
+    D, E, c, P, As = pp.D, pp.E, pp.c, pp.P, pp.As
+    Ax = As @ x
+    prim = jnp.max(jnp.abs(Ax - z) / E, initial=0.0)
+    ps = jnp.maximum(jnp.max(jnp.abs(Ax) / E, initial=0.0), jnp.max(jnp.abs(z) / E, initial=0.0))
+    Px = P @ x
+    Aty = As.T @ y
+    dual = jnp.max(jnp.abs(Px + q + Aty) / D) / c
+    ds = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(Px) / D), jnp.max(jnp.abs(Aty) / D)),
+                     jnp.max(jnp.abs(q) / D)) / c
+    return prim, dual, ps, ds
+
+
+def _certificates(pp, q, l, u, dx, dy, s):
+    """OSQP's primal (from δy) and dual (from δx) infeasibility tests."""
+    D, E, c, P, As = pp.D, pp.E, pp.c, pp.P, pp.As
+    hard = ~jnp.isfinite(pp.ws)
+    dy = jnp.where(hard, dy, 0.0)
+    dy = jnp.where((dy > 0) & ~jnp.isfinite(u), 0.0, dy)
+    dy = jnp.where((dy < 0) & ~jnp.isfinite(l), 0.0, dy)
+    ny = jnp.max(jnp.abs(E * dy), initial=0.0)
+    support = jnp.sum(jnp.where(dy > 0, kkt._finite_or(u, 0.0) * dy, 0.0)
+                      + jnp.where(dy < 0, kkt._finite_or(l, 0.0) * dy, 0.0))
+    pinf = ((ny > 1e-30) & (jnp.max(jnp.abs(As.T @ dy) / D) <= s.eps_pinf * ny)
+            & (support <= -s.eps_pinf * ny))
+    nx = jnp.max(jnp.abs(D * dx))
+    Adx = (As @ dx) / E
+    tol = s.eps_dinf * nx
+    cone = jnp.all(jnp.where(jnp.isfinite(u), Adx <= tol, True)
+                   & jnp.where(jnp.isfinite(l), Adx >= -tol, True))
+    dinf = ((nx > 1e-30) & (jnp.max(jnp.abs(P @ dx) / D) <= s.eps_dinf * c * nx)
+            & (q @ dx <= -s.eps_dinf * c * nx) & cone)
+    return pinf, dinf
+
+
+def admm_solve(pp, f, lo, hi, x0, y0):
+    """Solve with a :class:`~jilmpc.qp.types.Prepared` (ADMM kind). Returns a dict."""
+    s = pp.settings
+    D, E, c, P, As, ws = pp.D, pp.E, pp.c, pp.P, pp.As, pp.ws
+    q = c * D * f
+    l, u = E * lo, E * hi
+    e = jnp.where(jnp.isfinite(ws), 1.0 / ws, 0.0)
+    K = s.n_rho
+    mid = K // 2
+    x = x0 / D
+    y = c * y0 / E
+    z = As @ x
+    z = _prox(z + y / pp.rhos[mid], l, u, pp.rhos[mid], ws)
+
+    def step(k, x, z, y):
+        return _admm_step(P, q, As, l, u, ws, pp.chol[k], pp.rhos[k], s.sigma, s.alpha, x, z, y)
+
+    def unscale(x, y):
+        return D * x, E * y / c
+
+    def full_res(xs, ys):
+        xo, yo = unscale(xs, ys)
+        return kkt.residuals(pp.H, f, pp.A, lo, hi, pp.soft, xo, yo)
+
+    def merit(res):
+        prim, dual, comp, _, _ = res
+        m_ = jnp.maximum(jnp.maximum(prim, dual), comp)
+        return jnp.where(jnp.isfinite(m_), m_, jnp.inf)
+
+    def do_polish(x, y, fixed=False):
+        xp, yp, _ = kkt.polish(P, q, As, l, u, e, x, y, settings=s)
+        return xp, yp
+
+    if s.unroll:
+        def body(_, st):
+            return step(mid, *st)
+        x, z, y = lax.fori_loop(0, s.max_iter, body, (x, z, y))
+        if s.polish:
+            x, y = do_polish(x, y, True)
+        res = full_res(x, y)
+        status = jnp.where(kkt.kkt_ok(res, s.eps_abs, s.eps_rel), SOLVED, MAX_ITER)
+        xo, yo = unscale(x, y)
+        return dict(x=xo, y=yo, status=status.astype(jnp.int32),
+                    iterations=jnp.asarray(s.max_iter, jnp.int32), res=res)
+
+    n_blocks = max(1, -(-s.max_iter // s.check_every))
+
+    def block(k, x, z, y):
+        def body(_, st):
+            x, z, y, _, _ = st
+            xn, zn, yn = step(k, x, z, y)
+            return xn, zn, yn, xn - x, yn - y
+        zero = (jnp.zeros_like(x), jnp.zeros_like(y))
+        return lax.fori_loop(0, s.check_every, body, (x, z, y) + zero)
+
+    first = max(1, -(-s.polish_after // s.check_every))
+
+    def inner_cond(st):
+        limit = jnp.where(st["round"] == 0, min(first, n_blocks), n_blocks)
+        return (~st["stop"]) & (st["blocks"] < limit)
+
+    def inner_body(st):
+        x, z, y, dx, dy = block(st["rung"], st["x"], st["z"], st["y"])
+        prim, dual, ps, ds = _admm_residuals(pp, q, x, z, y)
+        tol = st["tol"]
+        conv = (prim <= tol + tol * ps) & (dual <= tol + tol * ds)
+        pinf, dinf = _certificates(pp, q, l, u, dx, dy, s)
+        ratio = jnp.sqrt((prim / jnp.maximum(ps, 1e-30) + 1e-30)
+                         / (dual / jnp.maximum(ds, 1e-30) + 1e-30))
+        rho_est = pp.rhos[st["rung"]] * ratio
+        k_new = jnp.round(jnp.log(rho_est / s.rho) / jnp.log(s.rho_ratio)) + mid
+        k_new = jnp.where(jnp.isfinite(k_new), k_new, st["rung"])
+        k_new = jnp.clip(k_new, 0, K - 1).astype(jnp.int32)
+        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+        infeas = jnp.where(pinf, PRIMAL_INFEASIBLE, jnp.where(dinf, DUAL_INFEASIBLE, -1))
+        return dict(st, x=x, z=z, y=y, dx=dx, dy=dy, rung=k_new, blocks=st["blocks"] + 1,
+                    stop=conv | pinf | dinf | ~finite, conv=conv, infeas=infeas.astype(jnp.int32))
+
+    def outer_cond(st):
+        return (~st["done"]) & (st["round"] < s.polish_rounds) & (st["blocks"] < n_blocks)
+
+    def outer_body(st):
+        tol = jnp.maximum(s.admm_eps * 0.01 ** st["round"].astype(f.dtype),
+                          min(s.eps_abs, s.eps_rel))
+        st = lax.while_loop(inner_cond, inner_body, dict(st, tol=tol, stop=jnp.asarray(False)))
+        infeasible = st["infeas"] >= 0
+        res_a = full_res(st["x"], st["y"])
+        ok_a = kkt.kkt_ok(res_a, s.eps_abs, s.eps_rel)
+        best_x, best_y, best_m = st["bx"], st["by"], st["bm"]
+        m_a = merit(res_a)
+        take = m_a < best_m
+        best_x = jnp.where(take, st["x"], best_x)
+        best_y = jnp.where(take, st["y"], best_y)
+        best_m = jnp.where(take, m_a, best_m)
+        ok = ok_a
+        if s.polish:
+            xp, yp = do_polish(st["x"], st["y"])
+            res_p = full_res(xp, yp)
+            ok_p = kkt.kkt_ok(res_p, s.eps_abs, s.eps_rel)
+            need = ~ok_p & ~infeasible & (st["round"] == 0) & (s.ipm_iter > 0)
+            xi, yi = ipm(P, q, As, l, u, ws, st["x"], max_iter=s.ipm_iter, active=need)
+            xq, yq = do_polish(xi, yi)
+            res_q = full_res(xq, yq)
+            ok_q = kkt.kkt_ok(res_q, s.eps_abs, s.eps_rel) & need
+            xp = jnp.where(ok_p, xp, jnp.where(ok_q, xq, xp))
+            yp = jnp.where(ok_p, yp, jnp.where(ok_q, yq, yp))
+            res_p = jax.tree.map(lambda a_, b_: jnp.where(ok_p | ~ok_q, a_, b_), res_p, res_q)
+            ok_p = ok_p | ok_q
+            m_p = merit(res_p)
+            take = (m_p < best_m) | ok_p
+            best_x = jnp.where(take, xp, best_x)
+            best_y = jnp.where(take, yp, best_y)
+            best_m = jnp.where(take, m_p, best_m)
+            ok = ok | ok_p
+        status = jnp.where(infeasible, st["infeas"], jnp.where(ok, SOLVED, MAX_ITER))
+        return dict(st, bx=best_x, by=best_y, bm=best_m, done=ok | infeasible,
+                    status=status.astype(jnp.int32), round=st["round"] + 1)
+
+    m = As.shape[0]
+    st = dict(x=x, z=z, y=y, dx=jnp.zeros_like(x), dy=jnp.zeros(m, f.dtype),
+              rung=jnp.asarray(mid, jnp.int32), blocks=jnp.asarray(0, jnp.int32),
+              stop=jnp.asarray(False), conv=jnp.asarray(False),
+              infeas=jnp.asarray(-1, jnp.int32), tol=jnp.asarray(s.admm_eps, f.dtype),
+              round=jnp.asarray(0, jnp.int32), done=jnp.asarray(False),
+              status=jnp.asarray(MAX_ITER, jnp.int32), bx=x, by=y,
+              bm=jnp.asarray(jnp.inf, f.dtype))
+    st = lax.while_loop(outer_cond, outer_body, st)
+    infeasible = (st["status"] == PRIMAL_INFEASIBLE) | (st["status"] == DUAL_INFEASIBLE)
+    xs = jnp.where(infeasible, st["x"], st["bx"])
+    ys = jnp.where(infeasible, st["y"], st["by"])
+    xo, yo = unscale(xs, ys)
+    return dict(x=xo, y=yo, status=st["status"],
+                iterations=(st["blocks"] * s.check_every).astype(jnp.int32), res=full_res(xs, ys))

@@ -1,0 +1,132 @@
+"""KKT residuals, the fixed-size masked KKT solve, and the active-set polish.
+
+The KKT conditions of  min ½xᵀHx + fᵀx  s.t. lo ≤ A x ≤ hi  (soft rows: penalty
+½·w·dist(A x, [lo, hi])²) with the sign convention y > 0 at an upper bound are
+
+    H x + f + Aᵀ y = 0,
+    hard row i:  lo_i ≤ a_iᵀx ≤ hi_i,  y_i ≥ 0 ⟂ hi_i − a_iᵀx,  −y_i ≥ 0 ⟂ a_iᵀx − lo_i,
+    soft row i:  y_i = w_i (a_iᵀx − Π_[lo_i, hi_i](a_iᵀx)).
+
+On an active set S (row i at bound b_i) they are the linear system
+
+    [ H     A_Sᵀ ] [x  ]   [ −f  ]
+    [ A_S  −E_S  ] [y_S] = [ b_S ],     E = diag(1/w) (0 on hard rows),  y_i = 0 off S,
+
+which :func:`masked_kkt_solve` solves with a fixed size (inactive rows masked) by a
+regularised, reduced Cholesky factorisation plus iterative refinement.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+_BIG = 1e300
+RHO0, GROW, RMAX = 1e3, 100.0, 1e8
+
+
+def _finite_or(v, fill):
+    return jnp.where(jnp.isfinite(v), v, fill)
+
+
+def residuals(H, f, A, lo, hi, soft, x, y):
+    """Unscaled KKT residuals (primal, dual, complementarity) and their scales.
+
+    Returns (prim, dual, comp, prim_scale, dual_scale): ‖·‖∞ norms, where
+    prim is the hard-row bound violation, dual = ‖Hx + f + Aᵀy‖∞, comp the larger of
+    |y_i|·(distance of a_iᵀx to the bound y_i claims) on hard rows and
+    |y_i − w_i·(a_iᵀx − Π(a_iᵀx))| on soft rows.
+    """
+    Ax = A @ x
+    hard = ~jnp.isfinite(soft)
+    viol = jnp.maximum(jnp.maximum(Ax - hi, lo - Ax), 0.0)
+    prim = jnp.max(jnp.where(hard, viol, 0.0), initial=0.0)
+    Hx = H @ x
+    Aty = A.T @ y
+    dual = jnp.max(jnp.abs(Hx + f + Aty), initial=0.0)
+    yp = jnp.maximum(y, 0.0)
+    yn = jnp.minimum(y, 0.0)
+    gap_hi = jnp.where(jnp.isfinite(hi), jnp.abs(hi - Ax), _BIG)
+    gap_lo = jnp.where(jnp.isfinite(lo), jnp.abs(Ax - lo), _BIG)
+    c_hard = jnp.where(yp > 0, yp * gap_hi, 0.0) + jnp.where(yn < 0, -yn * gap_lo, 0.0)
+    proj = jnp.clip(Ax, lo, hi)
+    w = _finite_or(soft, 0.0)
+    c_soft = jnp.abs(y - w * (Ax - proj))
+    comp = jnp.max(jnp.where(hard, c_hard, c_soft), initial=0.0)
+    prim_scale = jnp.maximum(jnp.max(jnp.abs(Ax), initial=0.0),
+                             jnp.max(jnp.where(hard, jnp.abs(proj), 0.0), initial=0.0))
+    dual_scale = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(Hx), initial=0.0),
+                                         jnp.max(jnp.abs(Aty), initial=0.0)),
+                             jnp.max(jnp.abs(f), initial=0.0))
+    return prim, dual, comp, prim_scale, dual_scale
+
+
+def kkt_ok(res, eps_abs, eps_rel):
+    """Whether residuals from :func:`residuals` meet the OSQP-style tolerance."""
+    prim, dual, comp, ps, ds = res
+    tol_p = eps_abs + eps_rel * ps
+    tol_d = eps_abs + eps_rel * ds
+    ok = (prim <= tol_p) & (dual <= tol_d) & (comp <= tol_d + tol_p * jnp.maximum(1.0, ds))
+    return ok & jnp.isfinite(prim) & jnp.isfinite(dual) & jnp.isfinite(comp)
+
+
+def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine):
+    """Solve [[P, A_Sᵀ], [A_S, −E_S]] [x; y_S] = [rx; ry_S] with y = 0 off S.
+
+    Fixed size: ``act`` (m,) bool masks S. Factorises the regularised reduced matrix
+    M = P + σI + Aᵀ diag(act/(e + δ)) A once and refines ``n_refine`` times against
+    the unregularised system (converges to a solution when it is singular).
+    Returns (x, y) with y zero off S.
+    """
+    n = P.shape[0]
+    inv = jnp.where(act, 1.0 / (e + delta), 0.0)
+    M = P + sigma * jnp.eye(n, dtype=P.dtype) + (A.T * inv[None, :]) @ A
+    L = jnp.linalg.cholesky(M)
+
+    def reg_solve(bx, by):
+        by = jnp.where(act, by, 0.0)
+        dx = jax.scipy.linalg.cho_solve((L, True), bx + A.T @ (inv * by))
+        dy = inv * (A @ dx - by)
+        return dx, dy
+
+    def true_apply(x, y):
+        return P @ x + A.T @ y, jnp.where(act, A @ x - e * y, 0.0)
+
+    x, y = reg_solve(rx, ry)
+
+    def body(_, xy):
+        x, y = xy
+        kx, ky = true_apply(x, y)
+        dx, dy = reg_solve(rx - kx, ry - ky)
+        return x + dx, y + dy
+
+    x, y = lax.fori_loop(0, n_refine, body, (x, y))
+    return x, y
+
+
+def active_set(A, lo, hi, x, y, c=1.0):
+    """Primal–dual active-set guess: (at_upper, at_lower) masks (m,) bool."""
+    Ax = A @ x
+    up = (y + c * (Ax - hi)) > 0
+    low = (y + c * (Ax - lo)) < 0
+    return up, low & ~up
+
+
+def polish(P, q, A, lo, hi, e, x, y, *, settings):
+    """Active-set polish: solve the exact KKT system of the active set guessed from (x, y).
+
+    The set is OSQP's rule (row i at its upper bound if y_i + (a_iᵀx − hi_i) > 0, at its
+    lower bound if y_i + (a_iᵀx − lo_i) < 0); the solve is :func:`masked_kkt_solve`
+    (fixed size, iterative refinement). Returns (x, y, ok) with ``ok`` a tight KKT test
+    (relative 1e-12) on the given (scaled) data.
+    """
+    sg = lax.stop_gradient
+    up, low = sg(active_set(A, lo, hi, x, y))
+    act = up | low
+    b = jnp.where(up, _finite_or(hi, 0.0), jnp.where(low, _finite_or(lo, 0.0), 0.0))
+    xe, ye = masked_kkt_solve(P, A, e, act, -q, b, sigma=settings.polish_sigma,
+                              delta=settings.polish_delta, n_refine=settings.refine_iter)
+    soft_w = jnp.where(e > 0, 1.0 / jnp.where(e > 0, e, 1.0), jnp.inf)
+    ok = kkt_ok(residuals(P, q, A, lo, hi, soft_w, xe, ye), 1e-12, 1e-12)
+    return xe, ye, ok
