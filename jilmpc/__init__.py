@@ -36,6 +36,7 @@ from .systems import (  # noqa: E402,F401
 )
 
 # --- qp ---
+from . import qp  # noqa: E402,F401
 # --- estimation ---
 from . import estimation  # noqa: E402,F401
 from .estimation import (  # noqa: E402,F401
