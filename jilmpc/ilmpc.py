@@ -393,7 +393,15 @@ class ILMPC(eqx.Module):
         return self.m * self.n_u
 
     @property
+    def box(self) -> bool:
+        """Only u and Δu bounds: both act on Δu^m directly, so the QP is box-constrained
+        (intersected bounds) and takes jl.qp's box path."""
+        return bool(self.blocks) and set(self.blocks) <= {"u", "Du"}
+
+    @property
     def n_rows(self) -> int:
+        if self.box:
+            return self.m * self.n_u
         sizes = {"u": self.m * self.n_u, "du": self.m * self.n_u, "Du": self.m * self.n_u,
                  "y": self.p * self.n_y}
         return sum(sizes[b] for b in self.blocks)
@@ -415,7 +423,10 @@ def _prepare(c: ILMPC) -> ILMPCRunner:
         from . import qp
 
         settings = c.qp_settings
-        prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
+        if c.box:
+            prep = jax.vmap(lambda h: qp.prepare(h, None, settings=settings))(H)
+        else:
+            prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
     return ILMPCRunner(c, mats, gains, Acon, prep)
 
 
@@ -602,10 +613,14 @@ class ILMPCRunner(eqx.Module):
             M = jax.tree.map(lambda a: a[t], self.mats)
             f = sum(M[k] @ vec[k] for k in ("e", "x", "du", "um", "ul", "d"))
             lo, hi, ysl = self._bounds(M, vec, _window(mem.y[1:], t, p0))
+            if c.box:  # intersect the u and Δu boxes (both on Δu^m)
+                nb = len(c.blocks)
+                lo, hi = lo.reshape(nb, c.n_z).max(0), hi.reshape(nb, c.n_z).min(0)
+                ysl = jnp.zeros(c.n_z, bool)
             prep = jax.tree.map(lambda a: a[t], self.prep)
             sol = qp.solve_prepared(prep, f, lo, hi, x0=mem.qx[t], y0=mem.qy[t])
             du = sol.x[:nu]
-            Ax = self.Acon[t] @ sol.x
+            Ax = sol.x if c.box else self.Acon[t] @ sol.x
             dist = jnp.maximum(lo - Ax, 0.0) + jnp.maximum(Ax - hi, 0.0)
             slack = jnp.max(jnp.where(ysl, dist, 0.0)) if c.n_rows else jnp.zeros(())
             info = StepInfo(slack, jnp.asarray(sol.status, jnp.int32), jnp.asarray(sol.iterations, jnp.int32))

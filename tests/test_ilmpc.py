@@ -361,3 +361,25 @@ def test_grad_through_design_wrt_weights():
     h = 1e-6
     fd = (loss(0.1 + h) - loss(0.1 - h)) / (2 * h)
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
+
+
+def test_box_path_equals_general_path():
+    """u and Δu bounds alone take jl.qp's box path; same answer as with an extra inactive
+    δu block (general ADMM path), to the solvers' tolerance."""
+    rng = np.random.default_rng(2)
+    N = 10
+    A, B, C = random_model(rng, 2, 1, 1)
+    kw = dict(reference=np.ones((N, 1)), p=6, m=3, W=0.05, K=kalman(A, B, C),
+              u_bounds=(-0.3, 0.3), Du_bounds=(-0.2, 0.25))
+    c_box = ILMPC(StateSpace(A, B, C), **kw)
+    c_gen = ILMPC(StateSpace(A, B, C), du_bounds=(-1e6, 1e6), **kw)
+    assert c_box.box and not c_gen.box
+    r1, r2 = c_box.prepare(), c_gen.prepare()
+    for t in (0, 5, 9):
+        mem, bs, y = random_state(c_box, t, rng, su=0.2)
+        mem2 = eqx.tree_at(lambda mm: mm.qy, mem, jnp.zeros((N, c_gen.n_rows)))
+        bs2 = eqx.tree_at(lambda b: b.qy, bs, jnp.zeros((N, c_gen.n_rows)))
+        u1 = jstep(r1, mem, bs, jnp.int32(t), jnp.asarray(y))[1]
+        u2 = jstep(r2, mem2, bs2, jnp.int32(t), jnp.asarray(y))[1]
+        np.testing.assert_allclose(np.asarray(u1), np.asarray(u2), atol=1e-6)
+        assert -0.3 - 1e-9 <= float(u1[0]) <= 0.3 + 1e-9
