@@ -451,6 +451,7 @@ class PTPILC(_eqx.Module):
     kind: _jax.Array       # (n_c,) 0 = u row, 1 = δu row, 2 = y row
     idx: _jax.Array        # (n_c,) index into u, δu or y for the shift by u_k / y_k
     u_prev: _jax.Array     # (n_u,) u(−1) for δu(0)
+    prep: object           # jilmpc.qp.Prepared of (H, A, soft), or None (unconstrained)
     N: int = _eqx.field(static=True)
     n_u: int = _eqx.field(static=True)
     n_y: int = _eqx.field(static=True)
@@ -495,7 +496,7 @@ class PTPILC(_eqx.Module):
             d = IL @ u - _jnp.zeros_like(u).at[: self.n_u].set(self.u_prev)
             cur = _jnp.where(self.kind == 0, u[self.idx],
                              _jnp.where(self.kind == 1, d[self.idx], ylift[self.idx]))
-            sol = _qp.solve(self.H, f, self.A, self.lo - cur, self.hi - cur, soft=self.soft)
+            sol = _qp.solve_prepared(self.prep, f, self.lo - cur, self.hi - cur)
             du, status = sol.x, _jnp.asarray(sol.status, dtype=_jnp.int32)
         u_next = (u + du).reshape(self.N, self.n_u)
         return PTPILCState(u=u_next, k=state.k + 1, status=status)
@@ -564,6 +565,14 @@ def ptp_ilc(model, points, *, N: int, Q=1.0, S=0.0, P=0.0, u_bounds=None, du_bou
         raise ValueError(f"E must be a positive soft-bound weight, got {E}")
     constrained = bool(A_rows) and sum(a.shape[0] for a in A_rows) > 0
     cat = (lambda xs, shape: _np.concatenate(xs) if xs else _np.zeros(shape))
+    prep = None
+    if constrained:  # H, A and the soft weights never change: scale and factorise once
+        from . import qp as _qp
+
+        Acat = _np.concatenate(A_rows)
+        box = Acat.shape == (N * n_u, N * n_u) and _np.array_equal(Acat, _np.eye(N * n_u))
+        prep = _qp.prepare(_jnp.asarray(H), None if box else _jnp.asarray(Acat),
+                           soft=_jnp.asarray(cat(soft, (0,))))
     return PTPILC(
         G=_jnp.asarray(G), rows=tuple(int(r) for r in rows), r_tilde=_jnp.asarray(r_tilde),
         Q=_jnp.asarray(Qm), S=_jnp.asarray(Sm), H=_jnp.asarray(H),
@@ -571,7 +580,7 @@ def ptp_ilc(model, points, *, N: int, Q=1.0, S=0.0, P=0.0, u_bounds=None, du_bou
         A=_jnp.asarray(_np.concatenate(A_rows) if A_rows else _np.zeros((0, N * n_u))),
         lo=_jnp.asarray(cat(lo, (0,))), hi=_jnp.asarray(cat(hi, (0,))),
         soft=_jnp.asarray(cat(soft, (0,))), kind=_jnp.asarray(cat(kind, (0,)).astype(_np.int32)),
-        idx=_jnp.asarray(cat(idx, (0,)).astype(_np.int32)), u_prev=_jnp.asarray(up),
+        idx=_jnp.asarray(cat(idx, (0,)).astype(_np.int32)), u_prev=_jnp.asarray(up), prep=prep,
         N=int(N), n_u=n_u, n_y=n_y, constrained=constrained,
     )
 
@@ -610,14 +619,25 @@ def run_open_loop(plant, u, key, k):
     return _jnp.concatenate([y0m[None], ym]), _jnp.concatenate([y0[None], yt])
 
 
-def simulate_ilc(plant, ilc: PTPILC, n_batches: int, key, *, u0=None) -> ILCRecord:
-    """Run the open-loop PTP ILC on ``plant`` for ``n_batches`` batches (lax.scan).
+def simulate_ilc(plant, ilc: PTPILC, n_batches: int, key, *, u0=None,
+                 first_batch: int = 1) -> ILCRecord:
+    """Run the open-loop PTP ILC on ``plant`` for ``n_batches`` batches (lax.scan, jit).
 
     Each batch k applies u_k open loop, measures y_k (with the plant's noise) and
-    updates u_{k+1} = ilc.update(state, y_k). Batch keys: ``jax.random.split(key, K)``.
+    updates u_{k+1} = ilc.update(state, y_k). Batches are numbered ``first_batch``,
+    ``first_batch + 1``, … (the plant's ``reset(key, k)`` sees k); ``first_batch=0``
+    makes the first one the zero-input batch 0 of :func:`jilmpc.simulate` when u0 = 0.
+    Batch keys: ``jax.random.split(key, n_batches)``.
     """
     if plant.N != ilc.N:
         raise ValueError(f"plant.N = {plant.N} differs from the ILC's N = {ilc.N}")
+    if isinstance(n_batches, bool) or not isinstance(n_batches, int) or n_batches < 1:
+        raise ValueError(f"n_batches must be a positive int, got {n_batches!r}")
+    return _simulate_ilc(plant, ilc, n_batches, key, u0, int(first_batch))
+
+
+@_eqx.filter_jit
+def _simulate_ilc(plant, ilc, n_batches, key, u0, first_batch):
     keys = _jax.random.split(key, n_batches)
     rows = _np.asarray(ilc.rows)
 
@@ -628,7 +648,7 @@ def simulate_ilc(plant, ilc: PTPILC, n_batches: int, key, *, u0=None) -> ILCReco
         e = ilc.r_tilde - yt[1:].reshape(-1)[rows]
         return new, (yt, ym, state.u, e, new.status)
 
-    ks = _jnp.arange(1, n_batches + 1, dtype=_jnp.int32)
+    ks = _jnp.arange(first_batch, first_batch + n_batches, dtype=_jnp.int32)
     _, (y, ym, u, e, status) = _jax.lax.scan(batch, ilc.init(u0), (ks, keys))
     return ILCRecord(y=y, y_meas=ym, u=u, e_points=e, error_norm=_jnp.linalg.norm(e, axis=1),
                      error_max=_jnp.max(_jnp.abs(e), axis=1), status=status)

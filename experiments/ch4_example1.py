@@ -1,0 +1,140 @@
+"""Chapter 4, Example 1 (§4.4.1, (4.69)–(4.72)): PTP ILMPC of a linear SISO plant with
+plant–model mismatch and a step disturbance in iterations 14 and 15.
+
+Plant 2.5/((20s+1)(15s+1)) + 1/(5s+1)·d, model 1.5/((18s+1)(15s+1)), N = 100, dt = 1;
+points t = 20, 40, 60, 70, 80, 100 with values 0, 5, −3, −3, 3, 0; p0 = 100, m0 = 20,
+Q̃ = I, S = 1e-6, R = P = 1e-4, E = 1e4, −20 ≤ u ≤ 20; Kalman gain from
+diag(0.1, 0.1, 0.001) and 0.001. A second run adds −3.5 ≤ y ≤ 5.5 (4.72).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import jilmpc as jl
+from jilmpc import plotting
+
+from ._ch4_common import (
+    POINTS,
+    TIMES,
+    VALUES,
+    DisturbedLinearPlant,
+    first_order_step,
+    point_errors,
+    siso,
+)
+from .registry import ThesisValue, register
+
+PARAMS = dict(n_batches=30, disturbance_batches=[14, 15], disturbance_size=5.0, disturbance_time=35,
+              observer="kalman", p0=100, m0=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
+              u_max=20.0, y_lo=-3.5, y_hi=5.5, constrained_run=True, seed=0)
+
+
+def design(model, *, observer, p0, m0, Q, S, R, P, E, u_max, y_bounds=None, N=100):
+    """The PTP ILMPC of Examples 1 and 3 (Kalman from diag(0.1, 0.1, 0.001), 0.001)."""
+    return jl.ILMPC(model, points=POINTS, N=N, p=p0, m=m0, Q=Q, S=S, R=R, P=P, E=E,
+                    u_bounds=(-u_max, u_max), y_bounds=y_bounds,
+                    noise=jl.Noise(Qx=[0.1, 0.1], Qu=0.001, Rn=0.001), observer=observer)
+
+
+def summarise(rec, prefix=""):
+    """Per-batch error metrics at the reference points from a jl.simulate record."""
+    e = point_errors(rec.y, POINTS, 1)
+    return {
+        f"{prefix}error_max": np.max(np.abs(e), axis=1).tolist(),
+        f"{prefix}error_norm": np.linalg.norm(e, axis=1).tolist(),
+        f"{prefix}y_max": np.asarray(rec.y)[:, :, 0].max(axis=1).tolist(),
+        f"{prefix}y_min": np.asarray(rec.y)[:, :, 0].min(axis=1).tolist(),
+        f"{prefix}qp_status_max": int(np.asarray(rec.status).max()),
+    }
+
+
+@register(
+    "ch4-example1",
+    description="PTP ILMPC, linear SISO plant with mismatch and a step disturbance (4.69)-(4.72); "
+                "figures 4.1-4.4",
+    params=PARAMS,
+    quick=dict(n_batches=16, constrained_run=False),
+    help=dict(n_batches="iterations", disturbance_batches="iterations with the step disturbance",
+              observer="'kalman' (batch-difference filter 2.34) or 'ilo' (4.31)-(4.33)",
+              constrained_run="also run with the soft output bounds (4.72) (Fig. 4.4)"),
+    thesis=(
+        ThesisValue("max |e| at points converges (Fig. 4.3, log scale)", "→ small",
+                    "error_max_before_disturbance", "thesis gives the figure only"),
+    ),
+    assumptions=(
+        "The disturbance d is a step of size 5 from t = 35 through 1/(5s+1) (ZOH), added "
+        "to the output in iterations 14 and 15 only; no measurement noise in the plant.",
+        "The Kalman covariances diag(0.1, 0.1, 0.001) are the state (0.1, 0.1) and input "
+        "(0.001) blocks of the augmented model (2.58); measurement variance 0.001.",
+        "Default observer is the batch-difference Kalman filter (2.34). With the thesis's ILO "
+        "(observer='ilo', L = Cᵀ(CCᵀ)⁻¹) and this plant–model gain mismatch (2.5 vs 1.5) the "
+        "closed loop of jl.ILMPC diverges (max point error 1.4 → 1.8e6 in 15 iterations); "
+        "the ILO converges for milder mismatch (tests/test_ptp.py).",
+        "The output-constrained run (4.72) has no disturbance; batch 0 (the plant under u ≡ 0) "
+        "seeds the controller's memory.",
+    ),
+)
+def run(out_dir, **cfg):
+    N = 100
+    plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
+    w = first_order_step(cfg["disturbance_size"], cfg["disturbance_time"], 5.0, N)
+    plant = DisturbedLinearPlant(plant_sys, N, w[:, None], batches=cfg["disturbance_batches"])
+    kw = {k: cfg[k] for k in ("observer", "p0", "m0", "Q", "S", "R", "P", "E", "u_max")}
+    K = cfg["n_batches"]
+    import jax
+
+    rec = jl.simulate(plant, design(model, **kw), K, jax.random.key(cfg["seed"]))
+    res = summarise(rec)
+    e = point_errors(rec.y, POINTS, 1)
+    dist = [b for b in cfg["disturbance_batches"] if b <= K]
+    before = (min(dist) - 1) if dist else K
+    res["error_max_before_disturbance"] = res["error_max"][before - 1]
+    res["batch_before_disturbance"] = before
+    from jilmpc.analysis import ptp_converged_error
+
+    e_star = np.asarray(ptp_converged_error(plant_sys, model, POINTS, N=N, Q=cfg["Q"], S=cfg["S"],
+                                            R=cfg["R"]))
+    res["e_star"] = e_star.tolist()
+    res["e_star_max"] = float(np.max(np.abs(e_star)))
+    res["points"] = {"t": list(TIMES), "value": list(VALUES)}
+    if dist:
+        b = min(dist)
+        late = [i for i, t in enumerate(TIMES) if t >= cfg["disturbance_time"] + 25]
+        res["disturbed_batch"] = b
+        res["disturbed_error_at_points"] = e[b - 1].tolist()
+        res["disturbed_max_error_late_points"] = float(np.max(np.abs(e[b - 1, late])))
+        res["disturbance_peak"] = float(np.max(np.abs(w)))
+    t = np.arange(N + 1)
+    Y, U = np.asarray(rec.y)[:, :, 0], np.asarray(rec.u)[:, :, 0]
+    pts = (list(TIMES), list(VALUES))
+    early = [k for k in (1, 2, 3) if k <= K]
+    plotting.save(plotting.batch_lines(t, Y, early, points=pts, title="Fig. 4.1: output, early iterations"),
+                  out_dir / "fig4_1_output")
+    plotting.save(plotting.batch_lines(t[:-1], U, early, ylabel="u", step=True,
+                                       title="Fig. 4.1: input, early iterations"), out_dir / "fig4_1_input")
+    around = [k for k in range(13, 18) if k <= K]
+    if around:
+        plotting.save(plotting.batch_lines(t, Y, around, points=pts,
+                                           title="Fig. 4.2: disturbance in iterations 14-15"),
+                      out_dir / "fig4_2_output")
+        plotting.save(plotting.batch_lines(t[:-1], U, around, ylabel="u", step=True,
+                                           title="Fig. 4.2: input"), out_dir / "fig4_2_input")
+    plotting.save(plotting.error_norms({"max |e| at points": np.array(res["error_max"])},
+                                       ylabel="max |e_k| at points", title="Fig. 4.3",
+                                       hline=(res["e_star_max"], "max |e*| (4.68)")),
+                  out_dir / "fig4_3_convergence")
+    if cfg["constrained_run"]:
+        plant0 = DisturbedLinearPlant(plant_sys, N)
+        rec_c = jl.simulate(plant0, design(model, y_bounds=(cfg["y_lo"], cfg["y_hi"]), **kw), K,
+                            jax.random.key(cfg["seed"]))
+        res["constrained"] = summarise(rec_c)
+        res["constrained"]["slack_max"] = np.asarray(rec_c.slack).max(axis=1).tolist()
+        Yc = np.asarray(rec_c.y)[:, :, 0]
+        fig = plotting.batch_lines(t, Yc, early, points=pts, bounds=(cfg["y_lo"], cfg["y_hi"]),
+                                   title="Fig. 4.4: with -3.5 <= y <= 5.5")
+        plotting.save(fig, out_dir / "fig4_4_output_constrained")
+        plotting.save(plotting.batch_lines(t[:-1], np.asarray(rec_c.u)[:, :, 0], early, ylabel="u",
+                                           step=True, title="Fig. 4.4: input"),
+                      out_dir / "fig4_4_input_constrained")
+    return res

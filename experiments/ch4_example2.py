@@ -1,0 +1,76 @@
+"""Chapter 4, Example 2 (§4.4.2, (4.73)–(4.76)): the weight R on δu shapes the output
+trajectory between the reference points.
+
+Plant 2.5/((4s+1)(2s+1)), model 1.5/((5s+1)(3s+1)), N = 100, dt = 1; p0 = 100, m0 = 50,
+Q̃ = I, S = 0, P = 0.05, R = 0 and R = 0.1; points as in Example 1; no constraints.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+import jilmpc as jl
+from jilmpc import plotting
+
+from ._ch4_common import POINTS, TIMES, VALUES, DisturbedLinearPlant, point_errors, siso
+from .registry import ThesisValue, register
+
+
+@register(
+    "ch4-example2",
+    description="PTP ILMPC with R = 0 and R = 0.1 (4.73)-(4.76); figures 4.5, 4.6",
+    params=dict(n_batches=30, R_values=[0.0, 0.1], observer="kalman", p0=100, m0=50, Q=1.0, S=0.0,
+                P=0.05, seed=0),
+    quick=dict(n_batches=12),
+    help=dict(R_values="the weights on δu compared", observer="'kalman' or 'ilo'"),
+    thesis=(
+        ThesisValue("R = 0: output passes through the points at iteration 30 (Fig. 4.5)", "≈ 0",
+                    "runs.R=0.error_max.-1", "read from the figure"),
+    ),
+    assumptions=(
+        "E = 0 in (4.75) is immaterial (no output bounds); jl.ILMPC's default E is used.",
+        "Kalman gain as in Example 1: state (0.1, 0.1), input 0.001, measurement 0.001; "
+        "the default observer is the batch-difference Kalman filter (see ch4-example1).",
+        "No input constraints are stated for this example; none are applied.",
+    ),
+)
+def run(out_dir, **cfg):
+    N = 100
+    plant_sys, model = siso(2.5, 4.0, 2.0), siso(1.5, 5.0, 3.0)
+    plant = DisturbedLinearPlant(plant_sys, N)
+    K = cfg["n_batches"]
+    from jilmpc.analysis import ptp_converged_error
+
+    runs = {}
+    t = np.arange(N + 1)
+    pts = (list(TIMES), list(VALUES))
+    show = sorted({1, 2, K})
+    for R in cfg["R_values"]:
+        ctrl = jl.ILMPC(model, points=POINTS, N=N, p=cfg["p0"], m=cfg["m0"], Q=cfg["Q"], S=cfg["S"],
+                        R=R, P=cfg["P"], noise=jl.Noise(Qx=[0.1, 0.1], Qu=0.001, Rn=0.001),
+                        observer=cfg["observer"])
+        rec = jl.simulate(plant, ctrl, K, jax.random.key(cfg["seed"]))
+        e = point_errors(rec.y, POINTS, 1)
+        U = np.asarray(rec.u)[:, :, 0]
+        e_star = np.asarray(ptp_converged_error(plant_sys, model, POINTS, N=N, S=cfg["S"], R=R))
+        key = f"R={R:g}"
+        runs[key] = {
+            "error_max": np.max(np.abs(e), axis=1).tolist(),
+            "error_norm": np.linalg.norm(e, axis=1).tolist(),
+            "e_star_max": float(np.max(np.abs(e_star))),
+            # input roughness: ‖δu‖₂ of the last iteration (R smooths the input)
+            "du_norm_last": float(np.linalg.norm(np.diff(np.concatenate([[0.0], U[-1]])))),
+            "u_max_abs_last": float(np.max(np.abs(U[-1]))),
+        }
+        fig = "4_5" if R == 0 else "4_6"
+        plotting.save(plotting.batch_lines(t, np.asarray(rec.y)[:, :, 0], show, points=pts,
+                                           title=f"Fig. {fig.replace('_', '.')}: output, R = {R:g}"),
+                      out_dir / f"fig{fig}_output_R{R:g}")
+        plotting.save(plotting.batch_lines(t[:-1], U, show, ylabel="u", step=True,
+                                           title=f"Fig. {fig.replace('_', '.')}: input, R = {R:g}"),
+                      out_dir / f"fig{fig}_input_R{R:g}")
+    plotting.save(plotting.error_norms({k: np.array(v["error_max"]) for k, v in runs.items()},
+                                       ylabel="max |e_k| at points", title="Example 2 convergence"),
+                  out_dir / "convergence")
+    return {"runs": runs, "points": {"t": list(TIMES), "value": list(VALUES)}}

@@ -1,0 +1,159 @@
+"""Chapter 4, Example 3 (§4.4.3): PTP ILMPC against the open-loop PTP ILC of ref. [16].
+
+Example 1's plant, model and weights with R = 0 (the PTP ILC cannot weight δu). A step
+disturbance (size 5 at t = 35 through 1/(5s+1)) enters iteration 5 (Fig. 4.8). Then both
+run under the soft output bounds −3.5 ≤ y ≤ 5.5 (Fig. 4.10), the PTP ILC with the
+same soft-bound handling applied to its whole-batch prediction y_k + G Δu.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+import jilmpc as jl
+from jilmpc import plotting
+from jilmpc.ilc import ptp_ilc, simulate_ilc
+
+from ._ch4_common import (
+    POINTS,
+    TIMES,
+    VALUES,
+    DisturbedLinearPlant,
+    first_order_step,
+    point_errors,
+    siso,
+)
+from .ch4_example1 import design
+from .registry import ThesisValue, register
+
+
+def run_ilc(plant, model, K, *, S, P, Q, u_max, y_bounds=None, E=1e4, key):
+    """PTP ILC for K iterations; iteration 1 uses the update from batch 0 (u ≡ 0), as the
+    ILMPC's memory does, so both controllers have seen the same data before iteration 1.
+    Returns (ilc, record of iterations 1..K, seconds per iteration of a compiled run)."""
+    ilc = ptp_ilc(model, POINTS, N=plant.N, Q=Q, S=S, P=P, u_bounds=(-u_max, u_max),
+                  y_bounds=y_bounds, E=E)
+    rec = simulate_ilc(plant, ilc, K + 1, key, first_batch=0)
+    jax.block_until_ready(rec.y)
+    t0 = time.perf_counter()
+    jax.block_until_ready(simulate_ilc(plant, ilc, K + 1, key, first_batch=0).y)
+    dt = (time.perf_counter() - t0) / (K + 1)
+    return ilc, jax.tree.map(lambda a: a[1:], rec), dt
+
+
+def timed_simulate(plant, ctrl, K, key):
+    """jl.simulate and the seconds per time step of a second (compiled) run."""
+    rec = jl.simulate(plant, ctrl, K, key)
+    jax.block_until_ready(rec.y)
+    t0 = time.perf_counter()
+    jax.block_until_ready(jl.simulate(plant, ctrl, K, key).y)
+    return rec, (time.perf_counter() - t0) / (K * plant.N)
+
+
+@register(
+    "ch4-example3",
+    description="PTP ILMPC vs open-loop PTP ILC [16], R = 0; disturbance in iteration 5; output "
+                "bounds; figures 4.7-4.10 and per-step compute time",
+    params=dict(n_batches=20, disturbance_batch=5, disturbance_size=5.0, disturbance_time=35,
+                observer="kalman", p0=100, m0=20, Q=1.0, S=1e-6, P=1e-4, E=1e4, u_max=20.0,
+                y_lo=-3.5, y_hi=5.5, constrained_run=True, constrained_batches=5, seed=0),
+    quick=dict(n_batches=6, constrained_run=False),
+    help=dict(constrained_run="also compare both under the soft output bounds (Fig. 4.10)"),
+    thesis=(
+        ThesisValue("PTP ILMPC converges faster and rejects the disturbance (Figs. 4.7-4.9)",
+                    "qualitative", "error_max_ratio_ilc_over_ilmpc_disturbed"),
+        ThesisValue("PTP ILMPC takes longer to compute (QP every step)", "qualitative",
+                    "time_per_step_s"),
+    ),
+    assumptions=(
+        "The PTP ILC of ref. [16] is the norm-optimal direct PTP law with the PTP ILMPC's "
+        "Q̃ = I, S = 1e-6 and P = 1e-4 (its weight on Δu), no R, −20 ≤ u ≤ 20, one QP per "
+        "iteration on the whole batch.",
+        "Both controllers first see batch 0 (u ≡ 0); the ILC's iteration 1 input is its "
+        "update from that batch.",
+        "Output constraints for the PTP ILC: y_lo − ε ≤ y_k + G Δu ≤ y_hi + ε on t = 1..N, "
+        "½‖ε‖²_E, E = 1e4, as the thesis applies its soft-bound technique to it.",
+        "Default observer of the PTP ILMPC is the Kalman filter on batch differences (see "
+        "ch4-example1 for the ILO).",
+        "Compute time: wall time of a second (compiled) run divided by iterations × N for the "
+        "PTP ILMPC (plant included, negligible), and by iterations for the PTP ILC (one "
+        "open-loop batch + one QP update each); this machine's CPU.",
+    ),
+)
+def run(out_dir, **cfg):
+    N = 100
+    plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
+    w = first_order_step(cfg["disturbance_size"], cfg["disturbance_time"], 5.0, N)
+    plant = DisturbedLinearPlant(plant_sys, N, w[:, None], batches=[cfg["disturbance_batch"]])
+    K = cfg["n_batches"]
+    key = jax.random.key(cfg["seed"])
+    mpc_kw = dict(observer=cfg["observer"], p0=cfg["p0"], m0=cfg["m0"], Q=cfg["Q"], S=cfg["S"],
+                  R=0.0, P=cfg["P"], E=cfg["E"], u_max=cfg["u_max"])
+    ilc_kw = dict(S=cfg["S"], P=cfg["P"], Q=cfg["Q"], u_max=cfg["u_max"], E=cfg["E"])
+    ctrl = design(model, **mpc_kw)
+    rec, t_mpc = timed_simulate(plant, ctrl, K, key)
+    ilc, rec_ilc, t_ilc = run_ilc(plant, model, K, key=key, **ilc_kw)
+    e_mpc, e_ilc = point_errors(rec.y, POINTS, 1), point_errors(rec_ilc.y, POINTS, 1)
+    res = {
+        "ilmpc": {"error_max": np.max(np.abs(e_mpc), axis=1).tolist(),
+                  "error_norm": np.linalg.norm(e_mpc, axis=1).tolist()},
+        "ilc": {"error_max": np.max(np.abs(e_ilc), axis=1).tolist(),
+                "error_norm": np.linalg.norm(e_ilc, axis=1).tolist()},
+        "points": {"t": list(TIMES), "value": list(VALUES)},
+    }
+    b = cfg["disturbance_batch"]
+    if b <= K:
+        res["error_max_ratio_ilc_over_ilmpc_disturbed"] = (
+            res["ilc"]["error_max"][b - 1] / res["ilmpc"]["error_max"][b - 1])
+    res["time_per_step_s"] = {"ilmpc_per_time_step": t_mpc, "ilc_per_iteration": t_ilc,
+                              "ilc_per_time_step": t_ilc / N}
+    t = np.arange(N + 1)
+    pts = (list(TIMES), list(VALUES))
+
+    def both(batches, name, title, recs=(rec, rec_ilc)):
+        for what, arr, ylabel, tt in (("output", "y", "y", t), ("input", "u", "u", t[:-1])):
+            Y = np.concatenate([np.asarray(getattr(r, arr))[:, :, 0] for r in recs])
+            KK = np.asarray(getattr(recs[0], arr)).shape[0]
+            import matplotlib.pyplot as plt
+
+            fig, ax = plt.subplots(figsize=(6.4, 3.6))
+            for k in batches:
+                ax.plot(tt, Y[k - 1], lw=1.2, label=f"PTP ILMPC, iteration {k}")
+                ax.plot(tt, Y[KK + k - 1], "--", lw=1.2, label=f"PTP ILC, iteration {k}")
+            if what == "output":
+                ax.plot(*pts, "ko", mfc="none", ms=7, label="reference points")
+            ax.set_xlabel("time")
+            ax.set_ylabel(ylabel)
+            ax.set_title(f"{title} ({what})")
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            plotting.save(fig, out_dir / f"{name}_{what}")
+
+    both([k for k in (1, 2) if k <= K], "fig4_7", "Fig. 4.7: iterations 1 and 2")
+    both([k for k in range(max(1, b - 1), b + 3) if k <= K], "fig4_8", "Fig. 4.8: disturbance")
+    plotting.save(plotting.error_norms({"PTP ILMPC": np.array(res["ilmpc"]["error_max"]),
+                                        "PTP ILC": np.array(res["ilc"]["error_max"])},
+                                       ylabel="max |e_k| at points", title="Fig. 4.9"),
+                  out_dir / "fig4_9_convergence")
+    if cfg["constrained_run"]:
+        Kc = cfg["constrained_batches"]
+        yb = (cfg["y_lo"], cfg["y_hi"])
+        plant0 = DisturbedLinearPlant(plant_sys, N)
+        rec_c = jl.simulate(plant0, design(model, y_bounds=yb, **mpc_kw), Kc, key)
+        _, rec_ci, _ = run_ilc(plant0, model, Kc, key=key, y_bounds=yb, **ilc_kw)
+        res["constrained"] = {}
+        for name, r in (("ilmpc", rec_c), ("ilc", rec_ci)):
+            Y = np.asarray(r.y)[:, :, 0]
+            e = point_errors(r.y, POINTS, 1)
+            res["constrained"][name] = {
+                "error_max": np.max(np.abs(e), axis=1).tolist(),
+                "y_max": Y.max(axis=1).tolist(), "y_min": Y.min(axis=1).tolist(),
+                "violation_max": np.maximum(Y - yb[1], yb[0] - Y).clip(0).max(axis=1).tolist(),
+            }
+        both([k for k in (1, 2, Kc) if k <= Kc], "fig4_10", "Fig. 4.10: soft output bounds",
+             recs=(rec_c, rec_ci))
+    return res
