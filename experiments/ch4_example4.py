@@ -91,3 +91,166 @@ def compare_models(lin: StateSpace, thesis: StateSpace, n: int = 10) -> dict:
         "markov_thesis": M_th.tolist(),
         "markov_rel_diff": (np.abs(M_lin - M_th) / np.maximum(np.abs(M_th), 1e-3)).max(axis=0).tolist(),
     }
+
+
+# --- the experiment ---------------------------------------------------------------
+
+T_S = 298.15  # deviation offsets: x_s, u_s of (4.79); y_s = [T_s, 0]
+
+
+def reactor_points(T_ref=308.15, T_end=303.15, yield_ref=42.0, t_from=30, t_to=80):
+    """Reference points in deviation variables: T over t_from..t_to and at 100, yield at 100."""
+    return [[(t, T_ref - T_S) for t in range(t_from, t_to + 1)] + [(100, T_end - T_S)],
+            [(100, yield_ref)]]
+
+
+def design(model, *, y_constraint=True, T_max=311.15, p0=100, m0=40, Q=1.0, S=0.0, R=0.01, P=0.02,
+           E=1e5, observer="kalman", qp_max_iter=4000, points=None):
+    """The PTP ILMPC of Example 4 with the constraints (4.80), in deviation variables."""
+    import jilmpc as jl
+    from jilmpc.qp import QPSettings
+
+    us = np.array(U_S)
+    y_bounds = (None, np.array([T_max - T_S, np.inf])) if y_constraint else None
+    return jl.ILMPC(
+        model, points=reactor_points() if points is None else points, N=100, p=p0, m=m0, Q=Q,
+        S=S, R=R, P=P, E=E,
+        u_bounds=(np.array([0.5, 293.15]) - us, np.array([1.5, 318.15]) - us),
+        du_bounds=(np.array([-0.5, -3.0]), np.array([0.5, 3.0])), y_bounds=y_bounds,
+        noise=jl.Noise(Qx=[0.1, 0.1, 0.1], Qu=[0.01, 0.01], Rn=[0.001, 0.001]),
+        observer=observer, qp_settings=QPSettings(max_iter=qp_max_iter))
+
+
+def best_constant_feed_yield(plant=None, T_ref=308.15, t_switch=85, T_end=303.15):
+    """Terminal yield of the reactor under Q_feed = 1.5 L/min (its bound) from 31 min and a
+    stiff proportional T_j law holding T at T_ref until t_switch, then T_end: an
+    upper-bound probe of what (4.80) allows (the yield grows with Q_feed here)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jilmpc.plants import SemiBatchReactor
+
+    plant = SemiBatchReactor() if plant is None else plant
+    Tt = jnp.where(jnp.arange(101) <= t_switch, T_ref, T_end)
+
+    def body(s, t):
+        Tj = jnp.clip(Tt[t + 1] + 20.0 * (Tt[t + 1] - s.x[0]), 293.15, 318.15)
+        s = plant.step(s, jnp.array([1.5, Tj]), t)
+        return s, plant.output(s, t + 1)[1]
+
+    _, ys = jax.lax.scan(body, plant.reset(jax.random.key(0), 1), jnp.arange(100))
+    return float(ys[-1, 1]), float(ys[:, 0].max())
+
+
+def _summ(rec):
+    Y = np.asarray(rec.y)
+    return {
+        "terminal_yield": Y[:, 100, 1].tolist(),
+        "T_max": (Y[:, :, 0].max(axis=1) + T_S).tolist(),
+        "T_100": (Y[:, 100, 0] + T_S).tolist(),
+        "error_max": np.asarray(rec.error_max).tolist(),
+        "error_norm": np.asarray(rec.error_norm).tolist(),
+        "slack_max": np.asarray(rec.slack).max(axis=1).tolist(),
+        "qp_status_max": np.asarray(rec.status).max(axis=1).tolist(),
+    }
+
+
+def _register():
+    from jilmpc import plotting
+
+    from .registry import ThesisValue, register
+
+    @register(
+        "ch4-example4",
+        description="PTP ILMPC of the nonlinear semi-batch reactor (4.78)-(4.80); figures 4.11-4.13; "
+                    "thesis model (4.79) or our linearisation",
+        params=dict(n_batches=50, n_batches_unconstrained=5, model="thesis", observer="kalman",
+                    p0=100, m0=40, R=0.01, P=0.02, E=1e5, qp_max_iter=4000, seed=0),
+        quick=dict(n_batches=3, n_batches_unconstrained=0, qp_max_iter=300),
+        help=dict(model="'thesis' (4.79) or 'linearised' (ours: jacfwd, ZOH, minreal, incremental)",
+                  n_batches_unconstrained="iterations without T ≤ 311.15 K (Fig. 4.11; 0 skips)"),
+        thesis=(
+            ThesisValue("terminal yield, iteration 1 (mol)", "38.366", "constrained.terminal_yield.0"),
+            ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2"),
+            ThesisValue("terminal yield, iteration 50 (mol)", "42.000", "constrained.terminal_yield.49",
+                        "unreachable in (4.78) as printed: see upper_bound_yield"),
+            ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall"),
+        ),
+        assumptions=(
+            "Deviation variables: the controller's u is [Q_feed, T_j] − u_s, u_s = [0, 298.15], and "
+            "its y is [T − 298.15, V·C_C]; so batch 0 (u ≡ 0) is Q = 0, T_j = 298.15 K and u(−1) = u_s "
+            "for the δu bounds (4.80).",
+            "Reference points: T = 308.15 K at every minute t = 30..80 and 303.15 K at t = 100; "
+            "V·C_C = 42 mol at t = 100. Q̃ = I on all of them.",
+            "Kalman covariances diag(0.1, 0.1, 0.1, 0.01, 0.01): state block (0.1 × 3) and input "
+            "block (0.01 × 2) of the augmented model; measurement diag(0.001, 0.001). "
+            "Default observer: batch-difference Kalman filter (see ch4-example1 about the ILO).",
+            "The plant has no noise; the feed is closed on every interval that starts before 31 min.",
+            "(4.79) as printed is used as the incremental model (its core Ā, B̄, C̄ augmented by "
+            "jl.ILMPC reproduces it exactly).",
+        ),
+    )
+    def run(out_dir, **cfg):
+        import jax
+
+        import jilmpc as jl
+        from jilmpc.plants import SemiBatchReactor
+
+        plant = SemiBatchReactor(u_offset=U_S, y_offset=(T_S, 0.0))
+        model = thesis_model() if cfg["model"] == "thesis" else linearised_model(augmented=False)
+        if cfg["model"] not in ("thesis", "linearised"):
+            raise ValueError("model must be 'thesis' or 'linearised'")
+        kw = dict(p0=cfg["p0"], m0=cfg["m0"], R=cfg["R"], P=cfg["P"], E=cfg["E"],
+                  observer=cfg["observer"], qp_max_iter=cfg["qp_max_iter"])
+        key = jax.random.key(cfg["seed"])
+        K = cfg["n_batches"]
+        rec = jl.simulate(plant, design(model, **kw), K, key)
+        res = {"constrained": _summ(rec)}
+        res["constrained"]["T_max_overall"] = max(res["constrained"]["T_max"])
+        res["terminal_yield"] = res["constrained"]["terminal_yield"]
+        res["error_max"] = res["constrained"]["error_max"]
+        res["upper_bound_yield"], _ = best_constant_feed_yield()
+        cmp = compare_models(linearised_model(), thesis_model(augmented=True), n=10)
+        res["linearisation"] = {k: v for k, v in cmp.items() if k != "continuous"}
+        t = np.arange(101)
+        Y, U = np.asarray(rec.y), np.asarray(rec.u)
+        show = sorted({1, min(3, K), K})
+        fig_T = plotting.batch_lines(t, Y[:, :, 0] + T_S, show, ylabel="T (K)", bounds=(None, 311.15),
+                                     points=([p for p, _ in reactor_points()[0]],
+                                             [v + T_S for _, v in reactor_points()[0]]),
+                                     title="Fig. 4.12: reactor temperature")
+        plotting.save(fig_T, out_dir / "fig4_12_temperature")
+        plotting.save(plotting.batch_lines(t, Y[:, :, 1], show, ylabel="V·C_C (mol)",
+                                           points=([100], [42.0]), title="Fig. 4.12: yield"),
+                      out_dir / "fig4_12_yield")
+        plotting.save(plotting.batch_lines(t[:-1], U[:, :, 0] + U_S[0], show, ylabel="Q_feed (L/min)",
+                                           step=True, title="Fig. 4.12: feed"), out_dir / "fig4_12_feed")
+        plotting.save(plotting.batch_lines(t[:-1], U[:, :, 1] + U_S[1], show, ylabel="T_j (K)",
+                                           step=True, title="Fig. 4.12: jacket temperature"),
+                      out_dir / "fig4_12_jacket")
+        plotting.save(plotting.error_norms({"max |e| at points": np.array(res["error_max"])},
+                                           ylabel="max |e_k| at points", title="Fig. 4.13"),
+                      out_dir / "fig4_13_convergence")
+        Ku = cfg["n_batches_unconstrained"]
+        if Ku:
+            rec_u = jl.simulate(plant, design(model, y_constraint=False, **kw), Ku, key)
+            res["unconstrained"] = _summ(rec_u)
+            import matplotlib.pyplot as plt
+
+            fig, ax = plt.subplots(figsize=(6.4, 3.6))
+            ax.plot(t, Y[min(Ku, K) - 1, :, 0] + T_S, label=f"T ≤ 311.15 K, iteration {min(Ku, K)}")
+            ax.plot(t, np.asarray(rec_u.y)[-1, :, 0] + T_S, "--", label=f"no output bound, iteration {Ku}")
+            ax.axhline(311.15, color="r", ls=":")
+            ax.set_xlabel("time (min)")
+            ax.set_ylabel("T (K)")
+            ax.set_title("Fig. 4.11: with and without the output constraint")
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8)
+            fig.tight_layout()
+            plotting.save(fig, out_dir / "fig4_11_output_constraint")
+        return res
+
+    return run
+
+
+run = _register()

@@ -1,0 +1,82 @@
+"""Smoke tests of the Chapter 4 experiments (quick configs) and the thesis's claims."""
+
+import numpy as np
+import pytest
+
+from experiments import run_experiment
+
+RANGE = 8.0  # reference values span −3..5 in Examples 1-3
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    return tmp_path_factory.mktemp("ch4")
+
+
+def test_example1(out):
+    s = run_experiment("ch4-example1", out, quick=True)
+    r = s["results"]
+    em = np.array(r["error_max"])
+    assert len(em) == 16 and r["batch_before_disturbance"] == 13
+    # learning through iterations 1..13 (no disturbance): max point error falls 50×
+    assert em[12] < 0.05 * em[0]
+    assert np.all(np.diff(em[2:13]) < 0.02)  # essentially monotone after the first overshoot
+    # its limit e* (4.68) meets the 1e-3-of-range criterion (reached slowly, see report)
+    assert r["e_star_max"] < 1e-3 * RANGE
+    # iteration 14: a step of 5 through 1/(5s+1) at t = 35 is rejected within the
+    # iteration: at the points t ≥ 60 the error stays < 10 % of the disturbance
+    assert r["disturbance_peak"] > 4.9
+    assert r["disturbed_max_error_late_points"] < 0.1 * 5.0
+    # iteration 16 (no disturbance) recovers below the disturbed iteration's error
+    assert em[15] < em[13]
+    assert (out / "ch4-example1" / "fig4_3_convergence.png").exists()
+
+
+def test_example2(out):
+    s = run_experiment("ch4-example2", out, quick=True)
+    runs = s["results"]["runs"]
+    e0, e1 = np.array(runs["R=0"]["error_max"]), np.array(runs["R=0.1"]["error_max"])
+    # R = 0: the points converge (Theorem 4.3) below 1e-3 of the range
+    assert e0[-1] < 1e-3 * RANGE and runs["R=0"]["e_star_max"] < 1e-12
+    # R = 0.1: a new trajectory with an offset e* > 0 (Theorem 4.4), approached by the run
+    assert runs["R=0.1"]["e_star_max"] > 0.01
+    assert abs(e1[-1] - runs["R=0.1"]["e_star_max"]) < 0.2 * runs["R=0.1"]["e_star_max"]
+    # and a smoother input (smaller ‖δu‖)
+    assert runs["R=0.1"]["du_norm_last"] < 0.8 * runs["R=0"]["du_norm_last"]
+
+
+def test_example3(out):
+    s = run_experiment("ch4-example3", out, quick=True)
+    r = s["results"]
+    mpc, ilc = np.array(r["ilmpc"]["error_max"]), np.array(r["ilc"]["error_max"])
+    # PTP ILMPC below PTP ILC at iteration 2 and in the disturbed iteration 5
+    assert mpc[1] < ilc[1]
+    assert mpc[4] < ilc[4]
+    # the open-loop ILC cannot react to the disturbance: its error jumps in iteration 5
+    assert ilc[4] > 3.0 * ilc[3]
+    # the ILC then "learns" the disturbance that is no longer there (iteration 6)
+    assert ilc[5] > ilc[3]
+    tps = r["time_per_step_s"]
+    assert tps["ilmpc_per_time_step"] > 0 and tps["ilc_per_iteration"] > 0
+
+
+def test_example4(out):
+    s = run_experiment("ch4-example4", out, quick=True)
+    r = s["results"]
+    y = np.array(r["terminal_yield"])
+    # the yield rises over the iterations to what (4.78)-(4.80) allow: within 0.5 mol of
+    # the probe with Q_feed at its bound and T held at the reference
+    assert np.all(np.diff(y) > -1e-3)
+    assert abs(y[-1] - r["upper_bound_yield"]) < 0.5
+    # the thesis's 42 mol is above that bound for the reactor as printed
+    assert r["upper_bound_yield"] < 40.0
+    assert r["linearisation"]["minimal_order"] == 3
+
+
+@pytest.mark.xfail(reason="thesis: yield 42.000 mol at iteration 50; the reactor (4.78) with the "
+                          "printed parameters and (4.80) cannot exceed ≈ 38.3 mol (see report)",
+                   strict=True)
+def test_example4_thesis_yield():
+    from experiments.ch4_example4 import best_constant_feed_yield
+
+    assert abs(best_constant_feed_yield()[0] - 42.0) < 0.01
