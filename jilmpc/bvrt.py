@@ -38,7 +38,7 @@ __all__ = [
     "ILIState", "ili_init", "ili_update", "ili_markov",
     "lifted_from_markov", "input_toeplitz", "markov_of",
     "learning_gain", "ilc_update", "convergence_residual",
-    "BatchKFState", "bkf_init", "bkf_predict", "bkf_correct",
+    "BatchKFState", "bkf_init", "bkf_predict", "bkf_correct", "bkf_gains",
     "OKIDState", "okid_init", "okid_update", "observer_to_system", "era",
     "okid_kalman_gain", "filtered_output", "filter_matrices",
     "BVRTPlant", "simulate_bvrt", "reference_ch5",
@@ -116,7 +116,29 @@ def _pinv(U: jax.Array, rtol) -> jax.Array:
     return jnp.linalg.pinv(U, rtol=rtol)
 
 
-def ili_update(state: ILIState, u: jax.Array, y: jax.Array, *, rtol=None) -> ILIState:
+def _right_solve(resid: jax.Array, U: jax.Array, method: str, rtol) -> jax.Array:
+    """resid @ U^† for a wide data matrix U (rows = regressors).
+
+    "svd": SVD pseudo-inverse; "gram": U^† = Uᵀ(UUᵀ)^† from the eigendecomposition of
+    the Gram matrix (same truncation rule on σ² = eigenvalues, relative tolerance
+    rtol² with default (1e-7)²), handles rank deficiency; "chol": Uᵀ(UUᵀ)⁻¹ by Cholesky
+    (U of full row rank). The Gram forms cost O(N r²) instead of an SVD of U.
+    """
+    if method == "svd":
+        return resid @ _pinv(U, rtol)
+    Gm = U @ U.T
+    b = U @ resid.T
+    if method == "chol":
+        return jsl.cho_solve(jsl.cho_factor(Gm, lower=True), b).T
+    if method == "gram":
+        w, V = jnp.linalg.eigh(Gm)
+        tol = (1e-7 if rtol is None else rtol) ** 2 * w[-1]
+        wi = jnp.where(w > tol, 1.0 / jnp.where(w > tol, w, 1.0), 0.0)
+        return (V @ (wi[:, None] * (V.T @ b))).T
+    raise ValueError(f"method must be 'svd', 'gram' or 'chol', got {method!r}")
+
+
+def ili_update(state: ILIState, u: jax.Array, y: jax.Array, *, rtol=None, method: str = "svd") -> ILIState:
     """One batch of iterative learning identification (5.21).
 
     g_{k+1} = g_k + (Y_k − g_k U_k) U_k^†, with U_k^† the SVD pseudo-inverse.
@@ -124,13 +146,18 @@ def ili_update(state: ILIState, u: jax.Array, y: jax.Array, *, rtol=None) -> ILI
     u: (N, m) inputs u(0..N-1); y: (N, q) outputs y(1..N). ``rtol``: singular
     values below rtol·σ_max are dropped (None: jax's default, ~N·eps).
     With p = N and u(0) ≠ 0 one noiseless batch gives the exact g_p.
+    ``method``: "svd" (U_k^† by SVD, any rank) or "chol" (U_k^† = U_kᵀ(U_kU_kᵀ)⁻¹ by a
+    Cholesky factorisation of the (m p)² Gram matrix: the same matrix when U_k has
+    full row rank, e.g. p ≤ N with u(0) nonsingular; several times faster for p ≪ N).
     Returns the new :class:`ILIState`.
     """
+    if method not in ("svd", "chol", "gram"):
+        raise ValueError(f"method must be 'svd', 'gram' or 'chol', got {method!r}")
     m = u.shape[1]
     p = state.g.shape[1] // m
     U = input_toeplitz(u, p)
-    Y = y.T
-    return ILIState(state.g + (Y - state.g @ U) @ _pinv(U, rtol))
+    resid = y.T - state.g @ U
+    return ILIState(state.g + _right_solve(resid, U, method, rtol))
 
 
 def ili_markov(state: ILIState, n_u: int) -> jax.Array:
@@ -222,6 +249,30 @@ def bkf_correct(pred: BatchKFState, E_tilde: jax.Array, R) -> BatchKFState:
     return BatchKFState(E, 0.5 * (P + P.T))
 
 
+def bkf_gains(G: jax.Array, Q, R, K: int) -> jax.Array:
+    """Kalman gains K_1..K_K of (5.40)-(5.41) for a fixed model G, shared by realisations.
+
+    The covariance recursion of the batch-domain filter does not depend on the data,
+    only on G_k; when every realisation uses the same G (or a model known in advance)
+    the O(N³) part is computed once here: K_1 = I (P⁻_1 → ∞, so P_1 = R), then
+    P⁻_k = P_{k-1} + G Q Gᵀ, K_k = P⁻_k(P⁻_k + R)⁻¹, P_k = (I − K_k)P⁻_k.
+    Returns (K, N q, N q).
+    """
+    n = G.shape[0]
+    Rm = R * jnp.eye(n) if jnp.ndim(R) == 0 else R
+    GQG = Q * (G @ G.T) if jnp.ndim(Q) == 0 else G @ Q @ G.T
+
+    def step(P, _):
+        Pm = P + GQG
+        cf = jsl.cho_factor(Pm + Rm, lower=True)
+        Kt = jsl.cho_solve(cf, Pm)
+        P = Pm - Kt.T @ Pm
+        return 0.5 * (P + P.T), Kt.T
+
+    _, Ks = lax.scan(step, Rm, None, length=K - 1)
+    return jnp.concatenate([jnp.eye(n)[None], Ks], axis=0)
+
+
 # --------------------------------------------------------------------------- approach 2: OKID
 
 
@@ -237,18 +288,20 @@ def okid_init(n_y: int, n_u: int, p: int) -> OKIDState:
     return OKIDState(jnp.zeros((n_y, p * (n_u + n_y))))
 
 
-def okid_update(state: OKIDState, u: jax.Array, y: jax.Array, *, rtol=None) -> OKIDState:
+def okid_update(state: OKIDState, u: jax.Array, y: jax.Array, *, rtol=None, method: str = "svd") -> OKIDState:
     """Iterative OKID (5.48): ḡ_k = ḡ_{k-1} + (Y_k − ḡ_{k-1}Ū_k) Ū_k^†.
 
     u: (N, m) = u(0..N-1); y: (N+1, q) = y(0..N) (y(0) enters ū(0) = [u(0); y(0)]).
+    ``method`` for Ū_k^†: "svd", "gram" or "chol" (see :func:`ili_update`); noise-free
+    data make Ū_k rank deficient (ARX relations), so use "svd" or "gram" there.
     """
     N, m = u.shape
     q = y.shape[1]
     p = state.gbar.shape[1] // (m + q)
     ubar = jnp.concatenate([u, y[:N]], axis=1)
     U = input_toeplitz(ubar, p)
-    Y = y[1:].T
-    return OKIDState(state.gbar + (Y - state.gbar @ U) @ _pinv(U, rtol))
+    resid = y[1:].T - state.gbar @ U
+    return OKIDState(state.gbar + _right_solve(resid, U, method, rtol))
 
 
 def observer_to_system(gbar: jax.Array, n_u: int, L: int):
@@ -421,6 +474,7 @@ def simulate_bvrt(
     plant: BVRTPlant, refs: jax.Array, u1: jax.Array, key: jax.Array, *, approach: str,
     p: int, p_obs: int = 20, era_order: int = 2, era_L: int = 20, Q_bkf=0.01, R_bkf=1.5,
     R_qilc=None, ident: str = "deterministic", g0=None, ili_method: str = "pinv", ili_rtol=None,
+    bkf_shared=None, okid_method: str = "svd",
 ):
     """Run K batches of one approach on one noise realisation (``vmap`` over ``key``).
 
@@ -435,8 +489,15 @@ def simulate_bvrt(
     Approach 2 also runs OKID on the measured outputs for its Kalman gain (the
     noise statistics live only there); the realisation (A, B, C) comes from ERA
     on the identification OKID. g0: optional (p, q, m) Markov parameters known
-    before batch 1 (a step response); ili_method "pinv" (SVD U_k^†) or "solve"
-    (p = N and u_k(0) nonsingular: U_k^† = U_k⁻¹ by a triangular solve, O(N²)).
+    before batch 1 (a step response); ili_method "pinv" (SVD U_k^†), "chol" (the
+    same for full-row-rank U_k, via the Gram matrix, see :func:`ili_update`) or
+    "solve" (p = N, u_k(0) ≠ 0: U_k^† = U_k⁻¹ by a triangular solve, O(N²)).
+
+    okid_method: "svd" (both OKIDs by SVD) or "chol" (measured-data OKID by Cholesky
+    of the Gram matrix, noise-free-data OKID by its eigendecomposition).
+    bkf_shared: optional (K, N q, N q) gains from :func:`bkf_gains` (approach 1 with
+    a covariance recursion shared by all realisations, O(N²) per batch); None runs
+    the full filter (5.40)-(5.41) with each realisation's G_k (O(N³) per batch).
 
     Returns a dict of per-batch arrays: ``error_norm`` ‖r_k − ỹ_k‖ (K,) on the
     measured outputs (what (5.60) bounds), ``true_error_norm`` without measurement
@@ -446,8 +507,8 @@ def simulate_bvrt(
         raise ValueError(f"approach must be 'deterministic', 'batch' or 'time', got {approach!r}")
     if ident not in ("deterministic", "true", "measured"):
         raise ValueError(f"ident must be 'deterministic', 'true' or 'measured', got {ident!r}")
-    if ili_method not in ("pinv", "solve"):
-        raise ValueError(f"ili_method must be 'pinv' or 'solve', got {ili_method!r}")
+    if ili_method not in ("pinv", "chol", "gram", "solve"):
+        raise ValueError(f"ili_method must be 'pinv', 'gram', 'chol' or 'solve', got {ili_method!r}")
     if ili_method == "solve" and (plant.n_u != 1 or p != plant.N):
         raise ValueError("ili_method='solve' needs n_u = 1 and p = N (square U_k); use 'pinv'")
     N, m, q = plant.N, plant.n_u, plant.n_y
@@ -466,7 +527,7 @@ def simulate_bvrt(
             U = input_toeplitz(u, N)
             # g U = Y  <=>  Uᵀ gᵀ = Yᵀ (U square upper triangular for m = 1)
             return ILIState(jsl.solve_triangular(U, y, trans="T", lower=False).T)
-        return ili_update(ili, u, y, rtol=ili_rtol)
+        return ili_update(ili, u, y, rtol=ili_rtol, method="svd" if ili_method == "pinv" else ili_method)
 
     def law(u, G, E):
         return ilc_update(u, G, E, R=R_qilc)
@@ -478,7 +539,7 @@ def simulate_bvrt(
     else:
         st0["ili"] = ili_init(q, m, p, g0)
     if approach == "batch":
-        st0.update(E=jnp.zeros(N * q), P=jnp.zeros((N * q, N * q)),
+        st0.update(E=jnp.zeros(N * q), P=jnp.zeros((N * q, N * q) if bkf_shared is None else (0,)),
                    G_prev=jnp.zeros((N * q, N * m)), u_prev=jnp.zeros(N * m))
 
     def body(st, xs):
@@ -491,8 +552,9 @@ def simulate_bvrt(
         new = dict(st)
         aux = {}
         if approach == "time":
-            okid = okid_update(st["okid"], u.reshape(N, m), yid)
-            okm = okid_update(st["okid_meas"], u.reshape(N, m), y_meas)
+            okid = okid_update(st["okid"], u.reshape(N, m), yid,
+                               method="gram" if okid_method != "svd" else "svd")
+            okm = okid_update(st["okid_meas"], u.reshape(N, m), y_meas, method=okid_method)
             g, _ = observer_to_system(okid.gbar, m, era_L)
             A, B, C = era(g, n)
             _, hm = observer_to_system(okm.gbar, m, era_L)
@@ -516,12 +578,17 @@ def simulate_bvrt(
                 new["u"] = law(u, G, E_tilde)
             else:
                 # (5.40) from batch k-1's posterior, then (5.41) with this batch's Ẽ_k
-                prior = BatchKFState(st["E"], st["P"])
-                pred = bkf_predict(prior, st["G_prev"], st["u_prev"], r_next, Q_bkf)
-                post = bkf_correct(pred, E_tilde, R_bkf)
-                first = bkf_init(E_tilde, R_bkf)
-                post = jax.tree.map(lambda a, b: jnp.where(k == 0, b, a), post, first)
-                new.update(E=post.E, P=post.P, G_prev=G, u_prev=u)
+                if bkf_shared is None:
+                    prior = BatchKFState(st["E"], st["P"])
+                    pred = bkf_predict(prior, st["G_prev"], st["u_prev"], r_next, Q_bkf)
+                    post = bkf_correct(pred, E_tilde, R_bkf)
+                    first = bkf_init(E_tilde, R_bkf)
+                    post = jax.tree.map(lambda a, b: jnp.where(k == 0, b, a), post, first)
+                    new.update(E=post.E, P=post.P, G_prev=G, u_prev=u)
+                else:
+                    Em = -st["E"] + r_next - st["G_prev"] @ st["u_prev"]
+                    post = BatchKFState(Em + bkf_shared[k] @ (E_tilde - Em), st["P"])
+                    new.update(E=post.E, G_prev=G, u_prev=u)
                 new["u"] = law(u, G, post.E)
         out = {
             "error_norm": jnp.linalg.norm(r_k - y1),

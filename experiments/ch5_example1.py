@@ -1,0 +1,238 @@
+"""Chapter 5, Example 1: stochastic ILC for random batch-varying references.
+
+Plant (5.58) (ZOH of G(s) = 1.5/(16s² + 10s + 1), dt = 1) with Γ = [1, 1]ᵀ,
+w ~ N(0, 0.01), v ~ N(0, 1.5), t = 0…500; references (5.59) redrawn every batch
+(d_i ∈ U{20…90}); a unit step in batch 1. Three laws: deterministic (5.21)+(5.26),
+approach 1 (batch-domain Kalman filter (5.40)-(5.42), Q = 0.01, R = 1.5) and
+approach 2 (iterative OKID + ERA + OKID Kalman gain, filtered-output law (5.57)),
+each over ``n_real`` noise realisations with ``vmap``; Fig. 5.8 repeats approach 2
+with the Q-ILC gain (5.28), Q = I and growing R. The noise floor (5.60) is the
+lower bound of ‖e_k‖.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jilmpc import analysis, bvrt, plotting
+
+from .registry import ThesisValue, register
+
+A1 = np.array([[0.5145, -0.0460], [0.7359, 0.9745]])
+B1 = np.array([[0.7359], [0.4082]])
+C1 = np.array([[0.0, 0.0938]])
+GAMMA1 = np.array([[1.0], [1.0]])
+
+APPROACHES = ("deterministic", "batch", "time")
+LABELS = {"deterministic": "deterministic ILC (5.26)", "batch": "approach 1: batch-domain KF",
+          "time": "approach 2: time-domain KF (OKID)"}
+
+
+def run_monte_carlo(plant, refs, u1, key, n_real, *, approaches=APPROACHES, **kw):
+    """vmap each approach over ``n_real`` noise keys; returns {approach: outputs (n_real, K, ...)}."""
+    keys = jax.random.split(key, n_real)
+    out, timing = {}, {}
+    for ap in approaches:
+        f = jax.jit(jax.vmap(lambda k, ap=ap: bvrt.simulate_bvrt(plant, refs, u1, k, approach=ap, **kw)))
+        t0 = time.perf_counter()
+        res = f(keys)
+        jax.block_until_ready(res)
+        timing[ap] = time.perf_counter() - t0
+        out[ap] = {k: np.asarray(v) for k, v in res.items()}
+    return out, timing
+
+
+def shared_gains(plant, u1, p, Q, R, K, method):
+    """Batch-KF gains (5.40)-(5.41) from the model G_1 that (5.21) identifies from the
+    noise-free response to the first input (the same in every realisation)."""
+    N = plant.N
+    if method == "solve":
+        U = bvrt.input_toeplitz(u1.reshape(N, 1), N)
+        g = jax.scipy.linalg.solve_triangular(U, (plant.Gp @ u1).reshape(N, 1), trans="T", lower=False).T
+        st = bvrt.ILIState(g)
+    else:
+        st = bvrt.ili_update(bvrt.ili_init(plant.n_y, plant.n_u, p), u1.reshape(N, plant.n_u),
+                             (plant.Gp @ u1).reshape(N, plant.n_y), method=method)
+    G1 = bvrt.lifted_from_markov(bvrt.ili_markov(st, plant.n_u), N)
+    return jax.jit(bvrt.bkf_gains, static_argnums=3)(G1, Q, R, K)
+
+
+def first_batch_within(mean_norms: np.ndarray, level: float) -> int | None:
+    """First 1-based batch from which the mean error norm stays ≤ level (None if never)."""
+    ok = mean_norms <= level
+    for k in range(len(ok)):
+        if ok[k:].all():
+            return k + 1
+    return None
+
+
+def summarise(out, floor, *, tail: int, skip: int = 0) -> dict:
+    """Means/spreads of the error norms over realisations and the Monte-Carlo claims."""
+    res = {}
+    for ap, o in out.items():
+        en = o["error_norm"][:, skip:]                      # (n_real, K)
+        final = en[:, -tail:].mean(axis=1)                   # per realisation, last `tail` batches
+        res[ap] = {
+            "mean_error_norm": en.mean(axis=0).tolist(),
+            "std_error_norm": en.std(axis=0).tolist(),
+            "q10_error_norm": np.quantile(en, 0.1, axis=0).tolist(),
+            "q90_error_norm": np.quantile(en, 0.9, axis=0).tolist(),
+            "final_mean": float(final.mean()),
+            "final_std": float(final.std()),
+            "final_over_floor": float(final.mean() / floor),
+            "batches_to_floor_10pct": first_batch_within(en.mean(axis=0), 1.1 * floor),
+            "mean_true_error_norm": o["true_error_norm"][:, skip:].mean(axis=0).tolist(),
+        }
+    b, t, d = res.get("batch"), res.get("time"), res.get("deterministic")
+    claims = {}
+    if b and t:
+        claims["kalman_within_10pct"] = bool(b["final_over_floor"] <= 1.1 and t["final_over_floor"] <= 1.1)
+        kb, kt = b["batches_to_floor_10pct"], t["batches_to_floor_10pct"]
+        claims["time_faster_than_batch"] = bool(kt is not None and (kb is None or kt < kb))
+    if b and t and d:
+        claims["deterministic_above_both"] = bool(d["final_mean"] > max(b["final_mean"], t["final_mean"]))
+    res["claims"] = claims
+    return res
+
+
+def tracking_figure(t, Y, R, batches, title):
+    """Measured outputs of the given 1-based batches over their own references."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(batches), 1, figsize=(6.4, 1.6 * len(batches)), sharex=True)
+    for ax, k in zip(np.atleast_1d(axes), batches, strict=True):
+        ax.plot(t, R[k - 1], "k--", lw=1.0, label="reference")
+        ax.plot(t, Y[k - 1], lw=0.8, label=f"batch {k}")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(True, alpha=0.3)
+    np.atleast_1d(axes)[0].set_title(title, fontsize=9)
+    np.atleast_1d(axes)[-1].set_xlabel("time")
+    fig.tight_layout()
+    return fig
+
+
+def norms_figure(summary, floor, title, *, extra=None):
+    series = {LABELS[ap]: np.asarray(summary[ap]["mean_error_norm"]) for ap in APPROACHES if ap in summary}
+    if extra:
+        series.update(extra)
+    fig = plotting.error_norms(series, hline=(floor, f"noise floor (5.60) = {floor:.2f}"), title=title)
+    ax = fig.axes[0]
+    for ap in APPROACHES:
+        if ap in summary:
+            k = np.arange(1, len(summary[ap]["q10_error_norm"]) + 1)
+            ax.fill_between(k, summary[ap]["q10_error_norm"], summary[ap]["q90_error_norm"], alpha=0.15)
+    return fig
+
+
+@register(
+    "ch5-example1",
+    description="Ch. 5 Example 1: deterministic, batch-domain and time-domain Kalman ILC for random "
+                "batch-varying references (5.58)-(5.59), Monte-Carlo over noise, Figs. 5.4-5.8",
+    params={"N": 500, "n_batches": 30, "n_real": 32, "seed": 0, "p_ili": 100, "p_obs": 20,
+            "era_order": 2, "ident": "deterministic", "qilc_R": [0.0, 0.1, 1.0, 10.0],
+            "qilc_real": 4, "qilc_batches": 12, "tail": 5, "measured_check": True},
+    quick={"N": 200, "n_batches": 12, "n_real": 32, "qilc_real": 4, "qilc_batches": 8, "tail": 4,
+           "measured_check": False},
+    help={"N": "samples per batch (thesis 500)", "n_batches": "batches K",
+          "n_real": "noise realisations (vmap)", "p_ili": "Markov parameters identified by (5.21)",
+          "p_obs": "observer Markov parameters of OKID (5.46)", "era_order": "ERA model order",
+          "ident": "output fed to identification: deterministic | true | measured",
+          "qilc_R": "Q-ILC input weights R (Fig. 5.8; 0 = the law (5.26))",
+          "qilc_real": "realisations for Fig. 5.8", "qilc_batches": "batches for Fig. 5.8",
+          "tail": "final error = mean over the last `tail` batches",
+          "measured_check": "also run (5.21)+(5.26) with identification on measured outputs"},
+    thesis=(
+        ThesisValue("noise floor ‖y‖ of (5.60)", "27.49", "noise_floor", "(5.60) as printed, N = 500"),
+        ThesisValue("approach 1 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "batch.final_over_floor"),
+        ThesisValue("approach 2 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "time.final_over_floor"),
+        ThesisValue("deterministic final ‖e‖ / floor", "> 1 (Fig. 5.7)", "deterministic.final_over_floor"),
+    ),
+    assumptions=(
+        "Identification data: the thesis's Fig. 5.4 (good tracking from batch 2 after a unit-step "
+        "batch 1) is impossible with the stated noise if (5.21) sees measured outputs: one unit-step "
+        "batch determines each Markov parameter with std ≈ √3 ≈ 1.7 (CB = 0.038). We feed the "
+        "identification ((5.21) and OKID for (A, B, C)) the noise-free response G_p u_k (the y_k = "
+        "G_{k-1}u_k of (5.34)); 'ident' switches to 'true'/'measured' (the latter diverges, see "
+        "ident_measured_check). Approach 2's Kalman gain comes from OKID on the measured outputs.",
+        "(5.21) identifies p_ili = 100 Markov parameters (U_k's first 100 block rows; CA^100B/CB ≈ 4e-6).",
+        "Batch KF: P⁻ → ∞ before batch 1, so Ê_1 = Ẽ_1 and P_1 = R; Q = 0.01 I, R = 1.5 I as printed. "
+        "Its covariance recursion uses G_1 (identified from the noise-free step response, the same "
+        "in every realisation; later G_k differ by < 1e-5), computed once and shared (bkf_gains).",
+        "U_k^† of (5.21) via the Cholesky factor of U_kU_kᵀ (U_k has full row rank; equal to the "
+        "SVD pseudo-inverse, faster); OKID on measured data likewise, on noise-free data via the "
+        "Gram eigendecomposition with truncation (Ū_k is rank deficient there).",
+        "ERA order 2 from 20 recovered Markov parameters; OKID with p = 20 observer parameters; if the "
+        "identified filter A − KCA is unstable its gain is set to 0 (model output).",
+        "The error norm is ‖r_k − ỹ_k‖ on measured outputs t = 1..N (what (5.60) bounds); references "
+        "are one fixed random sequence (seed), noise varies over realisations.",
+        "(5.60) as printed gives 27.41 for N = 500 (27.44 with t = 0..500); the thesis prints 27.49.",
+    ),
+)
+def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, qilc_R,
+        qilc_real, qilc_batches, tail, measured_check) -> dict:
+    plant = bvrt.BVRTPlant.from_matrices(A1, B1, C1, GAMMA1, 0.01, 1.5, N)
+    key = jax.random.key(seed)
+    kr, kn, kq, km = jax.random.split(key, 4)
+    refs = jax.vmap(lambda k: bvrt.reference_ch5(k, N))(jax.random.split(kr, n_batches + 1))
+    u1 = jnp.ones(N)
+    floor = float(analysis.noise_floor(A1, C1, GAMMA1, 0.01, 1.5, N))
+    kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=0.01, R_bkf=1.5, ident=ident,
+              ili_method="chol", okid_method="chol")
+    Ks = shared_gains(plant, u1, p_ili, 0.01, 1.5, n_batches, "chol")
+    out, timing = run_monte_carlo(plant, refs, u1, kn, n_real, bkf_shared=Ks, **kw)
+    res = summarise(out, floor, tail=tail)
+    res["noise_floor"] = floor
+    res["noise_floor_t0_to_N"] = float(np.sqrt(floor**2 + 1.5))
+    res["sqrt2_floor"] = float(np.sqrt(2) * floor)
+    res["timing_s"] = timing
+    res["n_real"] = n_real
+
+    # Fig. 5.8: approach 2 with Q-ILC gains (5.28), Q = I, growing R (one compile, vmap over R)
+    qref = refs[: qilc_batches + 1]
+    qkeys = jax.random.split(kq, qilc_real)
+    Rs = jnp.asarray(qilc_R, dtype=jnp.float64)
+
+    def q_run(R, key):
+        return bvrt.simulate_bvrt(plant, qref, u1, key, approach="time", R_qilc=R, **kw)["error_norm"]
+
+    qn = np.asarray(jax.jit(jax.vmap(jax.vmap(q_run, (None, 0)), (0, None)))(Rs, qkeys)).mean(axis=1)
+    qres = {str(r): qn[i] for i, r in enumerate(qilc_R)}
+    res["qilc"] = {R: v.tolist() for R, v in qres.items()}
+    finals = [float(np.mean(v[-3:])) for v in qres.values()]
+    res["qilc_final"] = dict(zip(qres, finals, strict=True))
+    res["claims"]["qilc_worse_with_R"] = bool(all(a < b for a, b in zip(finals[:-1], finals[1:], strict=True)))
+
+    if measured_check:
+        # identification from measured outputs: the thesis's law as printed, 4 realisations
+        chk, _ = run_monte_carlo(plant, refs[:7], u1, km, 4, approaches=("deterministic",),
+                                 **{**kw, "ident": "measured"})
+        en = chk["deterministic"]["error_norm"]
+        big = np.nan_to_num(np.max(en, axis=0), nan=1e300, posinf=1e300)
+        res["ident_measured_check"] = {
+            "log10_max_error_norm_per_batch": np.log10(big).tolist(),
+            "diverged_fraction": float(np.mean(~np.isfinite(en[:, -1]) | (en[:, -1] > 10 * floor))),
+        }
+
+    # figures
+    t = np.arange(1, N + 1)
+    R = np.asarray(refs)
+    figs = []
+    for ap, num in (("deterministic", "5_4"), ("batch", "5_5"), ("time", "5_6")):
+        fig = tracking_figure(t, out[ap]["y"][0], R, [2, 3, 4, 5, 6],
+                              f"Fig. {num.replace('_', '.')}: {LABELS[ap]} (Example 1, realisation 0)")
+        figs += plotting.save(fig, out_dir / f"fig{num}_{ap}")
+    figs += plotting.save(norms_figure(res, floor, f"Fig. 5.7: mean ‖e_k‖ over {n_real} realisations "
+                                       "(10-90 % bands)"), out_dir / "fig5_7_error_norms")
+    fig = plotting.error_norms({f"R = {r}": np.asarray(v) for r, v in qres.items()},
+                               hline=(floor, "noise floor"),
+                               title="Fig. 5.8: approach 2 with Q-ILC (5.28), Q = I")
+    figs += plotting.save(fig, out_dir / "fig5_8_qilc")
+    res["figures"] = figs
+    # per-batch error norms of realisation 0 (for the report)
+    res["error_norms_realisation0"] = {ap: out[ap]["error_norm"][0].tolist() for ap in out}
+    return res

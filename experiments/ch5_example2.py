@@ -1,0 +1,148 @@
+"""Chapter 5, Example 2: the linearised batch reactor (5.61)-(5.62) with three
+reference types (normal, faster shut-down, faster start-up).
+
+dT/dt and dC_A/dt of (5.61) with the values (5.62) (T₀ = 25 °C = 298.15 K in the
+Arrhenius terms, e^{-E/RT₀}); output T (deviation, K), input the jacket
+temperature T_j (deviation, K); ZOH at dt = 0.2 min, t = 0, 0.2, …, 100 (N = 500).
+Continuous white noise w₁ ~ N(0, 1e-4), w₂ ~ N(0, 1e-3) (spectral densities) is
+discretised by Van Loan's integral Q_d = ∫₀^dt e^{Aτ} Q_c e^{Aᵀτ} dτ; v ~ N(0, 0.1).
+References: normal in batches 1-3, faster shut-down in 4-5, faster start-up in
+6-7, repeated. A unit step and its response are known before batch 1 (a batch 0
+that is not reported).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg as sl
+
+from jilmpc import analysis, bvrt, plotting
+from jilmpc.systems import c2d
+
+from .ch5_example1 import (
+    LABELS,
+    norms_figure,
+    run_monte_carlo,
+    shared_gains,
+    summarise,
+    tracking_figure,
+)
+from .registry import ThesisValue, register
+
+UA, DHV, K0, ER, T0, CA0 = 0.09, -1.64, 2.53e19, 13550.0, 298.15, 0.9
+DT = 0.2
+QC = np.diag([1e-4, 1e-3])
+RV = 0.1
+CYCLE = ("normal",) * 3 + ("shutdown",) * 2 + ("startup",) * 2
+
+
+def reactor_continuous():
+    """(A_c, B_c, C_c) of (5.61): states [T, C_A], input T_j, output T."""
+    e = np.exp(-ER / T0)
+    a11 = -K0 * DHV * ER * CA0**2 / T0**2 * e - UA
+    a12 = -2.0 * DHV * K0 * CA0 * e
+    a21 = -K0 * ER * CA0**2 / T0**2 * e
+    a22 = -2.0 * K0 * CA0 * e
+    return np.array([[a11, a12], [a21, a22]]), np.array([[UA], [0.0]]), np.array([[1.0, 0.0]])
+
+
+def van_loan(Ac, Qc, dt):
+    """Discrete covariance of continuous white noise: ∫₀^dt e^{Aτ} Q_c e^{Aᵀτ} dτ."""
+    n = Ac.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n], M[:n, n:], M[n:, n:] = -Ac, Qc, Ac.T
+    E = sl.expm(M * dt)
+    Qd = E[n:, n:].T @ E[:n, n:]
+    return 0.5 * (Qd + Qd.T)
+
+
+def _ramp(t, t0, t1):
+    s = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * s)
+
+
+def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
+    """Smooth heat-up / hold / cool-down profile r(1..N) (deviation, K); see assumptions."""
+    t = DT * np.arange(1, N + 1)
+    T = DT * N
+    heat, cool = {"normal": ((0, 0.25), (0.75, 1.0)), "shutdown": ((0, 0.25), (0.55, 0.75)),
+                  "startup": ((0, 0.12), (0.75, 1.0))}[kind]
+    return amplitude * (_ramp(t, heat[0] * T, heat[1] * T) - _ramp(t, cool[0] * T, cool[1] * T))
+
+
+@register(
+    "ch5-example2",
+    description="Ch. 5 Example 2: linearised batch reactor (5.61)-(5.62) with normal / faster "
+                "shut-down / faster start-up references; three approaches; Figs. 5.9-5.12",
+    params={"N": 500, "n_batches": 21, "n_real": 32, "seed": 0, "p_obs": 40, "era_order": 2,
+            "ident": "deterministic", "amplitude": 10.0, "tail": 7},
+    quick={"N": 500, "n_batches": 9, "n_real": 32, "tail": 3},
+    help={"N": "samples (dt = 0.2 min; thesis 500)", "n_batches": "reported batches",
+          "n_real": "noise realisations (vmap)", "p_obs": "OKID observer Markov parameters",
+          "era_order": "ERA order", "ident": "output fed to identification",
+          "amplitude": "reference plateau (K above T₀)",
+          "tail": "final error = mean over the last `tail` batches"},
+    thesis=(
+        ThesisValue("noise floor ‖y‖ of (5.60)", "7.57", "noise_floor", "Van Loan discretisation"),
+        ThesisValue("approach 1 final ‖e‖ / floor", "≈ 1 (Fig. 5.12)", "batch.final_over_floor"),
+        ThesisValue("approach 2 final ‖e‖ / floor", "≈ 1 (Fig. 5.12)", "time.final_over_floor"),
+        ThesisValue("deterministic final ‖e‖ / floor", "> 1 (Fig. 5.12)", "deterministic.final_over_floor"),
+    ),
+    assumptions=(
+        "The thesis draws the three reference types only in figures: we use a cosine heat-up from 0 "
+        "to `amplitude` K over 0-25 min, a hold, and a cosine cool-down over 75-100 min (normal); "
+        "cool-down over 55-75 min (faster shut-down); heat-up over 0-12 min (faster start-up).",
+        "Continuous noise intensities 1e-4, 1e-3 are spectral densities, discretised by Van Loan "
+        "(gives 7.570 against the thesis's 7.57; Q_c·dt gives 7.5696, Q_c as a discrete covariance 9.30).",
+        "Identification sees the noise-free response G_p u_k, as in Example 1 (see its assumptions); "
+        "approach 2's Kalman gain comes from OKID on the measured outputs with p_obs = 40 (the true "
+        "Kalman predictor has |λ| = 0.897, 0.897^40 ≈ 0.013).",
+        "(5.21) identifies all N = 500 Markov parameters (|λ(A)| = 0.98 per step); U_k is square "
+        "upper-triangular with u_k(0) ≠ 0, so U_k^† = U_k⁻¹ by a triangular solve (ili_method='solve'); "
+        "min |u_k(0)| is reported.",
+        "Batch KF: Q = mean diag(Q_d) (the thesis gives none for this example), R = 0.1; P_0 → ∞; "
+        "gains from the step-response model, shared by realisations (as Example 1).",
+        "Batch 0 (unit step, not reported) gives the step response the thesis assumes known; its "
+        "reference slot is the normal profile.",
+    ),
+)
+def run(out_dir: Path, *, N, n_batches, n_real, seed, p_obs, era_order, ident, amplitude, tail) -> dict:
+    Ac, Bc, Cc = reactor_continuous()
+    sysd = c2d(Ac, Bc, Cc, DT)
+    A, B, C = (np.asarray(M) for M in (sysd.A, sysd.B, sysd.C))
+    Qd = van_loan(Ac, QC, DT)
+    plant = bvrt.BVRTPlant.from_matrices(A, B, C, np.eye(2), Qd, RV, N)
+    types = {k: reference_type(k, N, amplitude) for k in ("normal", "shutdown", "startup")}
+    kinds = ["normal"] + [CYCLE[k % len(CYCLE)] for k in range(n_batches + 1)]   # r_0..r_{K+1}
+    refs = jnp.asarray(np.stack([types[k] for k in kinds]))
+    floor = float(analysis.noise_floor(A, C, np.eye(2), Qd, RV, N))
+    kw = dict(p=N, p_obs=p_obs, era_order=era_order, Q_bkf=float(np.mean(np.diag(Qd))), R_bkf=RV,
+              ident=ident, ili_method="solve", okid_method="chol")
+    Ks = shared_gains(plant, jnp.ones(N), N, kw["Q_bkf"], RV, n_batches + 1, "solve")
+    out, timing = run_monte_carlo(plant, refs, jnp.ones(N), jax.random.key(seed), n_real,
+                                  bkf_shared=Ks, **kw)
+    res = summarise(out, floor, tail=tail, skip=1)
+    res["noise_floor"] = floor
+    res["sqrt2_floor"] = float(np.sqrt(2) * floor)
+    res["Qd"] = Qd.tolist()
+    res["timing_s"] = timing
+    res["n_real"] = n_real
+    res["reference_types"] = kinds[1:-1]
+    res["min_abs_u0"] = {ap: float(np.min(np.abs(o["u"][:, :, 0]))) for ap, o in out.items()}
+
+    t = DT * np.arange(1, N + 1)
+    R = np.asarray(refs)[1:]
+    figs = []
+    for ap, num in (("deterministic", "5_9"), ("batch", "5_10"), ("time", "5_11")):
+        fig = tracking_figure(t, out[ap]["y"][0][1:], R, [2, 3, 4, 5, 6],
+                              f"Fig. {num.replace('_', '.')}: {LABELS[ap]} (Example 2, realisation 0)")
+        figs += plotting.save(fig, out_dir / f"fig{num}_{ap}")
+    figs += plotting.save(norms_figure(res, floor, f"Fig. 5.12: mean ‖e_k‖ over {n_real} realisations"),
+                          out_dir / "fig5_12_error_norms")
+    res["figures"] = figs
+    res["error_norms_realisation0"] = {ap: out[ap]["error_norm"][0, 1:].tolist() for ap in out}
+    return res
