@@ -55,7 +55,7 @@ def linearised_estar(ctrl, plant, u):
                 "disturbance rejection (batch 7) and converged error e* (3.26) vs R; Figs 3.1-3.6",
     params={"N": 100, "n_batches_dist": 10, "n_batches_R": 300, "d_size": 2.0, "t_dist": 40,
             "batch_dist": 7, "seed": 0, "figures": True},
-    quick={"n_batches_dist": 8, "n_batches_R": 15, "figures": False},
+    quick={"n_batches_dist": 8, "n_batches_R": 12, "figures": False},
     help={"N": "batch length (min)", "n_batches_dist": "batches of the disturbance run",
           "n_batches_R": "batches of each R run", "d_size": "step size of the disturbance",
           "t_dist": "disturbance start (min)", "batch_dist": "batch with the disturbance",

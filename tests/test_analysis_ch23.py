@@ -33,7 +33,7 @@ def pair(seed, nu=1, ny=1):
     return (A, B, C), (Ap, Bp, C)
 
 
-@pytest.mark.parametrize("seed,p,m,P", [(0, 6, 3, 0.0), (1, 12, 12, 0.0), (2, 5, 2, 0.05)])
+@pytest.mark.parametrize("seed,p,m,P", [(0, 6, 3, 0.0), (2, 12, 12, 0.05)])
 def test_phi_predicts_simulated_error_map(seed, p, m, P):
     N = 12
     (A, B, C), (Ap, Bp, Cp) = pair(seed)

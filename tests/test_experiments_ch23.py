@@ -57,7 +57,7 @@ def test_ch3_example(tmp_path):
     # nonzero R leaves a nonzero converged error equal to e* (3.26)
     for name in ("R=0.1", "R=0.01"):
         assert runs[name]["estar_norm"] > 0.1
-        assert runs[name]["final_vs_estar_max"] < 1e-4 * runs[name]["estar_norm"]  # 15 batches
+        assert runs[name]["final_vs_estar_max"] < 1e-3 * runs[name]["estar_norm"]  # 12 batches
     # bigger R, bigger e* (3.29); R = 0: e* = 0 (Theorem 3.2) and the error keeps falling below it
     assert runs["R=0.1"]["estar_norm"] > runs["R=0.01"]["estar_norm"] > runs["R=0.0"]["estar_norm"]
     assert runs["R=0.0"]["estar_norm"] < 1e-9

@@ -363,23 +363,37 @@ def test_grad_through_design_wrt_weights():
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
 
 
-def test_box_path_equals_general_path():
-    """u and Δu bounds alone take jl.qp's box path; same answer as with an extra inactive
-    δu block (general ADMM path), to the solvers' tolerance."""
+def test_box_path_equals_osqp():
+    """u and Δu bounds alone take jl.qp's box path (intersected boxes); = OSQP on the
+    explicit problem (both boxes as rows)."""
     rng = np.random.default_rng(2)
-    N = 10
+    N, p0, m0 = 10, 6, 3
     A, B, C = random_model(rng, 2, 1, 1)
-    kw = dict(reference=np.ones((N, 1)), p=6, m=3, W=0.05, K=kalman(A, B, C),
-              u_bounds=(-0.3, 0.3), Du_bounds=(-0.2, 0.25))
-    c_box = ILMPC(StateSpace(A, B, C), **kw)
-    c_gen = ILMPC(StateSpace(A, B, C), du_bounds=(-1e6, 1e6), **kw)
-    assert c_box.box and not c_gen.box
-    r1, r2 = c_box.prepare(), c_gen.prepare()
+    Wc = 0.05
+    ub, Dub = (-0.3, 0.3), (-0.2, 0.25)
+    r = np.ones((N, 1))
+    ctrl = ILMPC(StateSpace(A, B, C), reference=r, p=p0, m=m0, W=Wc, K=kalman(A, B, C),
+                 u_bounds=ub, Du_bounds=Dub)
+    assert ctrl.box
+    runner = ctrl.prepare()
+    Aa, Ba, Ca = aug(A, B, C)
     for t in (0, 5, 9):
-        mem, bs, y = random_state(c_box, t, rng, su=0.2)
-        mem2 = eqx.tree_at(lambda mm: mm.qy, mem, jnp.zeros((N, c_gen.n_rows)))
-        bs2 = eqx.tree_at(lambda b: b.qy, bs, jnp.zeros((N, c_gen.n_rows)))
-        u1 = jstep(r1, mem, bs, jnp.int32(t), jnp.asarray(y))[1]
-        u2 = jstep(r2, mem2, bs2, jnp.int32(t), jnp.asarray(y))[1]
-        np.testing.assert_allclose(np.asarray(u1), np.asarray(u2), atol=1e-6)
-        assert -0.3 - 1e-9 <= float(u1[0]) <= 0.3 + 1e-9
+        mem, bs, y = random_state(ctrl, t, rng, su=0.2)
+        u = jstep(runner, mem, bs, jnp.int32(t), jnp.asarray(y))[1]
+        p, m = min(p0, N - t), min(m0, N - t)
+        G, F = loops_GF(Aa, Ba, Ca, p, m)
+        IL = np.eye(m) - np.eye(m, k=-1)
+        Ia = np.eye(m, 1)
+        GL = G @ IL
+        dx = filt(ctrl, mem, bs, t, y)
+        dup = np.asarray(bs.du1)
+        e_p = (r - np.asarray(mem.y)[1:])[t:t + p, 0]
+        H = GL.T @ GL + Wc * IL.T @ IL
+        f = -GL.T @ (e_p - F @ dx + G @ Ia @ dup) - Wc * IL.T @ Ia @ dup
+        um = np.asarray(mem.u)[t:t + m, 0]
+        Acon = np.vstack([np.eye(m), np.eye(m)])
+        lo = np.concatenate([ub[0] - um, np.full(m, Dub[0])])
+        hi = np.concatenate([ub[1] - um, np.full(m, Dub[1])])
+        x = _osqp(H, f, Acon, lo, hi)
+        np.testing.assert_allclose(float(u[0]), um[0] + x[0], atol=1e-6)
+        assert ub[0] - 1e-9 <= float(u[0]) <= ub[1] + 1e-9
