@@ -351,13 +351,11 @@ class ILMPC(eqx.Module):
         rho = _spectral_radius(Aa - Km @ Ca @ Aa)
         if rho >= 1.0:
             raise ValueError(f"K does not stabilise the filter: ρ(A − KCA) = {rho:.4g} ≥ 1")
-        if observer == "ilo":
-            Lm = np.linalg.pinv(Ca) if L is None else as_matrix(L, "L", shape=(nx, ny))
-            if L is None:
-                Lm = Ca.T @ np.linalg.inv(Ca @ Ca.T)
-            rl = _spectral_radius(np.eye(ny) - Ca @ Lm)
-            if rl >= 1.0:
-                raise ValueError(f"ILO gain L must satisfy ρ(I − CL) < 1 (Theorem 4.1), got {rl:.4g}")
+        if observer == "ilo":  # validation and default L = Cᵀ(CCᵀ)⁻¹ from estimation.ILO
+            from .estimation import ILO
+
+            Lm = np.asarray(ILO(Aa, Ba, Ca, Km, L=None if L is None else as_matrix(L, "L"),
+                                Bd=Bda).L, dtype=np.float64)
         else:
             if L is not None:
                 raise ValueError("L is the ILO gain: pass observer='ilo' to use it")
