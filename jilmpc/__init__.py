@@ -59,6 +59,7 @@ from .ilc import (  # noqa: E402,F401
     tao_matrices,
     togai_yamano_law,
 )
+from .ilc import PTPILC, PTPILCState, ptp_ilc, simulate_ilc  # noqa: E402,F401
 # --- plants ---
 from .plants import Disturbance, LinearPlant, LinearPlantState, from_batch  # noqa: E402,F401
 from .plants import (  # noqa: E402,F401
