@@ -216,6 +216,7 @@ class ILMPC(eqx.Module):
         Bd: (n_x, n_d) measured-disturbance input matrix (default: ``model.Bd``); pd:
             disturbance horizon p_d of (2.61)–(2.62); future disturbances are held at d_k(t).
         qp_settings: ``jl.qp.QPSettings`` for the constrained QP.
+        Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
     Shapes: n_x here is the incremental state size n̄_x + n_u.
 
@@ -267,7 +268,7 @@ class ILMPC(eqx.Module):
     def __init__(self, model, reference=None, *, points=None, N=None, p=None, m=None,
                  Q=1.0, R=0.0, S=0.0, P=0.0, W=0.0, E=100.0, u_bounds=None, du_bounds=None,
                  Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", L=None,
-                 Bd=None, pd=1, qp_settings=None):
+                 Bd=None, pd=1, qp_settings=None, Gamma_bar=None):
         Ab, Bb, Cb, Bdb, dt = _model_arrays(model)
         nxb, nu, ny = Ab.shape[0], Bb.shape[1], Cb.shape[0]
         if Bd is not None:
@@ -343,7 +344,7 @@ class ILMPC(eqx.Module):
         if K is None:
             from .estimation import incremental_kalman_gain
 
-            Km = np.asarray(incremental_kalman_gain(model, noise), dtype=np.float64)
+            Km = np.asarray(incremental_kalman_gain(model, noise, Gamma_bar), dtype=np.float64)
         else:
             Km = as_matrix(K, "K")
         if Km.shape != (nx, ny):
