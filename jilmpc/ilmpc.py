@@ -496,6 +496,13 @@ def _hessians(c):
     return _design(c)[0]
 
 
+def _meas(d, n_d, lead=()):
+    """Measured disturbances as (*lead, n_d); a controller without Bd ignores the plant's."""
+    if n_d == 0:
+        return jnp.zeros((*lead, 0))
+    return jnp.asarray(d, float).reshape(*lead, n_d)
+
+
 def _window(a, t, length):
     """Rows t..t+length−1 of a zero-padded copy of a (T, n) → flat (length n,)."""
     pad = jnp.concatenate([a, jnp.zeros((length, a.shape[1]), a.dtype)], axis=0)
@@ -554,7 +561,7 @@ class ILMPCRunner(eqx.Module):
         else:
             xh = jnp.zeros((0, c.n_x))
             v = jnp.zeros((0, c.n_x))
-        return ILMPCMemory(y=jnp.asarray(y0, float), u=u0, d=jnp.asarray(d0, float).reshape(c.N + 1, c.n_d),
+        return ILMPCMemory(y=jnp.asarray(y0, float), u=u0, d=_meas(d0, c.n_d, (c.N + 1,)),
                            qx=jnp.zeros((c.N, c.n_z)), qy=jnp.zeros((c.N, c.n_rows)), xh=xh, v=v)
 
     def begin(self, mem: ILMPCMemory) -> ILMPCBatch:
@@ -588,7 +595,7 @@ class ILMPCRunner(eqx.Module):
         c = self.ctrl
         nu, p0, m0 = c.n_u, c.p, c.m
         y = jnp.asarray(y, float)
-        d = jnp.asarray(d, float).reshape(c.n_d)
+        d = _meas(d, c.n_d)
         bs = eqx.tree_at(lambda b: (b.y, b.d), bs, (bs.y.at[t].set(y), bs.d.at[t].set(d)))
         dx, xh = self._estimate(mem, bs, t, y, d)
         e_prev = c.reference - mem.y[1:]
@@ -664,7 +671,7 @@ class ILMPCRunner(eqx.Module):
         c = self.ctrl
         yN = jnp.asarray(y, float)
         Y = bs.y.at[c.N].set(yN)
-        D = bs.d.at[c.N].set(jnp.asarray(d, float).reshape(c.n_d))
+        D = bs.d.at[c.N].set(_meas(d, c.n_d))
         xh, v = mem.xh, mem.v
         if c.observer == "ilo":
             bs2 = eqx.tree_at(lambda b: (b.y, b.d), bs, (Y, D))

@@ -146,5 +146,5 @@ def test_measured_disturbance_feedforward_helps():
     plant = jl.LinearPlant(sys, N=N, disturbances=(dist,))
     kw = dict(reference=R_REF, p=8, m=3, W=0.1, K=kalman(A, B, C))
     with_ff = jl.simulate(plant, jl.ILMPC(sys, pd=1, **kw), 4, jax.random.key(0))
-    no_ff = jl.simulate(plant, jl.ILMPC(sys, Bd=np.zeros((2, 1)), **kw), 4, jax.random.key(0))
+    no_ff = jl.simulate(plant, jl.ILMPC(jl.StateSpace(A, B, C), **kw), 4, jax.random.key(0))
     assert float(with_ff.error_norm[2]) < 0.8 * float(no_ff.error_norm[2])
