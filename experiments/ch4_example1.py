@@ -59,8 +59,10 @@ def summarise(rec, prefix=""):
               observer="'kalman' (batch-difference filter 2.34) or 'ilo' (4.31)-(4.33)",
               constrained_run="also run with the soft output bounds (4.72) (Fig. 4.4)"),
     thesis=(
-        ThesisValue("max |e| at points converges (Fig. 4.3, log scale)", "→ small",
-                    "error_max_before_disturbance", "thesis gives the figure only"),
+        ThesisValue("max |e| at points converges (Fig. 4.3, log scale)", "figure only",
+                    "error_max_before_disturbance", "limit e* (4.68) in e_star_max"),
+        ThesisValue("iteration 14: disturbance rejected within the iteration (Fig. 4.2)",
+                    "qualitative", "disturbed_max_error_late_points", "max |e| at t ≥ 60"),
     ),
     assumptions=(
         "The disturbance d is a step of size 5 from t = 35 through 1/(5s+1) (ZOH), added "

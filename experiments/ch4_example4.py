@@ -170,11 +170,19 @@ def _register():
         help=dict(model="'thesis' (4.79) or 'linearised' (ours: jacfwd, ZOH, minreal, incremental)",
                   n_batches_unconstrained="iterations without T ≤ 311.15 K (Fig. 4.11; 0 skips)"),
         thesis=(
-            ThesisValue("terminal yield, iteration 1 (mol)", "38.366", "constrained.terminal_yield.0"),
-            ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2"),
+            ThesisValue("terminal yield, iteration 1 (mol)", "38.366", "constrained.terminal_yield.0",
+                        "ours ≈ 38.00 (thesis model, Kalman)"),
+            ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2",
+                        "ours ≈ 38.15: Q_feed already at its 1.5 L/min bound"),
             ThesisValue("terminal yield, iteration 50 (mol)", "42.000", "constrained.terminal_yield.49",
-                        "unreachable in (4.78) as printed: see upper_bound_yield"),
-            ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall"),
+                        "unreachable in (4.78) as printed: no input within (4.80) holding T at the "
+                        "points gives more than ≈ 38.3 mol (upper_bound_yield)"),
+            ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall",
+                        "ours ≈ 308.4 K: heating does not raise the yield of our reactor, so the "
+                        "controller never approaches the bound"),
+            ThesisValue("eigenvalues of the core of (4.79)", "0.846, 0.973, 1.000",
+                        "linearisation.eig_linearised", "ours 0.936, 0.963, 1 (C_B dilution and "
+                        "jacket time constants at x_s)"),
         ),
         assumptions=(
             "Deviation variables: the controller's u is [Q_feed, T_j] − u_s, u_s = [0, 298.15], and "
