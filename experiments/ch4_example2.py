@@ -66,10 +66,10 @@ def run(out_dir, **cfg):
         fig = "4_5" if R == 0 else "4_6"
         plotting.save(plotting.batch_lines(t, np.asarray(rec.y)[:, :, 0], show, points=pts,
                                            title=f"Fig. {fig.replace('_', '.')}: output, R = {R:g}"),
-                      out_dir / f"fig{fig}_output_R{R:g}")
+                      out_dir / f"fig{fig}_output_R{R:g}".replace(".", "p"))
         plotting.save(plotting.batch_lines(t[:-1], U, show, ylabel="u", step=True,
                                            title=f"Fig. {fig.replace('_', '.')}: input, R = {R:g}"),
-                      out_dir / f"fig{fig}_input_R{R:g}")
+                      out_dir / f"fig{fig}_input_R{R:g}".replace(".", "p"))
     plotting.save(plotting.error_norms({k: np.array(v["error_max"]) for k, v in runs.items()},
                                        ylabel="max |e_k| at points", title="Example 2 convergence"),
                   out_dir / "convergence")
