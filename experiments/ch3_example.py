@@ -31,22 +31,22 @@ def reference(N: int, size: float = 5.0, tau: float = 10.0) -> np.ndarray:
     return (size * (1.0 - (1.0 + t / tau) * np.exp(-t / tau)))[:, None]
 
 
-def linearised_estar(ctrl, plant, u):
-    """e* of (3.26) with the plant linearised about the input u (N, 1)."""
-    key = jax.random.key(0)
+@eqx.filter_jit
+def _response_and_jacobian(plant, u):
+    """y(1..N) of the plant under u (N,) and its Jacobian dy/du (reverse mode through diffrax)."""
 
     def y_of(uu):
-        return run_open_loop(plant, uu.reshape(-1, 1), key, jnp.int32(1))[1][1:, 0]
+        return run_open_loop(plant, uu.reshape(-1, 1), jax.random.key(0), jnp.int32(1))[1][1:, 0]
 
-    y0 = y_of(u.reshape(-1))
-    J = np.asarray(jax.jit(jax.jacrev(y_of))(u.reshape(-1)))
+    return y_of(u), jax.jacrev(y_of)(u)
+
+
+def linearised_estar(ctrl, plant, u):
+    """e* of (3.26) with the plant linearised about the input u (N, 1)."""
+    y0, J = _response_and_jacobian(plant, jnp.asarray(u).reshape(-1))
+    J = np.asarray(J)
     free = np.asarray(y0) - J @ np.asarray(u).reshape(-1)
-    orig = analysis._plant_lifted_np
-    analysis._plant_lifted_np = lambda p, N: J  # noqa: E731  (local substitution of G_p I_L)
-    try:
-        return analysis.ilmpc_converged_error(ctrl, None, free=free[:, None])
-    finally:
-        analysis._plant_lifted_np = orig
+    return analysis.ilmpc_converged_error(ctrl, J, free=free[:, None])
 
 
 @register(

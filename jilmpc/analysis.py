@@ -143,9 +143,12 @@ def hoilc_companion(T_s, Lambdas, Gammas) -> jax.Array:
 
 
 def _plant_lifted_np(plant_sys, N):
-    """Lifted original-input plant matrix (N n_y, N n_u): y = G_p u (zero initial state)."""
+    """Lifted original-input plant matrix (N n_y, N n_u): y = G_p u (zero initial state).
+    ``plant_sys`` may also be that matrix itself (e.g. a linearisation of a nonlinear plant)."""
     from .lifted import lifted as _lifted
 
+    if isinstance(plant_sys, (np.ndarray, jax.Array)) and np.ndim(plant_sys) == 2:
+        return np.asarray(plant_sys, dtype=float)
     if hasattr(plant_sys, "A") and hasattr(plant_sys, "B") and hasattr(plant_sys, "C"):
         from .systems import StateSpace
 
@@ -169,7 +172,8 @@ def ilmpc_batch_map(ctrl, plant) -> np.ndarray:
         ctrl: ``jl.ILMPC`` with observer "kalman", no constraints and R = S = 0 (the law
             must depend on the previous batch only through e_{k−1}: Ch. 2's weights Q, W,
             plus P on Δu).
-        plant: ``jl.StateSpace`` (or anything with A, B, C) of the true plant.
+        plant: ``jl.StateSpace`` (or anything with A, B, C) of the true plant, or its
+            lifted matrix (N n_y, N n_u).
 
     Returns:
         Φ (N n_y, N n_y) as NumPy.
@@ -233,6 +237,8 @@ def ilmpc_converged_error(ctrl, plant, r=None, *, free=None) -> np.ndarray:
     G the model's incremental lifted matrix (N, N), G_p I_L the plant's lifted matrix.
     Q is masked to the reference points for a PTP controller. ``free`` (N, n_y) is the
     plant's zero-input output y_free(1..N) (initial state, repetitive disturbance).
+    ``plant`` is a ``jl.StateSpace`` or the plant's lifted matrix G_p I_L (N n_y, N n_u)
+    (e.g. the Jacobian of a nonlinear plant's batch response).
 
     Returns:
         e* (N, n_y) (NumPy); converged error for t = 1..N.
