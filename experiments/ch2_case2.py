@@ -28,9 +28,10 @@ MODEL_NUM = [[[2.3], [1.7]], [[1.7], [2.8]]]
 MODEL_DEN = [[[300.0, 35.0, 1.0], [110.0, 21.0, 1.0]], [[225.0, 30.0, 1.0], [117.0, 22.0, 1.0]]]
 
 
-def reference(N: int) -> np.ndarray:
-    """Assumed reference (N, 2): set-points 1 and 0.5 from t = 1 (a step at t = 0)."""
-    return np.tile(np.array([1.0, 0.5]), (N, 1))
+def reference(N: int, tau: float = 3.0) -> np.ndarray:
+    """Assumed reference (N, 2): set-points 1 and 0.5 approached as 1 − e^{−t/τ}, τ = 3, t = 1..N."""
+    t = np.arange(1, N + 1, dtype=float)[:, None]
+    return np.array([[1.0, 0.5]]) * (1.0 - np.exp(-t / tau))
 
 
 @register(
@@ -45,8 +46,8 @@ def reference(N: int) -> np.ndarray:
           "d_size": "disturbance step size", "t_dist": "disturbance start sample",
           "batch_dist": "batch with the disturbance", "seed": "PRNG seed", "figures": "write PNGs"},
     assumptions=(
-        "Reference not given: set-points y1 = 1, y2 = 0.5 from t = 1 (the input bounds then "
-        "bind early in the batch, as Fig. 2.7 describes).",
+        "Reference not given: set-points y1 = 1, y2 = 0.5 approached fast, r(t) = sp·(1 − e^{−t/3}) "
+        "(the input-movement bounds then bind early in the batch, as Fig. 2.7 describes).",
         "Disturbance of Fig. 2.6 not given: a unit step at t = 30 in batch 11, through "
         "3/(200s²+30s+1), added to both outputs.",
         "The plant is noise-free (the covariances of (2.71) design the Kalman filter).",
