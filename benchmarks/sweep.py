@@ -126,7 +126,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines):
         t0 = time.perf_counter()
         call()
         first = time.perf_counter() - t0
-        warm = _median_time(call, repeats)
+        warm = _median_time(call, repeats if n < 256 else 1)
         rows.append((n, n * K / warm, first - warm))
 
     # tuning gradient vs forward (8 realisations)
@@ -173,16 +173,15 @@ def main(argv=None):
     lines = [f"# benchmarks/sweep.py{' --quick' if args.quick else ''}",
              f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
              f"jax {jax.__version__} on {dev[0].platform} × {len(dev)} ({dev[0].device_kind})",
-             "batch sims/s = realisations × batches / wall time (median); compile = first call "
-             "− warm call"]
+             "batch sims/s = realisations × batches / wall time (median of warm calls; one warm "
+             "call from 256 realisations on); compile = first call − warm call"]
     cases = {"ch2-case2": ch2_case2, "ch4-example1": ch4_example1}
     for name, build in cases.items():
         if args.only and name not in args.only:
             continue
         bench(name, build, sizes, K, ref_real, repeats, lines)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(args.out).write_text(text)
+        Path(args.out).write_text("\n".join(lines) + "\n")  # partial results survive
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":
