@@ -35,34 +35,39 @@ def _limit(v):
 
 
 def ruiz(H, A, iters):
+    H, A = lax.stop_gradient(H), lax.stop_gradient(A)
+    return _ruiz(H, A, iters)
+
+
+def _ruiz(H, A, iters):
     """OSQP's modified Ruiz equilibration of [[H, Aᵀ], [A, 0]] plus cost scaling.
 
     Returns (D, E, c, P̄ = c·DHD, Ā = EAD). Depends on H and A only.
     """
     n, m = H.shape[0], A.shape[0]
-    D = jnp.ones(n, H.dtype)
-    E = jnp.ones(m, H.dtype)
-    c = jnp.asarray(1.0, H.dtype)
-    P, As = H, A
-    for _ in range(iters):
+
+    def body(_, st):
+        D, E, c, P, As = st
         colP = jnp.max(jnp.abs(P), axis=0)
         colA = jnp.max(jnp.abs(As), axis=0, initial=0.0)
         d = 1.0 / jnp.sqrt(_limit(jnp.maximum(colP, colA)))
         e = 1.0 / jnp.sqrt(_limit(jnp.max(jnp.abs(As), axis=1, initial=0.0)))
         P = P * d[:, None] * d[None, :]
         As = As * e[:, None] * d[None, :]
-        D, E = D * d, E * e
-        mean_col = jnp.mean(jnp.max(jnp.abs(P), axis=0))
-        gamma = 1.0 / _limit(mean_col)
-        P = P * gamma
-        c = c * gamma
+        gamma = 1.0 / _limit(jnp.mean(jnp.max(jnp.abs(P), axis=0)))
+        return D * d, E * e, c * gamma, P * gamma, As
+
+    st = (jnp.ones(n, H.dtype), jnp.ones(m, H.dtype), jnp.asarray(1.0, H.dtype), H, A)
+    D, E, c, P, As = lax.fori_loop(0, iters, body, st)
     return D, E, c, P, As
 
 
 def prepare_admm(H, A, soft, settings):
     """Scale, then factorise the ADMM matrix for every rung of the ρ ladder."""
     n = H.shape[0]
-    D, E, c, P, As = ruiz(H, A, settings.scaling)
+    D, E, c, _, _ = ruiz(H, A, settings.scaling)
+    P = c * (H * D[:, None] * D[None, :])       # differentiable in H, A (unrolled mode)
+    As = A * E[:, None] * D[None, :]
     ws = c * soft / (E * E)
     K = settings.n_rho
     ks = jnp.arange(K, dtype=H.dtype) - (K // 2)
@@ -134,6 +139,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
     """Solve with a :class:`~jilmpc.qp.types.Prepared` (ADMM kind). Returns a dict."""
     s = pp.settings
     D, E, c, P, As, ws = pp.D, pp.E, pp.c, pp.P, pp.As, pp.ws
+    D, E, c, ws = (lax.stop_gradient(v) for v in (D, E, c, ws))   # solution is scale-free
     q = c * D * f
     l, u = E * lo, E * hi
     e = jnp.where(jnp.isfinite(ws), 1.0 / ws, 0.0)
@@ -162,18 +168,6 @@ def admm_solve(pp, f, lo, hi, x0, y0):
     def do_polish(x, y, fixed=False):
         xp, yp, _ = kkt.polish(P, q, As, l, u, e, x, y, settings=s)
         return xp, yp
-
-    if s.unroll:
-        def body(_, st):
-            return step(mid, *st)
-        x, z, y = lax.fori_loop(0, s.max_iter, body, (x, z, y))
-        if s.polish:
-            x, y = do_polish(x, y, True)
-        res = full_res(x, y)
-        status = jnp.where(kkt.kkt_ok(res, s.eps_abs, s.eps_rel), SOLVED, MAX_ITER)
-        xo, yo = unscale(x, y)
-        return dict(x=xo, y=yo, status=status.astype(jnp.int32),
-                    iterations=jnp.asarray(s.max_iter, jnp.int32), res=res)
 
     n_blocks = max(1, -(-s.max_iter // s.check_every))
 
@@ -208,6 +202,21 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         return dict(st, x=x, z=z, y=y, dx=dx, dy=dy, rung=k_new, blocks=st["blocks"] + 1,
                     stop=conv | pinf | dinf | ~finite, conv=conv, infeas=infeas.astype(jnp.int32))
 
+    if s.unroll:
+        st = dict(x=x, z=z, y=y, dx=jnp.zeros_like(x), dy=jnp.zeros_like(y),
+                  rung=jnp.asarray(mid, jnp.int32), blocks=jnp.asarray(0, jnp.int32),
+                  stop=jnp.asarray(False), conv=jnp.asarray(False),
+                  infeas=jnp.asarray(-1, jnp.int32), tol=jnp.asarray(0.0, f.dtype))
+        st = lax.fori_loop(0, n_blocks, lambda _, st: inner_body(st), st)
+        x, y = st["x"], st["y"]
+        if s.polish:
+            x, y = do_polish(x, y)
+        res = full_res(x, y)
+        status = jnp.where(kkt.kkt_ok(res, s.eps_abs, s.eps_rel), SOLVED, MAX_ITER)
+        xo, yo = unscale(x, y)
+        return dict(x=xo, y=yo, status=status.astype(jnp.int32),
+                    iterations=jnp.asarray(n_blocks * s.check_every, jnp.int32), res=res)
+
     def outer_cond(st):
         return (~st["done"]) & (st["round"] < s.polish_rounds) & (st["blocks"] < n_blocks)
 
@@ -226,18 +235,24 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         best_m = jnp.where(take, m_a, best_m)
         ok = ok_a
         if s.polish:
-            xp, yp = do_polish(st["x"], st["y"])
-            res_p = full_res(xp, yp)
-            ok_p = kkt.kkt_ok(res_p, s.eps_abs, s.eps_rel)
-            need = ~ok_p & ~infeasible & (st["round"] == 0) & (s.ipm_iter > 0)
-            xi, yi = ipm(P, q, As, l, u, ws, st["x"], max_iter=s.ipm_iter, active=need)
-            xq, yq = do_polish(xi, yi)
-            res_q = full_res(xq, yq)
-            ok_q = kkt.kkt_ok(res_q, s.eps_abs, s.eps_rel) & need
-            xp = jnp.where(ok_p, xp, jnp.where(ok_q, xq, xp))
-            yp = jnp.where(ok_p, yp, jnp.where(ok_q, yq, yp))
-            res_p = jax.tree.map(lambda a_, b_: jnp.where(ok_p | ~ok_q, a_, b_), res_p, res_q)
-            ok_p = ok_p | ok_q
+            use_ipm = ~infeasible & (st["round"] == 0) & (s.ipm_iter > 0)
+
+            def stage_body(c):
+                k = c[0]
+                # stage 0 polishes ADMM's point; stage 1 runs the IPM first
+                xi, yi = ipm(P, q, As, l, u, ws, st["x"], max_iter=s.ipm_iter, active=k == 1)
+                xs_ = jnp.where(k == 1, xi, st["x"])
+                ys_ = jnp.where(k == 1, yi, st["y"])
+                xp, yp = do_polish(xs_, ys_)
+                res_p = full_res(xp, yp)
+                return k + 1, xp, yp, res_p, kkt.kkt_ok(res_p, s.eps_abs, s.eps_rel), xs_, ys_
+
+            def stage_cond(c):
+                return (c[0] == 0) | ((c[0] == 1) & ~c[4] & use_ipm)
+
+            c0 = (jnp.asarray(0, jnp.int32), st["x"], st["y"], res_a, jnp.asarray(False),
+                  st["x"], st["y"])
+            _, xp, yp, res_p, ok_p, _, _ = lax.while_loop(stage_cond, stage_body, c0)
             m_p = merit(res_p)
             take = (m_p < best_m) | ok_p
             best_x = jnp.where(take, xp, best_x)

@@ -116,15 +116,19 @@ def box_solve(pp, f, lo, hi, x0, y0):
         ok = kkt.kkt_ok(res, s.eps_abs, s.eps_rel)
         bx, by = x, y
         if s.polish:
-            xp, yp = do_polish(x)
-            ok_p = kkt.kkt_ok(full_res(xp, yp), s.eps_abs, s.eps_rel)
-            need = ~ok_p & (st["round"] == 0) & (s.ipm_iter > 0)
-            xi, yi = ipm(P, q, eye, l, u, ws, x, max_iter=s.ipm_iter, active=need)
-            xq, yq = do_polish(xi, yi)
-            ok_q = kkt.kkt_ok(full_res(xq, yq), s.eps_abs, s.eps_rel) & need
-            xp = jnp.where(ok_p, xp, jnp.where(ok_q, xq, xp))
-            yp = jnp.where(ok_p, yp, jnp.where(ok_q, yq, yp))
-            ok_p = ok_p | ok_q
+            use_ipm = (st["round"] == 0) & (s.ipm_iter > 0)
+
+            def stage_body(c):
+                k = c[0]
+                xi, yi = ipm(P, q, eye, l, u, ws, x, max_iter=s.ipm_iter, active=k == 1)
+                xp, yp = do_polish(jnp.where(k == 1, xi, x), jnp.where(k == 1, yi, y))
+                return k + 1, xp, yp, kkt.kkt_ok(full_res(xp, yp), s.eps_abs, s.eps_rel)
+
+            def stage_cond(c):
+                return (c[0] == 0) | ((c[0] == 1) & ~c[3] & use_ipm)
+
+            c0 = (jnp.asarray(0, jnp.int32), x, y, jnp.asarray(False))
+            _, xp, yp, ok_p = lax.while_loop(stage_cond, stage_body, c0)
             bx = jnp.where(ok_p | ~ok, xp, x)
             by = jnp.where(ok_p | ~ok, yp, y)
             ok = ok | ok_p

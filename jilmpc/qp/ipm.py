@@ -19,7 +19,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-_DELTA_EQ = 1e-10
+from . import kkt
+
+_DELTA_EQ = 1e-10   # equality rows: penalty 1/δ
+DEBUG = False
 
 
 def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
@@ -59,6 +62,9 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
         bt = jnp.where(soft, b * ws / (Sig + ws), b)
         rhs = -q - A.T @ (bt - wt * v)
         xn = jax.scipy.linalg.cho_solve((L, True), rhs)
+        for _ in range(2):   # refine against the unformed operator P + AᵀΣ̃A
+            r = rhs - (P @ xn + A.T @ (wt * (A @ xn)))
+            xn = xn + jax.scipy.linalg.cho_solve((L, True), r)
         yn = wt * (A @ xn - v) + bt
         dv_soft = jnp.where(Sig > 0, (yn - b) / jnp.where(Sig > 0, Sig, 1.0), A @ xn - v)
         dv = jnp.where(eq, 0.0, jnp.where(soft, dv_soft, A @ xn - v))
@@ -76,7 +82,7 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
         return a
 
     def body(st):
-        x, v, sl, su, zl, zu, y, k, _ = st
+        x, v, sl, su, zl, zu, y, k = st[:8]
         Sig = jnp.where(fl, zl / sl, 0.0) + jnp.where(fu, zu / su, 0.0)
         Sig = jnp.where(eq, 1.0 / _DELTA_EQ, Sig)
         wt = jnp.where(soft, ws * Sig / (ws + Sig), Sig)
@@ -84,13 +90,20 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
         L = jnp.linalg.cholesky(M)
         mu = mu_of(sl, su, zl, zu)
         zero = jnp.zeros_like(v)
-        dx, dv, dzl, dzu, _ = direction(L, x, v, sl, su, zl, zu, Sig, wt, zero, zero)
-        a_aff = jnp.minimum(1.0, step_len(sl, su, zl, zu, dv, dzl, dzu))
-        mu_aff = mu_of(sl + a_aff * dv, su - a_aff * dv, zl + a_aff * dzl, zu + a_aff * dzu)
-        sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
-        rl = sigma * mu - dv * dzl
-        ru = sigma * mu + dv * dzu
-        dx, dv, dzl, dzu, yn = direction(L, x, v, sl, su, zl, zu, Sig, wt, rl, ru)
+
+        def pc(j, c):
+            # j = 0: affine predictor (σ = 0); j = 1: Mehrotra corrector
+            rl, ru, _, _, _, _, _ = c
+            dx, dv, dzl, dzu, yn = direction(L, x, v, sl, su, zl, zu, Sig, wt, rl, ru)
+            a_aff = jnp.minimum(1.0, step_len(sl, su, zl, zu, dv, dzl, dzu))
+            mu_aff = mu_of(sl + a_aff * dv, su - a_aff * dv, zl + a_aff * dzl, zu + a_aff * dzu)
+            sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
+            rl = jnp.where(j == 0, sigma * mu - dv * dzl, rl)
+            ru = jnp.where(j == 0, sigma * mu + dv * dzu, ru)
+            return rl, ru, dx, dv, dzl, dzu, yn
+
+        c0 = (zero, zero, jnp.zeros_like(x), zero, zero, zero, zero)
+        _, _, dx, dv, dzl, dzu, yn = lax.fori_loop(0, 2, pc, c0)
         a = jnp.minimum(1.0, 0.99 * step_len(sl, su, zl, zu, dv, dzl, dzu))
         ok = jnp.all(jnp.isfinite(dx)) & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(a)
         a = jnp.where(ok, a, 0.0)
@@ -102,11 +115,20 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
         zu = zu + a * jnp.where(ok, dzu, 0.0)
         y = jnp.where(ok, y + a * (yn - y), y)
         mu = mu_of(sl, su, zl, zu)
-        pres = jnp.max(jnp.where(soft | eq, 0.0, jnp.abs(A @ x - v)), initial=0.0)
-        done = ((mu <= 1e-11 * scale) & (pres <= 1e-10 * scale)) | ~ok
-        return x, v, sl, su, zl, zu, y, k + 1, done
+        pr, du, co, _, _ = kkt.residuals(P, q, A, lo, hi, w, x, y)
+        merit = jnp.maximum(jnp.maximum(pr, du), co) + mu
+        merit = jnp.where(jnp.isfinite(merit), merit, jnp.inf)
+        better = merit < st[10]
+        bx = jnp.where(better, x, st[9][0])
+        by = jnp.where(better, y, st[9][1])
+        done = (mu <= 1e-14 * scale) | ~ok
+        if DEBUG:
+            jax.debug.print('k={k} mu={mu} a={a} merit={me} pr={pr} du={du} co={co}', k=k, mu=mu, a=a, me=merit, pr=pr, du=du, co=co)
+        return (x, v, sl, su, zl, zu, y, k + 1, done, (bx, by),
+                jnp.where(better, merit, st[10]))
 
     y = jnp.zeros_like(v)
-    st = (x, v, sl, su, zl, zu, y, jnp.asarray(0, jnp.int32), ~active)
+    st = (x, v, sl, su, zl, zu, y, jnp.asarray(0, jnp.int32), ~active, (x, y),
+          jnp.asarray(jnp.inf, P.dtype))
     st = lax.while_loop(lambda s: (~s[8]) & (s[7] < max_iter), body, st)
-    return st[0], st[6]
+    return st[9]

@@ -40,7 +40,7 @@ class QPSettings(eqx.Module):
             no custom VJP) instead of the implicit-function VJP; for checking only.
     """
 
-    max_iter: int = eqx.field(static=True, default=4000)
+    max_iter: int = eqx.field(static=True, default=10000)
     check_every: int = eqx.field(static=True, default=10)
     eps_abs: float = eqx.field(static=True, default=1e-9)
     eps_rel: float = eqx.field(static=True, default=1e-9)

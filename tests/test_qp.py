@@ -1,0 +1,354 @@
+"""Tests of jilmpc.qp against independent solvers (quadprog, OSQP), finite differences,
+an unrolled fixed-iteration mode, and explicit Python loops.
+
+Tolerances: x to relative 1e-7 of the reference (its own accuracy is ~1e-9 on these
+problems) and KKT residuals ≤ 1e-8 (relative to the data scale); gradients to 1e-5
+relative against central differences (step 1e-6, truncation error ~1e-10).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import osqp
+import pytest
+import quadprog
+import scipy.sparse as sp
+
+from jilmpc import qp
+
+# ---------------------------------------------------------------- problem generators
+
+
+def random_qp(rng, n, m, cond=None, scale=None):
+    """Feasible strictly convex QP with mixed rows (eq, two-sided, one-sided, inactive)."""
+    cond = 10 ** rng.uniform(0, 6) if cond is None else cond
+    scale = 10 ** rng.uniform(-1, 1) if scale is None else scale
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    ev = np.logspace(0, -np.log10(cond), n) * scale
+    H = (Q * ev) @ Q.T
+    H = 0.5 * (H + H.T)
+    A = rng.standard_normal((m, n))
+    xf = rng.standard_normal(n)
+    Ax = A @ xf
+    kind = rng.integers(0, 5, m)          # 0 eq, 1 two-sided, 2 upper, 3 lower, 4 inactive
+    n_eq = 0
+    for i in range(m):                    # at most n//2 equalities (independent rows)
+        if kind[i] == 0:
+            n_eq += 1
+            if n_eq > n // 2:
+                kind[i] = 1
+    lo = Ax - rng.uniform(0.0, 1.0, m)
+    hi = Ax + rng.uniform(0.0, 1.0, m)
+    lo = np.where(kind == 0, Ax, lo)
+    hi = np.where(kind == 0, Ax, hi)
+    lo = np.where((kind == 2) | (kind == 4), -np.inf, lo)
+    hi = np.where((kind == 3) | (kind == 4), np.inf, hi)
+    f = rng.standard_normal(n) * 3.0 * scale
+    return H, f, A, lo, hi
+
+
+def quadprog_ref(H, f, A, lo, hi):
+    """Goldfarb–Idnani active-set reference (exact for strictly convex problems)."""
+    eq = np.isfinite(lo) & np.isfinite(hi) & (lo == hi)
+    up = np.isfinite(hi) & ~eq
+    low = np.isfinite(lo) & ~eq
+    C = np.concatenate([A[eq], -A[up], A[low]], axis=0)
+    b = np.concatenate([lo[eq], -hi[up], lo[low]])
+    if C.shape[0] == 0:
+        return np.linalg.solve(H, -f)
+    x = quadprog.solve_qp(H, -f, C.T, b, int(eq.sum()))[0]
+    return x
+
+
+def osqp_ref(H, f, A, lo, hi):
+    s = osqp.OSQP()
+    s.setup(sp.csc_matrix(np.triu(H)), f, sp.csc_matrix(A), lo, hi, eps_abs=1e-10,
+            eps_rel=1e-10, polish=True, verbose=False, max_iter=200000)
+    return s.solve().x
+
+
+def pad(H, f, A, lo, hi, n_pad, m_pad):
+    n, m = H.shape[0], A.shape[0]
+    Hp = np.eye(n_pad)
+    Hp[:n, :n] = H
+    fp = np.zeros(n_pad)
+    fp[:n] = f
+    Ap = np.zeros((m_pad, n_pad))
+    Ap[:m, :n] = A
+    lop = np.full(m_pad, -np.inf)
+    hip = np.full(m_pad, np.inf)
+    lop[:m], hip[:m] = lo, hi
+    return Hp, fp, Ap, lop, hip
+
+
+@jax.jit
+def _batch_solve(H, f, A, lo, hi):
+    return jax.vmap(qp.solve_prepared)(jax.vmap(qp.prepare)(H, A), f, lo, hi)
+
+
+def _kkt(H, f, A, lo, hi, x, y):
+    """Relative KKT residuals in NumPy (independent of the solver's own check)."""
+    Ax = A @ x
+    prim = np.max(np.maximum(np.maximum(Ax - hi, lo - Ax), 0.0), initial=0.0)
+    dual = np.max(np.abs(H @ x + f + A.T @ y))
+    yp, yn = np.maximum(y, 0.0), np.minimum(y, 0.0)
+    with np.errstate(invalid="ignore"):
+        comp = np.max(np.where(yp > 0, yp * (hi - Ax), 0.0) - np.where(yn < 0, yn * (Ax - lo), 0.0),
+                      initial=0.0)
+    ps = max(1.0, np.max(np.abs(Ax), initial=0.0))
+    ds = max(1.0, np.max(np.abs(H @ x)), np.max(np.abs(f)))
+    return prim / ps, dual / ds, comp / (ps * ds)
+
+
+# ---------------------------------------------------------------- accuracy
+
+
+def test_accuracy_300_random_problems():
+    """300 problems, n in 1..120, m up to 6n, cond up to 1e6: x vs quadprog to 1e-7."""
+    rng = np.random.default_rng(42)
+    classes = [((1, 40), 40, 240, 280), ((41, 120), 120, 720, 20)]
+    worst_err, worst_kkt, count, unsolved = 0.0, 0.0, 0, []
+    for (n_lo, n_hi), n_pad, m_pad, k in classes:
+        probs, refs, sizes = [], [], []
+        for j in range(k):
+            n = n_hi if j == 0 else int(rng.integers(n_lo, n_hi + 1))
+            m = int(rng.integers(0, 6 * n + 1)) if j else 6 * n
+            cond = 1e6 if j == 1 else None
+            prob = random_qp(rng, n, m, cond=cond)
+            refs.append(quadprog_ref(*prob))
+            probs.append(pad(*prob, n_pad, m_pad))
+            sizes.append((n, m, prob))
+        stacked = [jnp.asarray(np.stack(z)) for z in zip(*probs, strict=True)]
+        sol = _batch_solve(*stacked)
+        status = np.asarray(sol.status)
+        assert np.all((status == qp.SOLVED) | (status == qp.MAX_ITER))
+        for j, (n, m, prob) in enumerate(sizes):
+            x = np.asarray(sol.x[j, :n])
+            y = np.asarray(sol.y[j, :m])
+            err = np.max(np.abs(x - refs[j]), initial=0.0) / max(1.0, np.max(np.abs(refs[j])))
+            if status[j] != qp.SOLVED:   # flagged, and still close
+                unsolved.append((n, m, err))
+                assert err <= 1e-3
+                continue
+            worst_err = max(worst_err, err)
+            worst_kkt = max(worst_kkt, *_kkt(*prob, x, y))
+            count += 1
+    print(f"solved {count}/300, worst rel. error {worst_err:.2e}, worst KKT {worst_kkt:.2e}, "
+          f"unsolved (n, m, err): {unsolved}")
+    # Known limit: a near-degenerate problem (an inactive row at distance 1e-5 of its bound,
+    # 53 equalities, n = 107) can stop at MAX_ITER; allow at most one such of 300.
+    assert count >= 299
+    assert worst_err <= 1e-7, worst_err
+    assert worst_kkt <= 1e-8, worst_kkt
+
+
+def test_matches_osqp_reference_and_box_path():
+    rng = np.random.default_rng(1)
+    for n, m in [(12, 40)]:
+        prob = random_qp(rng, n, m, cond=1e4)
+        sol = qp.solve(*prob)
+        xr = osqp_ref(*prob)
+        assert int(sol.status) == qp.SOLVED
+        np.testing.assert_allclose(sol.x, xr, rtol=0, atol=1e-7 * max(1, np.max(np.abs(xr))))
+    # box-only: A=None and A=I take the FISTA path; compare with quadprog
+    for n in (1, 12):
+        H, f, _, _, _ = random_qp(rng, n, 0, cond=1e3)
+        lo = -rng.uniform(0, 1, n)
+        hi = rng.uniform(0, 1, n)
+        lo[0] = -np.inf
+        xr = quadprog_ref(H, f, np.eye(n), lo, hi)
+        for A in (None, np.eye(n)):
+            sol = qp.solve(H, f, A, lo, hi)
+            assert int(sol.status) == qp.SOLVED
+            np.testing.assert_allclose(sol.x, xr, rtol=0, atol=1e-8 * max(1, np.max(np.abs(xr))))
+            assert sol.y.shape == (n,)
+            assert float(sol.dual_residual) <= 1e-8 * max(1, np.max(np.abs(f)))
+
+
+def test_soft_rows_equal_explicit_slack():
+    """Soft rows (penalty ½w·dist²) equal the slack form min ½xᵀHx+fᵀx+½w s², lo−s ≤ Ax ≤ hi+s."""
+    rng = np.random.default_rng(3)
+    n, m = 8, 12
+    H, f, A, lo, hi = random_qp(rng, n, m, cond=100.0)
+    f = f * 20.0                           # push the solution against the soft rows
+    soft = np.full(m, np.inf)
+    soft[:5] = [0.5, 2.0, 10.0, 1.0, 3.0]
+    lo[:5] = np.where(np.isfinite(lo[:5]), lo[:5], -1.0)
+    hi[:5] = np.where(np.isfinite(hi[:5]), hi[:5], 1.0)
+    hi[:5] = np.maximum(hi[:5], lo[:5])
+    sol = qp.solve(H, f, A, lo, hi, soft=soft)
+    assert int(sol.status) == qp.SOLVED
+    k = 5                                  # explicit slacks s_i ≥ 0 for the soft rows
+    Hs = np.zeros((n + k, n + k))
+    Hs[:n, :n] = H
+    Hs[n:, n:] = np.diag(soft[:5])
+    fs = np.concatenate([f, np.zeros(k)])
+    S = np.zeros((m, k))
+    S[np.arange(5), np.arange(5)] = 1.0
+    As = np.block([[A, np.zeros((m, k))], [A[:5], -S[:5]], [np.zeros((k, n)), np.eye(k)]])
+    As[:5, n:] = -S[:5]                   # lo - s ≤ Ax for soft rows: Ax + s ≥ lo
+    A_lo = np.concatenate([A[:5], np.eye(k)], axis=1)   # Ax + s ≥ lo
+    A_hi = np.concatenate([A[:5], -np.eye(k)], axis=1)  # Ax - s ≤ hi
+    Ah = np.concatenate([A[5:], np.zeros((m - 5, k))], axis=1)
+    Aall = np.concatenate([Ah, A_lo, A_hi, np.concatenate([np.zeros((k, n)), np.eye(k)], 1)])
+    lall = np.concatenate([lo[5:], lo[:5], np.full(k, -np.inf), np.zeros(k)])
+    hall = np.concatenate([hi[5:], np.full(k, np.inf), hi[:5], np.full(k, np.inf)])
+    xr = osqp_ref(Hs, fs, Aall, lall, hall)[:n]
+    xq = quadprog_ref(Hs + 1e-14 * np.eye(n + k), fs, Aall, lall, hall)[:n]
+    np.testing.assert_allclose(xq, xr, atol=1e-6)
+    np.testing.assert_allclose(sol.x, xq, rtol=0, atol=1e-7 * max(1, np.max(np.abs(xq))))
+    viol = np.maximum(np.maximum(A[:5] @ xq - hi[:5], lo[:5] - A[:5] @ xq), 0)
+    assert np.max(viol) > 1e-3                                  # soft rows are really used
+    y_expect = soft[:5] * (A[:5] @ np.asarray(sol.x) - np.clip(A[:5] @ np.asarray(sol.x),
+                                                                lo[:5], hi[:5]))
+    np.testing.assert_allclose(sol.y[:5], y_expect, atol=1e-7 * max(1, np.max(np.abs(y_expect))))
+
+
+# ---------------------------------------------------------------- status and errors
+
+
+def _finite(sol):
+    return bool(np.all(np.isfinite(sol.x)) and np.all(np.isfinite(sol.y)))
+
+
+def test_status_infeasible_unbounded_max_iter():
+    H = np.eye(2)
+    f = np.array([1.0, -1.0])
+    A = np.array([[1.0, 1.0], [1.0, 1.0], [1.0, 0.0]])
+    sol = qp.solve(H, f, A, np.array([1.0, -np.inf, -1.0]), np.array([np.inf, 0.0, 1.0]))
+    assert int(sol.status) == qp.PRIMAL_INFEASIBLE and _finite(sol)
+    # unbounded: H PSD, f pushes x0 → -inf along a free direction
+    Hs = np.diag([1.0, 0.0])
+    sol = qp.solve(Hs, np.array([0.0, 1.0]), np.array([[1.0, 0.0]]), np.array([-1.0]),
+                   np.array([1.0]))
+    assert int(sol.status) == qp.DUAL_INFEASIBLE and _finite(sol)
+    rng = np.random.default_rng(5)
+    prob = random_qp(rng, 12, 40, cond=1e5)
+    sol = qp.solve(*prob, settings=qp.QPSettings(max_iter=10, polish=False))
+    assert int(sol.status) == qp.MAX_ITER and _finite(sol)
+    assert int(sol.iterations) == 10
+
+
+def test_bad_arguments_raise_before_tracing():
+    H = np.eye(2)
+    f = np.zeros(2)
+    A = np.ones((1, 2))
+    with pytest.raises(ValueError, match="symmetric"):
+        qp.solve(np.array([[1.0, 2.0], [0.0, 1.0]]), f, A, [0.0], [1.0])
+    with pytest.raises(ValueError, match="f must have shape"):
+        qp.solve(H, np.zeros(3), A, [0.0], [1.0])
+    with pytest.raises(ValueError, match="A must have shape"):
+        qp.solve(H, f, np.ones((1, 3)), [0.0], [1.0])
+    with pytest.raises(ValueError, match="lo must have shape"):
+        qp.solve(H, f, A, [0.0, 0.0], [1.0])
+    with pytest.raises(ValueError, match="lo > hi"):
+        qp.solve(H, f, A, [2.0], [1.0])
+    with pytest.raises(ValueError, match="square"):
+        qp.solve(np.ones((2, 3)), f, A, [0.0], [1.0])
+    with pytest.raises(ValueError, match="soft"):
+        qp.solve(H, f, A, [0.0], [1.0], soft=[0.0])
+
+
+# ---------------------------------------------------------------- batching, warm start
+
+
+def test_vmap_1000_problems_equals_loop():
+    rng = np.random.default_rng(7)
+    n, m, K = 3, 5, 1000
+    probs = [random_qp(rng, n, m, cond=10.0) for _ in range(K)]
+    H, f, A, lo, hi = (jnp.asarray(np.stack(z)) for z in zip(*probs, strict=True))
+    batched = _batch_solve(H, f, A, lo, hi)
+    one = jax.jit(lambda *a: qp.solve_prepared(qp.prepare(a[0], a[2]), a[1], a[3], a[4]))
+    xs = np.stack([np.asarray(one(*(z[k] for z in (H, f, A, lo, hi))).x) for k in range(K)])
+    np.testing.assert_allclose(batched.x, xs, rtol=0, atol=1e-10)
+    assert np.all(np.asarray(batched.status) == qp.SOLVED)
+
+
+def test_shared_preparation_and_warm_start():
+    rng = np.random.default_rng(8)
+    H, f, A, lo, hi = random_qp(rng, 12, 40, cond=1e2)
+    pp = jax.jit(qp.prepare)(H, A)
+    fs = jnp.asarray(f)[None, :] * (1.0 + 0.1 * jnp.arange(16.0))[:, None]
+    sols = jax.jit(jax.vmap(qp.solve_prepared, in_axes=(None, 0, None, None)))(pp, fs, lo, hi)
+    for k in (0, 7, 15):
+        xr = quadprog_ref(H, np.asarray(fs[k]), A, lo, hi)
+        np.testing.assert_allclose(sols.x[k], xr, atol=1e-8 * max(1, np.max(np.abs(xr))))
+    cold = qp.solve(H, f, A, lo, hi)
+    warm = qp.solve(H, f, A, lo, hi, x0=cold.x, y0=cold.y)
+    assert int(warm.iterations) < int(cold.iterations)
+    np.testing.assert_allclose(warm.x, cold.x, atol=1e-10)
+
+
+# ---------------------------------------------------------------- differentiation
+
+
+def _grad_problem():
+    """Non-degenerate point: strictly complementary, active rows independent."""
+    rng = np.random.default_rng(11)
+    n, m = 5, 8
+    H, f, A, lo, hi = random_qp(rng, n, m, cond=10.0, scale=1.0)
+    lo[:2] = hi[:2]  # placeholders are fine; make sure no equality rows here
+    lo[:2] = A[:2] @ np.zeros(n) - 1.0
+    hi[:2] = A[:2] @ np.zeros(n) + 0.3
+    return H, f * 2.0, A, lo, hi
+
+
+def _loss(H, f, A, lo, hi, settings=qp.QPSettings()):
+    sol = qp.solve_prepared(qp.prepare(H, A, settings=settings), f, lo, hi)
+    w = jnp.arange(1.0, H.shape[0] + 1.0)
+    return jnp.sum(w * sol.x) + 0.3 * jnp.sum(sol.x**2)
+
+
+def test_implicit_gradient_matches_finite_differences_and_unrolled():
+    H, f, A, lo, hi = (jnp.asarray(v) for v in _grad_problem())
+    sol = qp.solve(H, f, A, lo, hi)
+    y = np.asarray(sol.y)
+    act = np.abs(y) > 1e-6
+    slack = np.minimum(np.asarray(hi - A @ sol.x), np.asarray(A @ sol.x - lo))
+    assert act.sum() >= 2 and np.all(np.abs(slack[~act]) > 1e-4)  # strictly complementary
+    loss = jax.jit(_loss)
+    grads = jax.jit(jax.grad(_loss, argnums=(0, 1, 2, 3, 4)))(H, f, A, lo, hi)
+    eps = 1e-6
+    rng = np.random.default_rng(0)
+    names = ["H", "f", "A", "lo", "hi"]
+    for i, g in enumerate(grads):
+        args = [H, f, A, lo, hi]
+        for _ in range(3):
+            d = rng.standard_normal(args[i].shape)
+            if i == 0:
+                d = 0.5 * (d + d.T)
+            if i >= 3:   # perturb only finite bounds
+                d = np.where(np.isfinite(np.asarray(args[i])), d, 0.0)
+            ap, am = list(args), list(args)
+            ap[i] = args[i] + eps * d
+            am[i] = args[i] - eps * d
+            fd = (float(loss(*ap)) - float(loss(*am))) / (2 * eps)
+            an = float(jnp.sum(g * d))
+            assert abs(fd - an) <= 1e-5 * max(1.0, abs(fd)), (names[i], fd, an)
+    unrolled = jax.jit(jax.grad(lambda *a: _loss(*a, qp.QPSettings(unroll=True, max_iter=400)),
+                               argnums=(0, 1, 2, 3, 4)))(H, f, A, lo, hi)
+    for g, gu, name in zip(grads, unrolled, names, strict=True):
+        np.testing.assert_allclose(g, gu, rtol=1e-6, atol=1e-7, err_msg=name)
+
+
+def test_gradient_finite_at_degenerate_point_and_box_path():
+    # degenerate: a bound is active with zero multiplier and two active rows coincide
+    H = jnp.eye(2)
+    f = jnp.array([-1.0, -1.0])
+    A = jnp.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    lo = jnp.full(3, -jnp.inf)
+    hi = jnp.array([0.5, 0.5, 1.0])            # row 3 weakly active: x2 = 1 with y = 0
+    g = jax.grad(_loss, argnums=(0, 1, 2, 3, 4))(H, f, A, lo, hi)
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in g)
+
+    def box_loss(f, hi):
+        sol = qp.solve_prepared(qp.prepare(jnp.diag(jnp.array([2.0, 1.0, 3.0]))), f,
+                                -jnp.ones(3), hi)
+        return jnp.sum(sol.x * jnp.array([1.0, 2.0, 3.0]))
+
+    f0 = jnp.array([-4.0, 0.5, 1.0])
+    h0 = jnp.array([1.0, 1.0, 1.0])
+    gf, gh = jax.grad(box_loss, argnums=(0, 1))(f0, h0)
+    # x = clip(-f/d, -1, hi): x1 = hi1 (active), x2 = -0.5, x3 = -1/3
+    np.testing.assert_allclose(gf, [0.0, -2.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(gh, [1.0, 0.0, 0.0], atol=1e-9)
