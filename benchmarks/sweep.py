@@ -164,8 +164,12 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="sizes 1, 64; fewer batches and repeats")
     ap.add_argument("--out", default=str(Path(__file__).with_name("results_sweep.txt")))
     ap.add_argument("--only", nargs="+", choices=["ch2-case2", "ch4-example1"])
+    ap.add_argument("--sizes", nargs="+", type=int, help="realisation counts (default 1 64 256 1024)")
+    ap.add_argument("--append", action="store_true", help="append to --out instead of replacing it")
     args = ap.parse_args(argv)
     sizes = (1, 64) if args.quick else (1, 64, 256, 1024)
+    if args.sizes:
+        sizes = tuple(args.sizes)
     K = 2 if args.quick else 3
     repeats = 2 if args.quick else 3
     ref_real = 1 if args.quick else 2
@@ -176,11 +180,12 @@ def main(argv=None):
              "batch sims/s = realisations × batches / wall time (median of warm calls; one warm "
              "call from 256 realisations on); compile = first call − warm call"]
     cases = {"ch2-case2": ch2_case2, "ch4-example1": ch4_example1}
+    prev = Path(args.out).read_text() if args.append and Path(args.out).exists() else ""
     for name, build in cases.items():
         if args.only and name not in args.only:
             continue
         bench(name, build, sizes, K, ref_real, repeats, lines)
-        Path(args.out).write_text("\n".join(lines) + "\n")  # partial results survive
+        Path(args.out).write_text(prev + "\n".join(lines) + "\n")  # partial results survive
     print("\n".join(lines))
 
 
