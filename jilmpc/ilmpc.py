@@ -29,6 +29,22 @@ unconstrained gain, stacked along t. Online (``step``): the linear term, the QP 
 the precomputed gain when there are no constraints), the first move, and the
 batch-difference filter (2.34) (or the iterative learning observer (4.31)–(4.33)).
 
+ILO (``observer="ilo"``): the ILO (4.31) estimates the absolute state x̂_k(t|t) of the
+incremental model (2.5) along time with the correction −v_k(t−1), and (4.33) learns v
+between batches. The prediction (4.17) needs Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t), and
+the two estimates must carry the *same* learning input v_k: differencing against the
+estimates batch k−1 made with v_{k−1} lets v_k − v_{k−1} = −L y^e_{k−1} enter Δx̂ as
+if it were a state change (Δx̂ ≠ 0 under repeated inputs, against (A3) in the proof of
+Theorem 4.2; Example 1 diverged). With batch k−1 re-estimated by the ILO with v_k, the
+difference of the two ILO recursions is exactly the recursion (2.34) on batch
+differences (the v_k(t−1) terms cancel), so Δx̂ is computed by that recursion: exact,
+and free of the cancellation of two large absolute estimates (|x̂| grows with y^e when
+the ILO converges slowly). The closed loop is therefore that of the batch-difference
+filter with the same K; the ILO runs alongside for x̂_k(t|t), y^e_k(t) = y_k(t) −
+C x̂_k(t|t) → 0 for every t (Theorem 4.1), and its memory v (``ILMPCMemory.xh``, ``.v``).
+The first batch the ILO sees, batch 0, starts from v = 0 (as
+``jl.estimation.ILO.init_memory``); batch 1 uses v_1 = −L y^e_0.
+
 Batch 0 convention: batch 1 has no previous batch, so batch 0 is the zero-input batch
 of the plant (u_0 ≡ 0); :func:`jilmpc.simulate` runs it and hands its measured
 outputs to ``init``. Before t = 0 of every batch u_k(−1) = 0, Δu_k(−1) = 0 and
@@ -164,8 +180,9 @@ class StepInfo(eqx.Module):
 class ILMPCMemory(eqx.Module):
     """What batch k keeps from batch k−1: measured outputs y (N+1, n_y), inputs
     u (N, n_u), measured disturbances d (N+1, n_d), QP solutions qx (N, n_z) and
-    duals qy (N, n_rows) for warm starts, and for the ILO the estimates xh (N+1, n_x)
-    and the learning input v (N, n_x) of (4.33)."""
+    duals qy (N, n_rows) for warm starts, and for the ILO the batch's own estimates
+    xh (N+1, n_x) x̂_{k−1}(t|t) (made with v_{k−1}; y^e = y − C x̂) and the learning input
+    v (N, n_x) = v_k of (4.33) for the next batch ((0, n_x) each without the ILO)."""
 
     y: jax.Array
     u: jax.Array
@@ -529,7 +546,8 @@ class ILMPCRunner(eqx.Module):
 
     # ---- observer pieces
     def _ilo_pass(self, y, u, d, v):
-        """Absolute ILO estimates x̂(t|t), t = 0..N, of one batch (4.31) (used for batch 0)."""
+        """Absolute ILO estimates x̂(t|t), t = 0..N, of one batch (4.31) (used for batch 0;
+        the same recursion as ``_estimate``)."""
         c = self.ctrl
         du = jnp.diff(jnp.concatenate([jnp.zeros((1, c.n_u)), u], axis=0), axis=0)
 
@@ -555,14 +573,15 @@ class ILMPCRunner(eqx.Module):
         c = self.ctrl
         u0 = jnp.zeros((c.N, c.n_u))
         v0 = jnp.zeros((c.N, c.n_x))
+        y0 = jnp.asarray(y0, float)
+        d0 = _meas(d0, c.n_d, (c.N + 1,))
         if c.observer == "ilo":
             xh = self._ilo_pass(y0, u0, d0, v0)
-            v = self._ilo_learn(v0, y0, xh)
+            v = self._ilo_learn(v0, y0, xh)   # v_1 = −L y^e_0
         else:
-            xh = jnp.zeros((0, c.n_x))
-            v = jnp.zeros((0, c.n_x))
-        return ILMPCMemory(y=jnp.asarray(y0, float), u=u0, d=_meas(d0, c.n_d, (c.N + 1,)),
-                           qx=jnp.zeros((c.N, c.n_z)), qy=jnp.zeros((c.N, c.n_rows)), xh=xh, v=v)
+            xh = v = jnp.zeros((0, c.n_x))
+        return ILMPCMemory(y=y0, u=u0, d=d0, qx=jnp.zeros((c.N, c.n_z)),
+                           qy=jnp.zeros((c.N, c.n_rows)), xh=xh, v=v)
 
     def begin(self, mem: ILMPCMemory) -> ILMPCBatch:
         c = self.ctrl
@@ -572,23 +591,25 @@ class ILMPCRunner(eqx.Module):
                           qx=z((c.N, c.n_z)), qy=z((c.N, c.n_rows)), xh=z(mem.xh.shape))
 
     def _estimate(self, mem, bs, t, y, d):
-        """Δx̂_k(t|t) by (2.34) (Kalman) or x̂_k(t|t) − x̂_{k−1}(t|t) with the ILO (4.31)."""
+        """(Δx̂_k(t|t), ILO estimates): Δx̂ by the batch-difference recursion (2.34), which
+        with the ILO is (4.31) on batch k minus (4.31) on batch k−1 with the same v_k (see
+        the module docstring); with the ILO also x̂_k(t|t) of (4.31) stored at row t."""
         c = self.ctrl
         tm = jnp.maximum(t - 1, 0)
         first = t == 0
+        ddu = bs.du1 - bs.du2                      # Δδu_k(t−1)
+        ddist = bs.d[tm] - mem.d[tm]               # Δd_k(t−1)
+        pred = c.A @ bs.dx + c.B @ ddu + c.Bd @ ddist
+        pred = jnp.where(first, jnp.zeros_like(pred), pred)
+        dx = pred + c.K @ (y - mem.y[t] - c.C @ pred)
         if c.observer == "kalman":
-            ddu = bs.du1 - bs.du2                      # Δδu_k(t−1)
-            ddist = bs.d[tm] - mem.d[tm]               # Δd_k(t−1)
-            pred = c.A @ bs.dx + c.B @ ddu + c.Bd @ ddist
-            pred = jnp.where(first, jnp.zeros_like(pred), pred)
-            dx = pred + c.K @ (y - mem.y[t] - c.C @ pred)
             return dx, bs.xh
         du_prev = bs.u_last - jnp.where(t >= 2, bs.u[jnp.maximum(t - 2, 0)], 0.0)  # δu_k(t−1)
-        pred = c.A @ bs.xh[tm] + c.B @ du_prev + c.Bd @ bs.d[tm]
-        pred = jnp.where(first, jnp.zeros_like(pred), pred)
+        xp = c.A @ bs.xh[tm] + c.B @ du_prev + c.Bd @ bs.d[tm]
+        xp = jnp.where(first, jnp.zeros_like(xp), xp)
         vt = jnp.where(first, jnp.zeros(c.n_x), mem.v[tm])
-        x = pred + c.K @ (y - c.C @ pred) - vt
-        return x - mem.xh[t], bs.xh.at[t].set(x)
+        x = xp + c.K @ (y - c.C @ xp) - vt          # (4.31)
+        return dx, bs.xh.at[t].set(x)
 
     def step(self, mem: ILMPCMemory, bs: ILMPCBatch, t, y, d):
         """Time t of batch k: measure y_k(t) (n_y,) and d_k(t) (n_d,), return (bs, u_k(t), info)."""
@@ -675,6 +696,6 @@ class ILMPCRunner(eqx.Module):
         xh, v = mem.xh, mem.v
         if c.observer == "ilo":
             bs2 = eqx.tree_at(lambda b: (b.y, b.d), bs, (Y, D))
-            _, xh = self._estimate(mem, bs2, c.N, yN, D[c.N])
-            v = self._ilo_learn(mem.v, Y, xh)
+            _, xh = self._estimate(mem, bs2, c.N, yN, D[c.N])   # x̂_k(t|t), t = 0..N
+            v = self._ilo_learn(mem.v, Y, xh)                    # v_{k+1} (4.33)
         return ILMPCMemory(y=Y, u=bs.u, d=D, qx=bs.qx, qy=bs.qy, xh=xh, v=v)
