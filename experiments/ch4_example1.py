@@ -4,7 +4,8 @@ plant–model mismatch and a step disturbance in iterations 14 and 15.
 Plant 2.5/((20s+1)(15s+1)) + 1/(5s+1)·d, model 1.5/((18s+1)(15s+1)), N = 100, dt = 1;
 points t = 20, 40, 60, 70, 80, 100 with values 0, 5, −3, −3, 3, 0; p0 = 100, m0 = 20,
 Q̃ = I, S = 1e-6, R = P = 1e-4, E = 1e4, −20 ≤ u ≤ 20; Kalman gain from
-diag(0.1, 0.1, 0.001) and 0.001. A second run adds −3.5 ≤ y ≤ 5.5 (4.72).
+diag(0.1, 0.1, 0.001) and 0.001, ILO gain L = Cᵀ(CCᵀ)⁻¹ (observer="ilo", as the
+thesis). A second run adds −3.5 ≤ y ≤ 5.5 (4.72).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from ._ch4_common import (
 from .registry import ThesisValue, register
 
 PARAMS = dict(n_batches=30, disturbance_batches=[14, 15], disturbance_size=5.0, disturbance_time=35,
-              observer="kalman", p0=100, m0=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
+              observer="ilo", p0=100, m0=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
               u_max=20.0, y_lo=-3.5, y_hi=5.5, constrained_run=True, seed=0)
 
 
@@ -69,10 +70,14 @@ def summarise(rec, prefix=""):
         "to the output in iterations 14 and 15 only; no measurement noise in the plant.",
         "The Kalman covariances diag(0.1, 0.1, 0.001) are the state (0.1, 0.1) and input "
         "(0.001) blocks of the augmented model (2.58); measurement variance 0.001.",
-        "Default observer is the batch-difference Kalman filter (2.34). With the thesis's ILO "
-        "(observer='ilo', L = Cᵀ(CCᵀ)⁻¹) and this plant–model gain mismatch (2.5 vs 1.5) the "
-        "closed loop of jl.ILMPC diverges (max point error 1.4 → 1.8e6 in 15 iterations); "
-        "the ILO converges for milder mismatch (tests/test_ptp.py).",
+        "Observer: the thesis's ILO (4.31)-(4.33) with L = Cᵀ(CCᵀ)⁻¹ of the incremental "
+        "model (2.5) in jl.tf2ss's realization. Δx̂_k(t|t) compares batch k with batch k−1 "
+        "re-estimated under the same v_k, so the v terms cancel and the closed loop equals "
+        "the batch-difference Kalman filter's (2.34) (observer='kalman' gives identical "
+        "numbers). The ILO's own output error y^e converges (Theorem 4.1: I − GᵉL is "
+        "nilpotent) but, for this realization and K, only after N batches with transient "
+        "growth ~2.6× per batch (‖I − GᵉL‖₂ ≈ 2.6); L = ½Cᵀ(CCᵀ)⁻¹ makes it decrease every "
+        "batch (tests/test_ptp.py). y^e does not enter the control.",
         "The output-constrained run (4.72) has no disturbance; batch 0 (the plant under u ≡ 0) "
         "seeds the controller's memory.",
     ),

@@ -58,7 +58,7 @@ def timed_simulate(plant, ctrl, K, key):
     description="PTP ILMPC vs open-loop PTP ILC [16], R = 0; disturbance in iteration 5; output "
                 "bounds; figures 4.7-4.10 and per-step compute time",
     params=dict(n_batches=20, disturbance_batch=5, disturbance_size=5.0, disturbance_time=35,
-                observer="kalman", p0=100, m0=20, Q=1.0, S=1e-6, P=1e-4, E=1e4, u_max=20.0,
+                observer="ilo", p0=100, m0=20, Q=1.0, S=1e-6, P=1e-4, E=1e4, u_max=20.0,
                 y_lo=-3.5, y_hi=5.5, constrained_run=True, constrained_batches=5, seed=0),
     quick=dict(n_batches=6, constrained_run=False),
     help=dict(constrained_run="also compare both under the soft output bounds (Fig. 4.10)"),
@@ -76,8 +76,8 @@ def timed_simulate(plant, ctrl, K, key):
         "update from that batch.",
         "Output constraints for the PTP ILC: y_lo − ε ≤ y_k + G Δu ≤ y_hi + ε on t = 1..N, "
         "½‖ε‖²_E, E = 1e4, as the thesis applies its soft-bound technique to it.",
-        "Default observer of the PTP ILMPC is the Kalman filter on batch differences (see "
-        "ch4-example1 for the ILO).",
+        "Observer of the PTP ILMPC: the ILO with L = Cᵀ(CCᵀ)⁻¹ as in Example 1; its closed "
+        "loop equals the batch-difference Kalman filter's (see ch4-example1).",
         "Compute time: wall time of a second (compiled) run divided by iterations × N for the "
         "PTP ILMPC (plant included, negligible), and by iterations for the PTP ILC (one "
         "open-loop batch + one QP update each); this machine's CPU.",
