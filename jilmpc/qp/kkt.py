@@ -123,10 +123,40 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings):
     """
     sg = lax.stop_gradient
     up, low = sg(active_set(A, lo, hi, x, y))
-    act = up | low
-    b = jnp.where(up, _finite_or(hi, 0.0), jnp.where(low, _finite_or(lo, 0.0), 0.0))
-    xe, ye = masked_kkt_solve(P, A, e, act, -q, b, sigma=settings.polish_sigma,
-                              delta=settings.polish_delta, n_refine=settings.refine_iter)
+    hard = e == 0
+
+    def solve(up, low):
+        b = jnp.where(up, _finite_or(hi, 0.0), jnp.where(low, _finite_or(lo, 0.0), 0.0))
+        return masked_kkt_solve(P, A, e, up | low, -q, b, sigma=settings.polish_sigma,
+                                delta=settings.polish_delta, n_refine=settings.refine_iter)
+
+    def wrong_sign(up, low, ye):
+        tol = 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(ye), initial=0.0))
+        eqr = lo == hi
+        return hard & ~eqr & ((up & (ye < -tol)) | (low & (ye > tol)))
+
+    # Degenerate (dependent) active rows leave y non-unique and the regularised solve may
+    # give some a wrong sign: drop those rows (x is unchanged when they are redundant).
+    def cond(c):
+        return jnp.any(c[4]) & (c[5] < 5)
+
+    def body(c):
+        up, low, _, ye, wrong, k = c
+        worst = jnp.argmax(jnp.where(wrong, jnp.abs(ye), -1.0))   # drop one row at a time
+        drop = jnp.arange(ye.shape[0]) == worst
+        up, low = up & ~drop, low & ~drop
+        xe, ye = solve(up, low)
+        return up, low, xe, ye, sg(wrong_sign(up, low, ye)), k + 1
+
+    xe, ye = solve(up, low)
+    c0 = (up, low, xe, ye, sg(wrong_sign(up, low, ye)), jnp.asarray(0, jnp.int32))
+    if settings.unroll:   # reverse-differentiable: fixed trip count, guarded body
+        def guarded(_, c):
+            new = body(c)
+            return jax.tree.map(lambda a, b: jnp.where(jnp.any(c[4]), a, b), new, c)
+        _, _, xe, ye, _, _ = lax.fori_loop(0, 5, guarded, c0)
+    else:
+        _, _, xe, ye, _, _ = lax.while_loop(cond, body, c0)
     soft_w = jnp.where(e > 0, 1.0 / jnp.where(e > 0, e, 1.0), jnp.inf)
     ok = kkt_ok(residuals(P, q, A, lo, hi, soft_w, xe, ye), 1e-12, 1e-12)
     return xe, ye, ok
