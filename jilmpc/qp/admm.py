@@ -183,7 +183,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
 
     def inner_cond(st):
         limit = jnp.where(st["round"] == 0, min(first, n_blocks), n_blocks)
-        return (~st["stop"]) & (st["blocks"] < limit)
+        return (~st["stop"]) & (~st["done"]) & (st["blocks"] < limit)
 
     def inner_body(st):
         x, z, y, dx, dy = block(st["rung"], st["x"], st["z"], st["y"])
@@ -240,7 +240,8 @@ def admm_solve(pp, f, lo, hi, x0, y0):
             def stage_body(c):
                 k = c[0]
                 # stage 0 polishes ADMM's point; stage 1 runs the IPM first
-                xi, yi = ipm(P, q, As, l, u, ws, st["x"], max_iter=s.ipm_iter, active=k == 1)
+                xi, yi = ipm(P, q, As, l, u, ws, st["x"], max_iter=s.ipm_iter,
+                             active=(k == 1) & ~c[4] & use_ipm)
                 xs_ = jnp.where(k == 1, xi, st["x"])
                 ys_ = jnp.where(k == 1, yi, st["y"])
                 xp, yp = do_polish(xs_, ys_)

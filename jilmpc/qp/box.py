@@ -109,7 +109,7 @@ def box_solve(pp, f, lo, hi, x0, y0):
         tol = jnp.maximum(s.admm_eps * 0.01 ** st["round"].astype(f.dtype),
                           min(s.eps_abs, s.eps_rel))
         x, v, t, b, _, _, _ = lax.while_loop(
-            cond, body, (st["x"], st["v"], st["t"], st["blocks"], jnp.asarray(False), tol,
+            cond, body, (st["x"], st["v"], st["t"], st["blocks"], st["done"], tol,
                          st["round"]))
         y = mult(x)
         res = full_res(x, y)
@@ -120,7 +120,8 @@ def box_solve(pp, f, lo, hi, x0, y0):
 
             def stage_body(c):
                 k = c[0]
-                xi, yi = ipm(P, q, eye, l, u, ws, x, max_iter=s.ipm_iter, active=k == 1)
+                xi, yi = ipm(P, q, eye, l, u, ws, x, max_iter=s.ipm_iter,
+                             active=(k == 1) & ~c[3] & use_ipm)
                 xp, yp = do_polish(jnp.where(k == 1, xi, x), jnp.where(k == 1, yi, y))
                 return k + 1, xp, yp, kkt.kkt_ok(full_res(xp, yp), s.eps_abs, s.eps_rel)
 
