@@ -135,6 +135,7 @@ def run(out_dir, *, N, p, m, n_batches, n_train, n_test, steps, lr, dist_spread,
     fig = jl.plot_sweep(norms[0], label=f"thesis W = {W0:g} (median)")
     jl.plot_sweep(norms[1], ax=fig.axes[0], label=f"tuned W = {W_tuned:.4g} (median)")
     fig.axes[0].set_title("held-out realisations: ‖e_k‖₂ per batch")
+    fig.tight_layout()
     jl.plotting.save(fig, out_dir / "heldout_error_norms")
 
     stats = [jl.sweep_stats(norms[i]).as_dict() for i in range(2)]
