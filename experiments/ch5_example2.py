@@ -78,11 +78,12 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
     "ch5-example2",
     description="Ch. 5 Example 2: linearised batch reactor (5.61)-(5.62) with normal / faster "
                 "shut-down / faster start-up references; three approaches; Figs. 5.9-5.12",
-    params={"N": 500, "n_batches": 21, "n_real": 32, "seed": 0, "p_obs": 40, "era_order": 2,
+    params={"N": 500, "n_batches": 21, "n_real": 32, "seed": 0, "p_ili": 300, "p_obs": 40, "era_order": 2,
             "ident": "deterministic", "amplitude": 10.0, "tail": 7},
-    quick={"N": 500, "n_batches": 9, "n_real": 32, "tail": 3},
+    quick={"N": 500, "n_batches": 7, "n_real": 32, "tail": 3},
     help={"N": "samples (dt = 0.2 min; thesis 500)", "n_batches": "reported batches",
-          "n_real": "noise realisations (vmap)", "p_obs": "OKID observer Markov parameters",
+          "n_real": "noise realisations (vmap)", "p_ili": "Markov parameters identified by (5.21)",
+          "p_obs": "OKID observer Markov parameters",
           "era_order": "ERA order", "ident": "output fed to identification",
           "amplitude": "reference plateau (K above T₀)",
           "tail": "final error = mean over the last `tail` batches"},
@@ -101,16 +102,17 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
         "Identification sees the noise-free response G_p u_k, as in Example 1 (see its assumptions); "
         "approach 2's Kalman gain comes from OKID on the measured outputs with p_obs = 40 (the true "
         "Kalman predictor has |λ| = 0.897, 0.897^40 ≈ 0.013).",
-        "(5.21) identifies all N = 500 Markov parameters (|λ(A)| = 0.98 per step); U_k is square "
-        "upper-triangular with u_k(0) ≠ 0, so U_k^† = U_k⁻¹ by a triangular solve (ili_method='solve'); "
-        "min |u_k(0)| is reported.",
+        "(5.21) identifies p_ili = 300 Markov parameters (|λ(A)| = 0.98 per step: 0.98^300 ≈ 2e-3) "
+        "by the Cholesky form of U_k^† (full row rank). With p = N the square U_k⁻¹ of a "
+        "batch-varying input is numerically unstable (its inverse grows like |zero|^N): batch 3 "
+        "overflows.",
         "Batch KF: Q = mean diag(Q_d) (the thesis gives none for this example), R = 0.1; P_0 → ∞; "
         "gains from the step-response model, shared by realisations (as Example 1).",
         "Batch 0 (unit step, not reported) gives the step response the thesis assumes known; its "
         "reference slot is the normal profile.",
     ),
 )
-def run(out_dir: Path, *, N, n_batches, n_real, seed, p_obs, era_order, ident, amplitude, tail) -> dict:
+def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, amplitude, tail) -> dict:
     Ac, Bc, Cc = reactor_continuous()
     sysd = c2d(Ac, Bc, Cc, DT)
     A, B, C = (np.asarray(M) for M in (sysd.A, sysd.B, sysd.C))
@@ -120,9 +122,9 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_obs, era_order, ident, a
     kinds = ["normal"] + [CYCLE[k % len(CYCLE)] for k in range(n_batches + 1)]   # r_0..r_{K+1}
     refs = jnp.asarray(np.stack([types[k] for k in kinds]))
     floor = float(analysis.noise_floor(A, C, np.eye(2), Qd, RV, N))
-    kw = dict(p=N, p_obs=p_obs, era_order=era_order, Q_bkf=float(np.mean(np.diag(Qd))), R_bkf=RV,
-              ident=ident, ili_method="solve", okid_method="chol")
-    Ks = shared_gains(plant, jnp.ones(N), N, kw["Q_bkf"], RV, n_batches + 1, "solve")
+    kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=float(np.mean(np.diag(Qd))), R_bkf=RV,
+              ident=ident, ili_method="chol", okid_method="chol")
+    Ks = shared_gains(plant, jnp.ones(N), p_ili, kw["Q_bkf"], RV, n_batches + 1, "chol")
     out, timing = run_monte_carlo(plant, refs, jnp.ones(N), jax.random.key(seed), n_real,
                                   bkf_shared=Ks, **kw)
     res = summarise(out, floor, tail=tail, skip=1)
@@ -132,7 +134,6 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_obs, era_order, ident, a
     res["timing_s"] = timing
     res["n_real"] = n_real
     res["reference_types"] = kinds[1:-1]
-    res["min_abs_u0"] = {ap: float(np.min(np.abs(o["u"][:, :, 0]))) for ap, o in out.items()}
 
     t = DT * np.arange(1, N + 1)
     R = np.asarray(refs)[1:]
