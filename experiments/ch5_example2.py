@@ -78,7 +78,7 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
     "ch5-example2",
     description="Ch. 5 Example 2: linearised batch reactor (5.61)-(5.62) with normal / faster "
                 "shut-down / faster start-up references; three approaches; Figs. 5.9-5.12",
-    params={"N": 500, "n_batches": 21, "n_real": 32, "seed": 0, "p_ili": 300, "p_obs": 40, "era_order": 2,
+    params={"N": 500, "n_batches": 21, "n_real": 32, "seed": 0, "p_ili": 300, "p_obs": 20, "era_order": 2,
             "ident": "deterministic", "amplitude": 10.0, "tail": 7},
     quick={"N": 500, "n_batches": 7, "n_real": 32, "tail": 3},
     help={"N": "samples (dt = 0.2 min; thesis 500)", "n_batches": "reported batches",
@@ -100,8 +100,9 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
         "Continuous noise intensities 1e-4, 1e-3 are spectral densities, discretised by Van Loan "
         "(gives 7.570 against the thesis's 7.57; Q_c·dt gives 7.5696, Q_c as a discrete covariance 9.30).",
         "Identification sees the noise-free response G_p u_k, as in Example 1 (see its assumptions); "
-        "approach 2's Kalman gain comes from OKID on the measured outputs with p_obs = 40 (the true "
-        "Kalman predictor has |λ| = 0.897, 0.897^40 ≈ 0.013).",
+        "approach 2's Kalman gain comes from OKID on the measured outputs with p_obs = 20 (the true "
+        "Kalman predictor has |λ| = 0.897, so 0.897^20 ≈ 0.11 of the observer is truncated; p_obs = 40 "
+        "was 100× slower under vmap on CPU).",
         "(5.21) identifies p_ili = 300 Markov parameters (|λ(A)| = 0.98 per step: 0.98^300 ≈ 2e-3) "
         "by the Cholesky form of U_k^† (full row rank). With p = N the square U_k⁻¹ of a "
         "batch-varying input is numerically unstable (its inverse grows like |zero|^N): batch 3 "
