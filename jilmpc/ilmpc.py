@@ -60,6 +60,8 @@ import numpy as np
 from jax import lax
 
 from ._checks import as_bounds, as_matrix, as_positive_int, as_weight
+from .lifted import horizon_matrices
+from .systems import StateSpace
 
 __all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "StepInfo", "reference_from_points"]
 
@@ -104,45 +106,10 @@ def reference_from_points(points, n_y: int, N: int) -> tuple[np.ndarray, np.ndar
     return r, z
 
 
-def _markov_blocks(A, B, C, n):
-    """[C A^i B for i = 0..n-1] as (n, n_y, n_u) (numpy, concrete)."""
-    out = []
-    Ai = np.eye(A.shape[0])
-    for _ in range(n):
-        out.append(C @ Ai @ B)
-        Ai = A @ Ai
-    return np.stack(out)
-
-
-def _toeplitz(A, B, C, p, m):
-    """(2.29)/(2.61): lower block-Toeplitz (p n_y, m n_w) with blocks C A^{i-j} B."""
-    ny, nw = C.shape[0], B.shape[1]
-    mk = _markov_blocks(A, B, C, p)
-    G = np.zeros((p * ny, m * nw))
-    for i in range(p):
-        for j in range(min(i + 1, m)):
-            G[i * ny:(i + 1) * ny, j * nw:(j + 1) * nw] = mk[i - j]
-    return G
-
-
-def _free(A, C, p):
-    """F of (2.29): [CA; CA²; …; CA^p]."""
-    rows, Ai = [], A
-    for _ in range(p):
-        rows.append(C @ Ai)
-        Ai = A @ Ai
-    return np.concatenate(rows, axis=0)
-
-
 def _lifted_horizon(Aa, Ba, Ca, p, m):
-    try:  # the foundation's implementation when present
-        from .lifted import horizon_matrices
-        from .systems import StateSpace
-
-        G, F = horizon_matrices(StateSpace(Aa, Ba, Ca), p, m)
-        return np.asarray(G), np.asarray(F)
-    except ImportError:  # pragma: no cover - before the foundation lands
-        return _toeplitz(Aa, Ba, Ca, p, m), _free(Aa, Ca, p)
+    """Horizon-clipped G (p n_y, m n_w) and F (p n_y, n_x) of (2.29)/(2.61), as NumPy."""
+    G, F = horizon_matrices(StateSpace(Aa, Ba, Ca), p, m)
+    return np.asarray(G), np.asarray(F)
 
 
 def _spectral_radius(M) -> float:
@@ -336,7 +303,7 @@ class ILMPC(eqx.Module):
                 "the incremental model (2.2) is not observable (Prop. 2.1): (C̄, Ā) must be "
                 "observable and [[Ā−I, B̄], [C̄, 0]] of full column rank (n_u ≤ n_y)")
         G0, F0 = _lifted_horizon(Aa, Ba, Ca, p, m)
-        Gd0 = _toeplitz(Aa, Bda, Ca, p, pd) if nd else np.zeros((p * ny, 0))
+        Gd0 = _lifted_horizon(Aa, Bda, Ca, p, pd)[0] if nd else np.zeros((p * ny, 0))
         # weights
         Qm = as_weight(Q, ny, "Q")
         Sm, Rm, Pm, Wm = (as_weight(v, nu, nm) for v, nm in ((S, "S"), (R, "R"), (P, "P"), (W, "W")))
