@@ -5,7 +5,9 @@ N = 500 and 7 reported batches, both over 32 noise realisations (vmap). The
 claims checked: both Kalman approaches end within 10 % above the noise floor
 (5.60); the time-domain approach gets there in fewer batches; the deterministic
 law stays above both (it sits near √2 × floor: it re-injects the last batch's
-noise); Q-ILC converges worse as R grows (Fig. 5.8).
+noise); Q-ILC converges worse as R grows (Fig. 5.8). The two quick runs are
+marked slow (together ~6 min on the shared 2-core machine); the noise-floor test
+runs by default.
 """
 
 import numpy as np
@@ -46,6 +48,7 @@ def ex1(tmp_path_factory):
     return run_experiment("ch5-example1", tmp_path_factory.mktemp("ch5"), quick=True)
 
 
+@pytest.mark.slow  # ~130 s here under load (32 realisations × 3 approaches + Q-ILC sweep)
 def test_example1_quick_claims(ex1):
     r = ex1["results"]
     assert r["n_real"] >= 32
@@ -54,6 +57,7 @@ def test_example1_quick_claims(ex1):
     assert len(r["figures"]) == 5
 
 
+@pytest.mark.slow  # ~240 s here under load (N = 500, p_ili = 300, 32 realisations)
 def test_example2_quick_claims(tmp_path):
     s = run_experiment("ch5-example2", tmp_path, quick=True)
     r = s["results"]
