@@ -7,7 +7,7 @@ STAMP_RUN  := $(VENV)/.stamp-run
 STAMP_TEST := $(VENV)/.stamp-test
 STAMP_BENCH := $(VENV)/.stamp-bench
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test test-slow bench lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -28,8 +28,13 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
+# CI's suite: everything but the long Monte-Carlo experiment checks (marked slow).
 test: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --durations=15
+	$(PY) -m pytest -n 2 --durations=15 -m "not slow"
+
+# The slow experiment checks (Ch. 5 Monte-Carlo claims, tuning smoke run): ~10 min more.
+test-slow: $(STAMP_TEST)
+	$(PY) -m pytest -n 2 --durations=15 -m slow
 
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py
