@@ -17,8 +17,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
-import scipy.linalg as sl
 
 from jilmpc import analysis, bvrt, plotting
 from jilmpc.systems import c2d
@@ -55,7 +55,7 @@ def van_loan(Ac, Qc, dt):
     n = Ac.shape[0]
     M = np.zeros((2 * n, 2 * n))
     M[:n, :n], M[:n, n:], M[n:, n:] = -Ac, Qc, Ac.T
-    E = sl.expm(M * dt)
+    E = np.asarray(jsl.expm(jnp.asarray(M * dt)))
     Qd = E[n:, n:].T @ E[:n, n:]
     return 0.5 * (Qd + Qd.T)
 
