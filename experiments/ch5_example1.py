@@ -147,7 +147,8 @@ def norms_figure(summary, floor, title, *, extra=None):
           "tail": "final error = mean over the last `tail` batches",
           "measured_check": "also run (5.21)+(5.26) with identification on measured outputs"},
     thesis=(
-        ThesisValue("noise floor ‖y‖ of (5.60)", "27.49", "noise_floor", "(5.60) as printed, N = 500"),
+        ThesisValue("noise floor ‖y‖ of (5.60)", "27.49", "noise_floor",
+                    "(5.60) as printed; the thesis and the full run use N = 500, --quick a shorter N"),
         ThesisValue("approach 1 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "batch.final_over_floor"),
         ThesisValue("approach 2 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "time.final_over_floor"),
         ThesisValue("deterministic final ‖e‖ / floor", "> 1 (Fig. 5.7)", "deterministic.final_over_floor"),
