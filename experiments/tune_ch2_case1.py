@@ -60,9 +60,9 @@ def realisation(plant, ctrl, weights, key, n_batches: int, spread: float, roughn
     import jilmpc as jl
 
     kd, ks = jax.random.split(key)
-    scale = 1.0 + spread * jax.random.uniform(kd, (plant.out_resp.shape[0],), minval=-1.0,
-                                              maxval=1.0)
-    pl = eqx.tree_at(lambda q: q.out_resp, plant, plant.out_resp * scale[:, None, None])
+    resp = plant.exo.out_resp
+    scale = 1.0 + spread * jax.random.uniform(kd, (resp.shape[0],), minval=-1.0, maxval=1.0)
+    pl = eqx.tree_at(lambda q: q.exo.out_resp, plant, resp * scale[:, None, None])
     rec = jl.simulate(pl, jl.with_weights(ctrl, W=weights["W"]), n_batches, ks)
     return jl.tracking_loss(rec, roughness), rec.error_norm
 

@@ -240,28 +240,8 @@ def _mix(rules, resp, k):
     return jnp.tensordot(act, resp, axes=1)
 
 
-def _draw_batch(plant, key, k):
-    """Everything random or batch-switched of batch k: (y_dist, y_noise, x_add, u_noise, d_meas)."""
-    N, n_x, n_u, n_y = plant.N, plant.Sx.shape[0], plant.Su.shape[0], plant.Sn.shape[0]
-    if plant.noisy:
-        kx, ku, kn = jax.random.split(key, 3)
-        wx = jax.random.normal(kx, (N, n_x)) @ plant.Sx.T
-        wu = jax.random.normal(ku, (N, n_u)) @ plant.Su.T
-        vn = jax.random.normal(kn, (N + 1, n_y)) @ plant.Sn.T
-    else:
-        wx, wu, vn = jnp.zeros((N, n_x)), jnp.zeros((N, n_u)), jnp.zeros((N + 1, n_y))
-    y_dist = _mix(plant.out_rules, plant.out_resp, k)
-    x_add = _mix(plant.state_rules, plant.state_resp, k) + wx
-    if plant.meas_rules:
-        act = jnp.stack([_active(r, k) for r in plant.meas_rules]).astype(plant.meas_resp.dtype)
-        d_meas = (act[:, None] * plant.meas_resp).T
-    else:
-        d_meas = jnp.zeros((N + 1, 0))
-    return y_dist, vn, x_add, wu, d_meas
-
-
 class LinearPlantState(eqx.Module):
-    """State of one batch of :class:`LinearPlant` (everything drawn at reset).
+    """State of one batch of a plant with :class:`Exogenous` signals (drawn at reset).
 
     x (n_x,): plant state at the current t. y_dist (N+1, n_y): output disturbances;
     y_noise (N+1, n_y): measurement noise; x_add (N, n_x): state disturbances plus state
@@ -276,6 +256,68 @@ class LinearPlantState(eqx.Module):
     u_noise: jax.Array
     d_meas: jax.Array
     k: jax.Array
+
+
+class Exogenous(eqx.Module):
+    """The disturbances and noise of a plant, drawn once per batch (shared by the plants).
+
+    Holds the disturbances' responses (each through its own transfer function, with its
+    batch rule) and the square roots S Sᵀ = Q_x, Q_u, R_n of the noise covariances.
+    :meth:`reset` draws batch k's signals: output disturbances (N+1, n_y), measurement
+    noise (N+1, n_y), state additions (N, n_x), input noise (N, n_u) and the measured
+    disturbances (N+1, n_d). Built by the plants from ``disturbances=`` and ``noise=``.
+    """
+
+    disturbances: tuple
+    out_resp: jax.Array  # (n_out, N+1, n_y)
+    state_resp: jax.Array  # (n_state, N, n_x)
+    meas_resp: jax.Array  # (n_d, N+1)
+    Sx: jax.Array
+    Su: jax.Array
+    Sn: jax.Array
+    out_rules: tuple = eqx.field(static=True)
+    state_rules: tuple = eqx.field(static=True)
+    meas_rules: tuple = eqx.field(static=True)
+    noisy: bool = eqx.field(static=True)
+    N: int = eqx.field(static=True)
+
+    def __init__(self, disturbances, noise: Noise | None, N: int, dt: float, n_x: int, n_u: int,
+                 n_y: int, Bd: jax.Array):
+        if isinstance(disturbances, Disturbance):
+            disturbances = (disturbances,)
+        disturbances = tuple(disturbances)
+        for i, d in enumerate(disturbances):
+            if not isinstance(d, Disturbance):
+                raise TypeError(f"disturbances[{i}] must be a jilmpc.Disturbance, got {type(d).__name__}")
+        self.disturbances = disturbances
+        self.N = N
+        (self.out_resp, self.out_rules, self.state_resp, self.state_rules, self.meas_resp,
+         self.meas_rules) = _assemble_disturbances(disturbances, N, dt, n_x, n_y, Bd)
+        self.noisy, self.Sx, self.Su, self.Sn = _noise_factors(noise, n_x, n_u, n_y)
+
+    @property
+    def n_d(self) -> int:
+        return len(self.meas_rules)
+
+    def reset(self, x0: jax.Array, key, k) -> LinearPlantState:
+        """Batch k's state at t = 0 from x0, with everything random or batch-switched drawn."""
+        k = jnp.asarray(k, dtype=jnp.int32)
+        N, n_x, n_u, n_y = self.N, self.Sx.shape[0], self.Su.shape[0], self.Sn.shape[0]
+        if self.noisy:
+            kx, ku, kn = jax.random.split(key, 3)
+            wx = jax.random.normal(kx, (N, n_x)) @ self.Sx.T
+            wu = jax.random.normal(ku, (N, n_u)) @ self.Su.T
+            vn = jax.random.normal(kn, (N + 1, n_y)) @ self.Sn.T
+        else:
+            wx, wu, vn = jnp.zeros((N, n_x)), jnp.zeros((N, n_u)), jnp.zeros((N + 1, n_y))
+        if self.meas_rules:
+            act = jnp.stack([_active(r, k) for r in self.meas_rules]).astype(self.meas_resp.dtype)
+            d_meas = (act[:, None] * self.meas_resp).T
+        else:
+            d_meas = jnp.zeros((N + 1, 0))
+        return LinearPlantState(x=x0, y_dist=_mix(self.out_rules, self.out_resp, k), y_noise=vn,
+                                x_add=_mix(self.state_rules, self.state_resp, k) + wx, u_noise=wu,
+                                d_meas=d_meas, k=k)
 
 
 def _as_plant_system(sys, dt) -> StateSpace:
@@ -332,17 +374,7 @@ class LinearPlant(eqx.Module):
     C: jax.Array
     Bd: jax.Array
     x0: jax.Array
-    disturbances: tuple
-    out_resp: jax.Array  # (n_out, N+1, n_y)
-    state_resp: jax.Array  # (n_state, N, n_x)
-    meas_resp: jax.Array  # (n_d, N+1)
-    Sx: jax.Array
-    Su: jax.Array
-    Sn: jax.Array
-    out_rules: tuple = eqx.field(static=True)
-    state_rules: tuple = eqx.field(static=True)
-    meas_rules: tuple = eqx.field(static=True)
-    noisy: bool = eqx.field(static=True)
+    exo: Exogenous
     N: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
 
@@ -357,16 +389,7 @@ class LinearPlant(eqx.Module):
         else:
             self.x0 = jnp.asarray(as_matrix(x0, "x0", shape=(n_x,), ndim=1)
                                   if _concrete(x0) is not None else x0, dtype=float)
-        if isinstance(disturbances, Disturbance):
-            disturbances = (disturbances,)
-        disturbances = tuple(disturbances)
-        for i, d in enumerate(disturbances):
-            if not isinstance(d, Disturbance):
-                raise TypeError(f"disturbances[{i}] must be a jilmpc.Disturbance, got {type(d).__name__}")
-        self.disturbances = disturbances
-        (self.out_resp, self.out_rules, self.state_resp, self.state_rules, self.meas_resp,
-         self.meas_rules) = _assemble_disturbances(disturbances, self.N, self.dt, n_x, n_y, sys.Bd)
-        self.noisy, self.Sx, self.Su, self.Sn = _noise_factors(noise, n_x, n_u, n_y)
+        self.exo = Exogenous(disturbances, noise, self.N, self.dt, n_x, n_u, n_y, sys.Bd)
 
     @property
     def n_x(self) -> int:
@@ -382,7 +405,11 @@ class LinearPlant(eqx.Module):
 
     @property
     def n_d(self) -> int:
-        return len(self.meas_rules)
+        return self.exo.n_d
+
+    @property
+    def disturbances(self) -> tuple:
+        return self.exo.disturbances
 
     @property
     def system(self) -> StateSpace:
@@ -391,10 +418,7 @@ class LinearPlant(eqx.Module):
 
     def reset(self, key, k) -> LinearPlantState:
         """State at t = 0 of batch k (1-based, may be traced): draws this batch's noise."""
-        k = jnp.asarray(k, dtype=jnp.int32)
-        y_dist, vn, x_add, wu, d_meas = _draw_batch(self, key, k)
-        return LinearPlantState(x=self.x0, y_dist=y_dist, y_noise=vn, x_add=x_add, u_noise=wu,
-                                d_meas=d_meas, k=k)
+        return self.exo.reset(self.x0, key, k)
 
     def output(self, state: LinearPlantState, t):
         """(y_meas, y_true) at time t (0..N), each (n_y,)."""
@@ -443,21 +467,9 @@ import diffrax  # noqa: E402
 KELVIN = 273.15
 
 
-class BatchReactorState(eqx.Module):
-    """State of one batch of :class:`BatchReactor`.
-
-    x (2,): [T (°C), C_A (mol/L)] at the current t; y_dist (N+1, 1): output disturbances;
-    y_noise (N+1, 1): measurement noise; x_add (N, 2): state noise (and state-channel
-    disturbances) added after each sampling interval; u_noise (N, 1): input noise; k: batch.
-    """
-
-    x: jax.Array
-    y_dist: jax.Array
-    y_noise: jax.Array
-    x_add: jax.Array
-    u_noise: jax.Array
-    d_meas: jax.Array
-    k: jax.Array
+BatchReactorState = LinearPlantState
+"""State of one batch of :class:`BatchReactor`: x (2,) = [T (°C), C_A (mol/L)], the rest as
+:class:`LinearPlantState` (n_x = 2, n_u = n_y = 1)."""
 
 
 class BatchReactor(eqx.Module):
@@ -498,17 +510,7 @@ class BatchReactor(eqx.Module):
     x0: jax.Array
     u_offset: jax.Array
     y_offset: jax.Array
-    disturbances: tuple
-    out_resp: jax.Array
-    state_resp: jax.Array
-    meas_resp: jax.Array
-    Sx: jax.Array
-    Su: jax.Array
-    Sn: jax.Array
-    out_rules: tuple = eqx.field(static=True)
-    state_rules: tuple = eqx.field(static=True)
-    meas_rules: tuple = eqx.field(static=True)
-    noisy: bool = eqx.field(static=True)
+    exo: Exogenous
     N: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
     solver: str = eqx.field(static=True)
@@ -544,21 +546,13 @@ class BatchReactor(eqx.Module):
             raise ValueError(f"solver must be 'tsit5' or 'kvaerno5', got {solver!r}")
         self.solver = solver
         self.rtol, self.atol = float(rtol), float(atol)
-        if isinstance(disturbances, Disturbance):
-            disturbances = (disturbances,)
-        disturbances = tuple(disturbances)
-        for i, d in enumerate(disturbances):
-            if not isinstance(d, Disturbance):
-                raise TypeError(f"disturbances[{i}] must be a jilmpc.Disturbance, got {type(d).__name__}")
-        self.disturbances = disturbances
-        (self.out_resp, self.out_rules, self.state_resp, self.state_rules, self.meas_resp,
-         self.meas_rules) = _assemble_disturbances(disturbances, self.N, self.dt, 2, 1, jnp.zeros((2, 0)))
-        self.noisy, self.Sx, self.Su, self.Sn = _noise_factors(noise, 2, 1, 1)
+        self.exo = Exogenous(disturbances, noise, self.N, self.dt, 2, 1, 1, jnp.zeros((2, 0)))
 
     n_u = property(lambda self: 1)
     n_y = property(lambda self: 1)
     n_x = property(lambda self: 2)
-    n_d = property(lambda self: len(self.meas_rules))
+    n_d = property(lambda self: self.exo.n_d)
+    disturbances = property(lambda self: self.exo.disturbances)
 
     # -- model --------------------------------------------------------------------
     def rhs(self, x, Tj):
@@ -611,10 +605,7 @@ class BatchReactor(eqx.Module):
     # -- plant protocol -----------------------------------------------------------
     def reset(self, key, k) -> BatchReactorState:
         """State at t = 0 of batch k (1-based, may be traced): [T0, CA0] and this batch's draws."""
-        k = jnp.asarray(k, dtype=jnp.int32)
-        y_dist, vn, x_add, wu, d_meas = _draw_batch(self, key, k)
-        return BatchReactorState(x=self.x0, y_dist=y_dist, y_noise=vn, x_add=x_add, u_noise=wu,
-                                 d_meas=d_meas, k=k)
+        return self.exo.reset(self.x0, key, k)
 
     def output(self, state: BatchReactorState, t):
         """(y_meas, y_true) at time t (0..N), each (1,): T − y_offset (°C) plus disturbances."""
