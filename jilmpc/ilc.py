@@ -254,6 +254,20 @@ def togai_yamano_law(B, *, method: str = "steepest", K=1.0) -> ILCLaw:
     return _timewise_law(step, n_y)
 
 
+def _tao_gains(B, Q, R):
+    """(K_u, K_e) = (BᵀQB + R)⁻¹(BᵀQB, BᵀQ) of (1.11), (n_u, n_u) and (n_u, n_y)."""
+    B = _f64(B)
+    if B.ndim == 1:
+        B = B.reshape(-1, 1)
+    n_y, n_u = B.shape
+    Qm = _lifted_weight1(Q, n_y, "Q")
+    Rm = _lifted_weight1(R, n_u, "R")
+    H = B.T @ Qm @ B + Rm
+    if _is_concrete(H) and _np1.linalg.eigvalsh(_np1.asarray(H)).min() <= 1e-12 * max(1.0, float(_jnp1.abs(H).max())):
+        raise ValueError("BᵀQB + R must be positive definite: increase R or check B")
+    return _jnp1.linalg.solve(H, B.T @ Qm @ B), _jnp1.linalg.solve(H, B.T @ Qm)
+
+
 def tao_law(B, Q=1.0, R=0.0) -> ILCLaw:
     """Tao et al.'s input-penalised law (1.11).
 
@@ -267,17 +281,8 @@ def tao_law(B, Q=1.0, R=0.0) -> ILCLaw:
     Args:
         B: (n_y, n_u) one-step map (C B); Q: (n_y)² weight; R: (n_u)² weight, BᵀQB + R ≻ 0.
     """
-    B = _f64(B)
-    if B.ndim == 1:
-        B = B.reshape(-1, 1)
-    n_y, n_u = B.shape
-    Qm = _lifted_weight1(Q, n_y, "Q")
-    Rm = _lifted_weight1(R, n_u, "R")
-    H = B.T @ Qm @ B + Rm
-    if _is_concrete(H) and _np1.linalg.eigvalsh(_np1.asarray(H)).min() <= 1e-12 * max(1.0, float(_jnp1.abs(H).max())):
-        raise ValueError("BᵀQB + R must be positive definite: increase R or check B")
-    Ku = _jnp1.linalg.solve(H, B.T @ Qm @ B)
-    Ke = _jnp1.linalg.solve(H, B.T @ Qm)
+    Ku, Ke = _tao_gains(B, Q, R)
+    n_u, n_y = Ke.shape
 
     def update(e, state):
         E = _split(e, n_y)
@@ -290,16 +295,9 @@ def tao_law(B, Q=1.0, R=0.0) -> ILCLaw:
 
 def tao_matrices(N: int, B, Q=1.0, R=0.0):
     """Lifted (T_u, T_e) of :func:`tao_law` over N steps, for the (1.16)/(1.17) analysis."""
-    B = _f64(B)
-    if B.ndim == 1:
-        B = B.reshape(-1, 1)
-    n_y, n_u = B.shape
-    Qm = _lifted_weight1(Q, n_y, "Q")
-    Rm = _lifted_weight1(R, n_u, "R")
-    H = B.T @ Qm @ B + Rm
+    Ku, Ke = _tao_gains(B, Q, R)
     I_N = _jnp1.eye(N)
-    return (_jnp1.kron(I_N, _jnp1.linalg.solve(H, B.T @ Qm @ B)),
-            _jnp1.kron(I_N, _jnp1.linalg.solve(H, B.T @ Qm)))
+    return _jnp1.kron(I_N, Ku), _jnp1.kron(I_N, Ke)
 
 
 def amann_law(G, Q=1.0, R=1.0) -> ILCLaw:
