@@ -18,9 +18,37 @@ VALUES = (0.0, 5.0, -3.0, -3.0, 3.0, 0.0)
 POINTS = [[(t, v) for t, v in zip(TIMES, VALUES, strict=True)]]
 
 
+def observable_form(sys: StateSpace) -> StateSpace:
+    """Observable canonical form of a discrete SISO system: x(t+1) = A x + b u, y = x_1.
+
+    A = [[−a1, 1, 0, …], [−a2, 0, 1, …], …, [−an, 0, …, 0]] with det(zI − A) =
+    zⁿ + a1 zⁿ⁻¹ + … + an, C = [1, 0, …, 0], and b from the Markov parameters h_k = C A^{k−1} B:
+    b_k = h_k + Σ_{j<k} a_j h_{k−j}. Same transfer function; the first state is the output,
+    so a state covariance such as diag(0.1, 0.1) of §4.4.1 is in output units.
+    """
+    A, B, C = (np.asarray(a, dtype=np.float64) for a in (sys.A, sys.B, sys.C))
+    if B.shape[1] != 1 or C.shape[0] != 1:
+        raise ValueError("observable_form needs a SISO system")
+    n = A.shape[0]
+    a = np.real(np.poly(A))[1:]
+    h = [(C @ np.linalg.matrix_power(A, k) @ B).item() for k in range(n)]
+    b = [h[k] + sum(a[j] * h[k - 1 - j] for j in range(k)) for k in range(n)]
+    Ao = np.zeros((n, n))
+    Ao[:, 0] = -a
+    Ao[:-1, 1:] = np.eye(n - 1)
+    return StateSpace(Ao, np.array(b)[:, None], np.eye(1, n), dt=sys.dt)
+
+
 def siso(gain: float, tau1: float, tau2: float, dt: float = 1.0) -> StateSpace:
-    """gain / ((tau1 s + 1)(tau2 s + 1)) discretised by ZOH."""
-    return tf2ss([[[gain]]], [[polymul([tau1, 1.0], [tau2, 1.0])]], dt=dt)
+    """gain / ((tau1 s + 1)(tau2 s + 1)) discretised by ZOH, in observable canonical form.
+
+    The thesis does not print the realization behind its Kalman covariances and its
+    ILO gain L = Cᵀ(CCᵀ)⁻¹ (§4.4.1), and both depend on it: in jl.tf2ss's scaled
+    realization (C ≈ [0.0056, 0]) diag(0.1, 0.1) is tiny in output units, the filter
+    is slow and the ILO's y^e grows ‖I − GᵉL‖₂ = 2.6× per batch before it vanishes; in
+    this form (y = x_1) Example 1 converges in a few iterations and ‖I − GᵉL‖₂ = 0.013.
+    """
+    return observable_form(tf2ss([[[gain]]], [[polymul([tau1, 1.0], [tau2, 1.0])]], dt=dt))
 
 
 def first_order_step(size: float, start: int, tau: float, N: int, dt: float = 1.0) -> np.ndarray:

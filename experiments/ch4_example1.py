@@ -5,7 +5,8 @@ Plant 2.5/((20s+1)(15s+1)) + 1/(5s+1)·d, model 1.5/((18s+1)(15s+1)), N = 100, d
 points t = 20, 40, 60, 70, 80, 100 with values 0, 5, −3, −3, 3, 0; p0 = 100, m0 = 20,
 Q̃ = I, S = 1e-6, R = P = 1e-4, E = 1e4, −20 ≤ u ≤ 20; Kalman gain from
 diag(0.1, 0.1, 0.001) and 0.001, ILO gain L = Cᵀ(CCᵀ)⁻¹ (observer="ilo", as the
-thesis). A second run adds −3.5 ≤ y ≤ 5.5 (4.72).
+thesis). A second run adds −3.5 ≤ y ≤ 5.5 (4.72). The model is realised in observable
+canonical form (see ``_ch4_common.siso``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,21 @@ def design(model, *, observer, p0, m0, Q, S, R, P, E, u_max, y_bounds=None, N=10
                     noise=jl.Noise(Qx=[0.1, 0.1], Qu=0.001, Rn=0.001), observer=observer)
 
 
+def ilo_lifted_norm(ctrl) -> float:
+    """‖I − GᵉL‖₂ of (4.38)–(4.39) for a jl.ILMPC with observer="ilo" (Aᵉ = A − KCA)."""
+    A, C, K, L = (np.asarray(a) for a in (ctrl.A, ctrl.C, ctrl.K, ctrl.L))
+    N, ny = ctrl.N, ctrl.n_y
+    Ae = A - K @ C @ A
+    M = np.eye(N * ny)
+    P = np.eye(A.shape[0])
+    for j in range(N):
+        blk = C @ P @ L
+        for i in range(j, N):
+            M[i * ny:(i + 1) * ny, (i - j) * ny:(i - j + 1) * ny] -= blk
+        P = Ae @ P
+    return float(np.linalg.norm(M, 2))
+
+
 def summarise(rec, prefix=""):
     """Per-batch error metrics at the reference points from a jl.simulate record."""
     e = point_errors(rec.y, POINTS, 1)
@@ -61,7 +77,8 @@ def summarise(rec, prefix=""):
               constrained_run="also run with the soft output bounds (4.72) (Fig. 4.4)"),
     thesis=(
         ThesisValue("max |e| at points converges (Fig. 4.3, log scale)", "figure only",
-                    "error_max_before_disturbance", "limit e* (4.68) in e_star_max"),
+                    "error_max_last_undisturbed", "limit e* (4.68) in e_star_max; 1e-3 of the "
+                    "range is 0.008"),
         ThesisValue("iteration 14: disturbance rejected within the iteration (Fig. 4.2)",
                     "qualitative", "disturbed_max_error_late_points", "max |e| at t ≥ 60"),
     ),
@@ -70,14 +87,14 @@ def summarise(rec, prefix=""):
         "to the output in iterations 14 and 15 only; no measurement noise in the plant.",
         "The Kalman covariances diag(0.1, 0.1, 0.001) are the state (0.1, 0.1) and input "
         "(0.001) blocks of the augmented model (2.58); measurement variance 0.001.",
-        "Observer: the thesis's ILO (4.31)-(4.33) with L = Cᵀ(CCᵀ)⁻¹ of the incremental "
-        "model (2.5) in jl.tf2ss's realization. Δx̂_k(t|t) compares batch k with batch k−1 "
-        "re-estimated under the same v_k, so the v terms cancel and the closed loop equals "
-        "the batch-difference Kalman filter's (2.34) (observer='kalman' gives identical "
-        "numbers). The ILO's own output error y^e converges (Theorem 4.1: I − GᵉL is "
-        "nilpotent) but, for this realization and K, only after N batches with transient "
-        "growth ~2.6× per batch (‖I − GᵉL‖₂ ≈ 2.6); L = ½Cᵀ(CCᵀ)⁻¹ makes it decrease every "
-        "batch (tests/test_ptp.py). y^e does not enter the control.",
+        "Observer: the thesis's ILO (4.31)-(4.33), L = Cᵀ(CCᵀ)⁻¹, and (4.17) with "
+        "Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t) of two ILO estimates.",
+        "Realization (not printed in the thesis): the model is in observable canonical form "
+        "of its ZOH transfer function (y = x_1), so diag(0.1, 0.1) is in output units. In "
+        "jl.tf2ss's scaled realization (C ≈ [0.0056, 0]) the same covariances give a slow "
+        "filter (max |e| 0.038 at iteration 13, 0.027 at 30 with the Kalman loop) and an ILO "
+        "whose y^e grows ‖I − GᵉL‖₂ = 2.6× per batch (the ILO loop diverges); here "
+        "‖I − GᵉL‖₂ = 0.013 and max |e| < 1e-3 of the range from iteration 3.",
         "The output-constrained run (4.72) has no disturbance; batch 0 (the plant under u ≡ 0) "
         "seeds the controller's memory.",
     ),
@@ -91,13 +108,19 @@ def run(out_dir, **cfg):
     K = cfg["n_batches"]
     import jax
 
-    rec = jl.simulate(plant, design(model, **kw), K, jax.random.key(cfg["seed"]))
+    ctrl = design(model, **kw)
+    rec = jl.simulate(plant, ctrl, K, jax.random.key(cfg["seed"]))
     res = summarise(rec)
+    if cfg["observer"] == "ilo":  # ‖I − GᵉL‖₂ of (4.38): per-batch bound on the growth of y^e
+        res["ilo_lifted_norm"] = ilo_lifted_norm(ctrl)
     e = point_errors(rec.y, POINTS, 1)
     dist = [b for b in cfg["disturbance_batches"] if b <= K]
     before = (min(dist) - 1) if dist else K
     res["error_max_before_disturbance"] = res["error_max"][before - 1]
     res["batch_before_disturbance"] = before
+    last = max((b for b in range(1, K + 1) if b not in dist), default=K)
+    res["error_max_last_undisturbed"] = res["error_max"][last - 1]
+    res["batch_last_undisturbed"] = last
     from jilmpc.analysis import ptp_converged_error
 
     e_star = np.asarray(ptp_converged_error(plant_sys, model, POINTS, N=N, Q=cfg["Q"], S=cfg["S"],

@@ -31,17 +31,15 @@ batch-difference filter (2.34) (or the iterative learning observer (4.31)–(4.3
 
 ILO (``observer="ilo"``): the ILO (4.31) estimates the absolute state x̂_k(t|t) of the
 incremental model (2.5) along time with the correction −v_k(t−1), and (4.33) learns v
-between batches. The prediction (4.17) needs Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t), and
-the two estimates must carry the *same* learning input v_k: differencing against the
-estimates batch k−1 made with v_{k−1} lets v_k − v_{k−1} = −L y^e_{k−1} enter Δx̂ as
-if it were a state change (Δx̂ ≠ 0 under repeated inputs, against (A3) in the proof of
-Theorem 4.2; Example 1 diverged). With batch k−1 re-estimated by the ILO with v_k, the
-difference of the two ILO recursions is exactly the recursion (2.34) on batch
-differences (the v_k(t−1) terms cancel), so Δx̂ is computed by that recursion: exact,
-and free of the cancellation of two large absolute estimates (|x̂| grows with y^e when
-the ILO converges slowly). The closed loop is therefore that of the batch-difference
-filter with the same K; the ILO runs alongside for x̂_k(t|t), y^e_k(t) = y_k(t) −
-C x̂_k(t|t) → 0 for every t (Theorem 4.1), and its memory v (``ILMPCMemory.xh``, ``.v``).
+between batches. The prediction (4.17) uses Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t), both
+ILO estimates, x̂_{k−1} as batch k−1 made it (with v_{k−1}; ``ILMPCMemory.xh``). The
+difference obeys the batch-difference recursion (2.34) plus L y^e_{k−1}(t) (from
+v_k − v_{k−1} = −L y^e_{k−1}), so the loop equals the Kalman loop once y^e → 0
+(Theorem 4.1), and it needs the ILO to converge without large transients: y^e_k =
+(I − GᵉL) y^e_{k−1} (4.38, no mismatch) is nilpotent for CL = I but can grow by ‖I − GᵉL‖₂ per
+batch first (2.6 for Example 1 in jl.tf2ss's scaled realization, where the loop
+diverges; 0.013 in the observable canonical form, where it converges as the Kalman
+loop). The default L = Cᵀ(CCᵀ)⁻¹ and Qx of ``noise`` are realization-dependent.
 The first batch the ILO sees, batch 0, starts from v = 0 (as
 ``jl.estimation.ILO.init_memory``); batch 1 uses v_1 = −L y^e_0.
 
@@ -558,9 +556,9 @@ class ILMPCRunner(eqx.Module):
                           qx=z((c.N, c.n_z)), qy=z((c.N, c.n_rows)), xh=z(mem.xh.shape))
 
     def _estimate(self, mem, bs, t, y, d):
-        """(Δx̂_k(t|t), ILO estimates): Δx̂ by the batch-difference recursion (2.34), which
-        with the ILO is (4.31) on batch k minus (4.31) on batch k−1 with the same v_k (see
-        the module docstring); with the ILO also x̂_k(t|t) of (4.31) stored at row t."""
+        """(Δx̂_k(t|t), ILO estimates): Δx̂ by the batch-difference recursion (2.34), or
+        with the ILO x̂_k(t|t) − x̂_{k−1}(t|t) of (4.31) (module docstring), x̂_k(t|t)
+        stored at row t."""
         c = self.ctrl
         tm = jnp.maximum(t - 1, 0)
         first = t == 0
@@ -576,7 +574,7 @@ class ILMPCRunner(eqx.Module):
         xp = jnp.where(first, jnp.zeros_like(xp), xp)
         vt = jnp.where(first, jnp.zeros(c.n_x), mem.v[tm])
         x = xp + c.K @ (y - c.C @ xp) - vt          # (4.31)
-        return dx, bs.xh.at[t].set(x)
+        return x - mem.xh[t], bs.xh.at[t].set(x)
 
     def step(self, mem: ILMPCMemory, bs: ILMPCBatch, t, y, d):
         """Time t of batch k: measure y_k(t) (n_y,) and d_k(t) (n_d,), return (bs, u_k(t), info)."""

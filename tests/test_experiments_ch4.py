@@ -18,11 +18,15 @@ def test_example1(out):
     r = s["results"]
     em = np.array(r["error_max"])
     assert len(em) == 16 and r["batch_before_disturbance"] == 13
-    # learning through iterations 1..13 (no disturbance): max point error falls 50×
-    assert em[12] < 0.05 * em[0]
-    assert np.all(np.diff(em[2:13]) < 0.02)  # essentially monotone after the first overshoot
-    # its limit e* (4.68) meets the 1e-3-of-range criterion (reached slowly, see report)
-    assert r["e_star_max"] < 1e-3 * RANGE
+    # learning through iterations 1..13 (no disturbance): the max point error falls
+    # below 1e-3 of the range (issue #5), towards its limit e* (4.68) (measured 0.0044
+    # at iteration 13, e* = 0.0030)
+    assert em[0] > 1.0
+    assert em[12] < 1e-3 * RANGE and r["error_max_before_disturbance"] == em[12]
+    assert r["e_star_max"] < em[12] < 2.0 * r["e_star_max"]
+    assert np.all(np.diff(em[2:13]) < 0.002)  # no relapse once converged
+    # the ILO of this realization contracts y^e every batch (4.38)
+    assert r["ilo_lifted_norm"] < 0.1
     # iteration 14: a step of 5 through 1/(5s+1) at t = 35 is rejected within the
     # iteration: at the points t ≥ 60 the error stays < 10 % of the disturbance
     assert r["disturbance_peak"] > 4.9

@@ -308,55 +308,75 @@ def test_ilo_output_estimation_error_vanishes():
     assert max(ye_plain[-1][:3]) > 1e-3  # the plain filter's early-time error stays
 
 
-def test_ilo_example1_converges_as_batch_difference_filter():
-    """Regression (Ex. 1 of §4.4.1, (4.69)-(4.70), its weights and Kalman design): with
-    observer='ilo' the closed loop converges. The prediction's Δx̂_k(t|t) must compare
-    batch k with batch k−1 re-estimated under the same v_k (otherwise the change of v
-    enters Δx̂ as a state change: max point error 1.44 → 0.99, …, 5.6 after 20 batches
-    here, 1.4 → 2.8e5 in 12 with the default L); then the v terms cancel and the closed
-    loop is the batch-difference filter's (2.34) — compared bit-for-bit (atol 1e-12, the
-    two paths do the same float operations on Δx̂). Meanwhile y^e_k(t) = y_k(t) − C x̂_k(t|t)
-    → 0 at every t (Theorem 4.1).
-
-    L = ½Cᵀ(CCᵀ)⁻¹: with this realization the default Cᵀ(CCᵀ)⁻¹ makes I − GᵉL nilpotent
-    but with ‖I − GᵉL‖₂ ≈ 2.6, so y^e grows ~2.6× per batch before it vanishes after N
-    batches (it does not reach the closed loop, which no longer depends on v); with ½ the
-    lifted map is a contraction (‖·‖₂ ≈ 0.85, checked below) and y^e decreases every batch.
-    Without the ±20 input bound (4.71) (the gain path, ~4× faster; the bug did not depend
-    on it: the constrained loop of ch4-example1 diverged too, 2.2 → 11.5 in 12 batches).
-    """
-    from experiments._ch4_common import POINTS, DisturbedLinearPlant, siso
-    from jilmpc.simulate import _zero_batch, run_batch
-
-    N, n_batches = 100, 20
-    plant, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
-    C = np.asarray(model.C)
-    L = 0.5 * np.vstack([C.T / (C @ C.T), np.zeros((1, 1))])  # ½Cᵀ(CCᵀ)⁻¹ on the incremental state
-    kw = dict(points=POINTS, N=N, p=100, m=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
-              noise=jl.Noise(Qx=[0.1, 0.1], Qu=0.001, Rn=0.001))
-    pl = DisturbedLinearPlant(plant, N)
-    ilo = jl.ILMPC(model, observer="ilo", L=L, **kw)
-    A, Ca, K, La = (np.asarray(a) for a in (ilo.A, ilo.C, ilo.K, ilo.L))
+def _lifted_ilo_norm(ctrl, N):
+    """‖I − GᵉL‖₂ of (4.39), built here from the Markov-like blocks C Aᵉʲ L (SISO)."""
+    A, Ca, K, La = (np.asarray(a) for a in (ctrl.A, ctrl.C, ctrl.K, ctrl.L))
     Ae = A - K @ Ca @ A
     h = [(Ca @ np.linalg.matrix_power(Ae, j) @ La).item() for j in range(N)]
     GeL = sum(np.eye(N, k=-j) * h[j] for j in range(N))  # Gᵉ L of (4.36)
-    assert np.linalg.norm(np.eye(N) - GeL, 2) < 0.9
+    return np.linalg.norm(np.eye(N) - GeL, 2)
+
+
+def test_ilo_example1_default_L():
+    """Ex. 1 of §4.4.1 ((4.69)-(4.70), its weights and Kalman design), the thesis's ILO
+    (4.31)-(4.33) with the default L = Cᵀ(CCᵀ)⁻¹ in the loop through (4.17),
+    Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t), model in observable canonical form:
+
+    * y^e_k(t) = y_k(t) − C x̂_k(t|t) → 0 for every t, also at t = 1..3 where the plain
+      time-wise filter (4.30) on the same data keeps an error;
+    * the loop converges (the 1e-3-of-range bar with (4.71) is in test_experiments_ch4)
+      and approaches the batch-difference Kalman loop (2.34) as y^e → 0 (the two Δx̂
+      differ by L y^e_{k−1}; batch 1 is identical: batch 0, u ≡ 0, has y^e = 0);
+    * in jl.tf2ss's scaled realization the same L and covariances give ‖I − GᵉL‖₂ = 2.6:
+      y^e grows before it vanishes and the loop diverges (measured 1.4 → 7e7 in 20 batches).
+    Without the ±20 input bound (4.71) (the gain path, ~4× faster).
+    """
+    from experiments._ch4_common import POINTS, DisturbedLinearPlant, siso
+    from jilmpc.simulate import _zero_batch, run_batch
+    from jilmpc.systems import polymul, tf2ss
+
+    N, n_batches = 100, 12
+    plant, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
+    kw = dict(points=POINTS, N=N, p=100, m=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
+              noise=jl.Noise(Qx=[0.1, 0.1], Qu=0.001, Rn=0.001))
+    pl = DisturbedLinearPlant(plant, N)
+    ilo = jl.ILMPC(model, observer="ilo", **kw)
+    A, B, Ca, K = (np.asarray(a) for a in (ilo.A, ilo.B, ilo.C, ilo.K))
+    np.testing.assert_allclose(np.asarray(ilo.L), Ca.T / (Ca @ Ca.T), atol=1e-15)
+    assert _lifted_ilo_norm(ilo, N) < 0.05                      # measured 0.013
 
     runner = ilo.prepare()
     mem = runner.init(*_zero_batch(pl, jax.random.key(0)))
     step = jax.jit(lambda m, k: run_batch(pl, runner, m, jax.random.key(1), k)[0])
-    ys, ye = [], []
+    ys, ye, plain = [], [], []
     for k in range(1, n_batches + 1):
         mem = step(mem, k)
-        y = np.asarray(mem.y)
+        y, u = np.asarray(mem.y), np.asarray(mem.u)
         ys.append(y)
-        ye.append(np.max(np.abs(y - np.asarray(mem.xh) @ Ca.T)))  # max over t = 0..N
-    ys, ye = np.array(ys), np.array(ye)
+        ye.append(np.abs(y - np.asarray(mem.xh) @ Ca.T)[:, 0])   # t = 0..N
+        du = np.diff(np.concatenate([np.zeros((1, 1)), u]), axis=0)
+        x, e = np.zeros(A.shape[0]), []
+        for t in range(N + 1):  # plain filter (4.30), same K, no iteration-wise input
+            pred = np.zeros_like(x) if t == 0 else A @ x + B @ du[t - 1]
+            x = pred + K @ (y[t] - Ca @ pred)
+            e.append(abs(y[t, 0] - (Ca @ x)[0]))
+        plain.append(e)
+    ys, ye, plain = np.array(ys), np.array(ye), np.array(plain)
+    # plant-model mismatch: y^e_k = (I − GᵉL) y^e_{k−1} + (a term in Δu_k), so it vanishes
+    # as the input converges (measured max_t 3.6e-4 → 7.4e-6), while (4.30) alone keeps
+    # its error at t = 1..3 (1.0e-4 → 8.6e-5)
+    assert ye[-1].max() < 0.05 * ye[0].max()
+    assert np.all(np.diff(ye.max(axis=1)) < 0)
+    assert plain[-1, 1:4].max() > 0.5 * plain[0, 1:4].max()
+    assert ye[-1].max() < 0.15 * plain[-1, 1:4].max()
     err = np.array([max(abs(y[t, 0] - v) for t, v in POINTS[0]) for y in ys])
-    assert err[0] > 1.0
-    assert np.max(err[2:]) < 0.1 and err[-1] < 0.03 * err[0]   # measured 1.44 → 0.037
-    assert ye[0] > 0.5 and ye[-1] < 0.02 * ye[0]                # measured 0.77 → 0.012
-    assert np.all(np.diff(ye[12:]) < 0)
-
+    assert err[0] > 0.5 and err[-1] < 0.02 * err[0]                # measured 0.66 → 0.0081
     kf = jl.simulate(pl, jl.ILMPC(model, observer="kalman", **kw), n_batches, jax.random.key(1))
-    np.testing.assert_allclose(ys, np.asarray(kf.y), rtol=0, atol=1e-12)
+    d = np.abs(ys - np.asarray(kf.y)).max(axis=(1, 2))   # measured 0, 5.2e-4, 5.6e-4, …, 2.1e-4
+    assert d[0] < 1e-12 and d.max() < 1e-3 and d[-1] < 0.5 * d[2]
+
+    scaled = tf2ss([[[1.5]]], [[polymul([18.0, 1.0], [15.0, 1.0])]], dt=1.0)
+    bad = jl.ILMPC(scaled, observer="ilo", **kw)
+    assert _lifted_ilo_norm(bad, N) > 2.0                          # measured 2.60
+    rec = jl.simulate(pl, bad, 8, jax.random.key(1))
+    assert np.asarray(rec.error_max)[-1] > 10.0 * np.asarray(rec.error_max)[0]
