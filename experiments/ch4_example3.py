@@ -76,8 +76,8 @@ def timed_simulate(plant, ctrl, K, key):
         "update from that batch.",
         "Output constraints for the PTP ILC: y_lo − ε ≤ y_k + G Δu ≤ y_hi + ε on t = 1..N, "
         "½‖ε‖²_E, E = 1e4, as the thesis applies its soft-bound technique to it.",
-        "Observer of the PTP ILMPC: the ILO with L = Cᵀ(CCᵀ)⁻¹ as in Example 1; its closed "
-        "loop equals the batch-difference Kalman filter's (see ch4-example1).",
+        "Observer of the PTP ILMPC: the ILO with L = Cᵀ(CCᵀ)⁻¹ and the model in observable "
+        "canonical form, as in Example 1 (see ch4-example1).",
         "Compute time: wall time of a second (compiled) run divided by iterations × N for the "
         "PTP ILMPC (plant included, negligible), and by iterations for the PTP ILC (one "
         "open-loop batch + one QP update each); this machine's CPU.",

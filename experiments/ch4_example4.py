@@ -142,6 +142,61 @@ def best_constant_feed_yield(plant=None, T_ref=308.15, t_switch=85, T_end=303.15
     return float(ys[-1, 1]), float(ys[:, 0].max())
 
 
+def max_open_loop_yield(plant=None, *, T_weight=0.0, Q0=1.5, Tj0=300.0, maxiter=300):
+    """Independent check of the admissible yield: maximise V·C_C(100) of the diffrax reactor
+    over a piecewise-constant input (Q_feed on t = 31..99, T_j on t = 0..99) with
+    scipy L-BFGS-B (gradients by jax through diffrax).
+
+    Bounds (4.80): 0.5 ≤ Q_feed ≤ 1.5 L/min, 293.15 ≤ T_j ≤ 318.15 K as box bounds;
+    |δQ_feed| ≤ 0.5, |δT_j| ≤ 3 K and T ≤ 311.15 K as quadratic penalties (weight 1e3).
+    ``T_weight`` > 0 adds T_weight·Σ(T − T_ref)² over the reference points of
+    :func:`reactor_points` (the thesis's temperature objective). Needs scipy.
+
+    Returns:
+        dict(yield_mol, T_max, T_point_error_max (K), Q (69,), Tj (100,), iterations).
+    """
+    import jax
+    import jax.numpy as jnp
+    from scipy.optimize import minimize
+
+    from jilmpc.plants import SemiBatchReactor
+
+    plant = SemiBatchReactor(rtol=1e-7, atol=1e-7) if plant is None else plant
+    N, nq = 100, 69
+    pts = reactor_points()[0]
+    mask = np.zeros(N, bool)
+    T_ref = np.zeros(N)
+    for t, v in pts:
+        mask[t - 1], T_ref[t - 1] = True, v + T_S
+
+    def outputs(z):
+        Q = jnp.concatenate([jnp.full(N - nq, 0.5), z[:nq]])   # gated closed before 31 min
+
+        def body(st, t):
+            st = plant.step(st, jnp.stack([Q[t], z[nq + t]]), t)
+            return st, plant.output(st, t + 1)[1]
+
+        return jax.lax.scan(body, plant.reset(jax.random.key(0), 1), jnp.arange(N))[1]
+
+    def cost(z):
+        y = outputs(z)
+        pen = lambda a: jnp.sum(jnp.maximum(a, 0.0) ** 2)   # noqa: E731
+        J = -y[-1, 1] + T_weight * jnp.sum(jnp.where(mask, (y[:, 0] - T_ref) ** 2, 0.0))
+        J += 1e3 * pen(y[:, 0] - 311.15)
+        J += 1e3 * pen(jnp.abs(jnp.diff(jnp.concatenate([jnp.array([U_S[1]]), z[nq:]]))) - 3.0)
+        return J + 1e3 * pen(jnp.abs(jnp.diff(z[:nq])) - 0.5)
+
+    vg = jax.jit(jax.value_and_grad(cost))
+    z0 = np.concatenate([np.full(nq, Q0), np.full(N, Tj0)])
+    res = minimize(lambda z: tuple(np.asarray(a, float) for a in vg(z)), z0, jac=True,
+                   method="L-BFGS-B", bounds=[(0.5, 1.5)] * nq + [(293.15, 318.15)] * N,
+                   options=dict(maxiter=maxiter))
+    y = np.asarray(jax.jit(outputs)(jnp.asarray(res.x)))
+    return dict(yield_mol=float(y[-1, 1]), T_max=float(y[:, 0].max()),
+                T_point_error_max=float(np.abs(y[mask, 0] - T_ref[mask]).max()),
+                Q=res.x[:nq].tolist(), Tj=res.x[nq:].tolist(), iterations=int(res.nit))
+
+
 def _summ(rec):
     Y = np.asarray(rec.y)
     return {
@@ -175,14 +230,19 @@ def _register():
             ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2",
                         "ours ≈ 38.15: Q_feed already at its 1.5 L/min bound"),
             ThesisValue("terminal yield, iteration 50 (mol)", "42.000", "constrained.terminal_yield.49",
-                        "unreachable in (4.78) as printed: no input within (4.80) holding T at the "
-                        "points gives more than ≈ 38.3 mol (upper_bound_yield)"),
+                        "unreachable in (4.78) as printed: an open-loop L-BFGS-B optimisation of "
+                        "the input within (4.80) gives at most 38.30 mol with T free (two starts) "
+                        "and 38.01 mol with T on the points (max_open_loop_yield, "
+                        "tests/test_experiments_ch4.py)"),
             ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall",
                         "ours ≈ 308.4 K: heating does not raise the yield of our reactor, so the "
                         "controller never approaches the bound"),
             ThesisValue("eigenvalues of the core of (4.79)", "0.846, 0.973, 1.000",
-                        "linearisation.eig_linearised", "ours 0.936, 0.963, 1 (C_B dilution and "
-                        "jacket time constants at x_s)"),
+                        "linearisation.eig_linearised", "ours at the printed x_s: 0.936 = "
+                        "e^{−(k1 C_A + k2 C_C)} (C_B, 298.15 K), 0.963 = e^{−UA/(ρCp V)} (V = 100 L), "
+                        "1 (V); the thesis's rates 0.167 and 0.0276 /min fit T ≈ 305 K, V ≈ 136 L "
+                        "(jacfwd there: 0.844, 0.973, 1), not a sampling-time change (ratio 6.0 vs "
+                        "1.8)"),
         ),
         assumptions=(
             "Deviation variables: the controller's u is [Q_feed, T_j] − u_s, u_s = [0, 298.15], and "

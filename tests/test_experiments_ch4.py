@@ -77,10 +77,28 @@ def test_example4(out):
     assert r["linearisation"]["minimal_order"] == 3
 
 
-@pytest.mark.xfail(reason="thesis: yield 42.000 mol at iteration 50; the reactor (4.78) with the "
-                          "printed parameters and (4.80) cannot exceed ≈ 38.3 mol (see report)",
-                   strict=True)
-def test_example4_thesis_yield():
-    from experiments.ch4_example4 import best_constant_feed_yield
+@pytest.fixture(scope="module")
+def best_yield():
+    """Open-loop optimum of V·C_C(100) over inputs within (4.80), T free (scipy L-BFGS-B
+    through the diffrax reactor), and the constant-feed probe."""
+    from experiments.ch4_example4 import best_constant_feed_yield, max_open_loop_yield
 
-    assert abs(best_constant_feed_yield()[0] - 42.0) < 0.01
+    return max_open_loop_yield(maxiter=200), best_constant_feed_yield()[0]
+
+
+def test_example4_admissible_yield(best_yield):
+    """Independent of the controller: no input within (4.80) (T ≤ 311.15 K soft) gives the
+    printed reactor more than ≈ 38.3 mol (measured 38.298 from two starts), the probe
+    (Q_feed = 1.5, T held at 308.15 K) is within 0.1 mol of it."""
+    opt, probe = best_yield
+    assert probe - 1e-3 <= opt["yield_mol"] < 38.5
+    assert opt["yield_mol"] - probe < 0.1
+    assert opt["T_max"] < 311.2
+    assert min(opt["Q"][-20:]) > 1.49  # the feed sits at its bound: more feed, more yield
+
+
+@pytest.mark.xfail(reason="thesis: yield 42.000 mol at iteration 50; the reactor (4.78) with the "
+                          "printed parameters and (4.80) cannot exceed ≈ 38.3 mol (open-loop "
+                          "optimum, see report)", strict=True)
+def test_example4_thesis_yield(best_yield):
+    assert best_yield[0]["yield_mol"] > 42.0 - 0.01
