@@ -41,8 +41,36 @@ __all__ = [
     "BatchKFState", "bkf_init", "bkf_predict", "bkf_correct", "bkf_gains",
     "OKIDState", "okid_init", "okid_update", "observer_to_system", "era",
     "okid_kalman_gain", "filtered_output", "filter_matrices",
-    "BVRTPlant", "simulate_bvrt", "reference_ch5",
+    "BVRTPlant", "simulate_bvrt", "reference_ch5", "after",
 ]
+
+
+# --------------------------------------------------------------------------- LAPACK ordering
+
+
+def after(x, dep):
+    """``x`` (any pytree), made to depend on ``dep``; numerically ``x`` exactly.
+
+    Why: jaxlib 0.10's CPU LAPACK kernels (potrf, syevd, gesdd, getrf, trsm, …) split a
+    vmapped batch over XLA's intra-op thread pool and block until the pieces are done.
+    XLA's CPU runtime runs independent operations concurrently on the same pool, so
+    when as many batched LAPACK calls as the pool has threads are ready at once, every
+    pool thread waits for work queued behind it and the program hangs (seen in the
+    Ch. 5 Monte-Carlo runs). Chaining every LAPACK call in a scan body through
+    ``after`` leaves at most one of them running, which cannot deadlock. The
+    dependency is ``x + 0·s`` with s a finite scalar taken from ``dep`` (a NaN or inf
+    in ``dep`` is replaced by 0, so it does not leak into ``x``); XLA does not fold
+    ``0·s`` for floats, so the dependency survives compilation.
+    """
+    leaves = [jnp.ravel(a)[:1] for a in jax.tree.leaves(dep)]
+    s = jnp.sum(jnp.concatenate(leaves)) if leaves else jnp.zeros(())
+    s = jnp.where(jnp.isfinite(s), s, 0.0)
+
+    def tie(a):
+        a = jnp.asarray(a)
+        return a + (0.0 * s).astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.inexact) else a
+
+    return jax.tree.map(tie, x)
 
 
 # --------------------------------------------------------------------------- lifted helpers
@@ -195,7 +223,8 @@ def ilc_update(u: jax.Array, G: jax.Array, E: jax.Array, *, R=None) -> jax.Array
             return u + jsl.solve_triangular(G, E, lower=True)
         return u + jnp.linalg.lstsq(G, E)[0]
     Rm = R * jnp.eye(G.shape[1]) if jnp.ndim(R) == 0 else R
-    return u + jnp.linalg.solve(G.T @ G + Rm, G.T @ E)
+    # the LU of GᵀG + R after whatever produced E (LAPACK calls in sequence, see after)
+    return u + jnp.linalg.solve(after(G.T @ G + Rm, E), G.T @ E)
 
 
 def convergence_residual(Gp, H) -> jax.Array:
@@ -377,7 +406,8 @@ def okid_kalman_gain(A: jax.Array, C: jax.Array, h: jax.Array):
     O = markov_of(A, jnp.eye(A.shape[0]), C, L).reshape(L * q, A.shape[0])
     M = jnp.linalg.lstsq(O, h.reshape(L * q, q))[0]
     Kp = -M
-    return jnp.linalg.solve(A, Kp), Kp
+    # LU of A after the least squares (independent LAPACK calls must not overlap, see after)
+    return jnp.linalg.solve(after(A, M), Kp), Kp
 
 
 def filtered_output(A, B, C, K, u: jax.Array, y: jax.Array) -> jax.Array:
@@ -554,9 +584,11 @@ def simulate_bvrt(
         if approach == "time":
             okid = okid_update(st["okid"], u.reshape(N, m), yid,
                                method="gram" if okid_method != "svd" else "svd")
-            okm = okid_update(st["okid_meas"], u.reshape(N, m), y_meas, method=okid_method)
+            # LAPACK calls in sequence (see after): OKID, measured OKID, ERA, Kalman gain, law
+            okm = okid_update(st["okid_meas"], *after((u.reshape(N, m), y_meas), okid.gbar),
+                              method=okid_method)
             g, _ = observer_to_system(okid.gbar, m, era_L)
-            A, B, C = era(g, n)
+            A, B, C = era(after(g, okm.gbar), n)
             _, hm = observer_to_system(okm.gbar, m, era_L)
             Kf, _ = okid_kalman_gain(A, C, hm)
             # keep the filter stable: fall back to the model output (K = 0) otherwise
@@ -580,7 +612,7 @@ def simulate_bvrt(
                 # (5.40) from batch k-1's posterior, then (5.41) with this batch's Ẽ_k
                 if bkf_shared is None:
                     prior = BatchKFState(st["E"], st["P"])
-                    pred = bkf_predict(prior, st["G_prev"], st["u_prev"], r_next, Q_bkf)
+                    pred = bkf_predict(after(prior, ili.g), st["G_prev"], st["u_prev"], r_next, Q_bkf)
                     post = bkf_correct(pred, E_tilde, R_bkf)
                     first = bkf_init(E_tilde, R_bkf)
                     post = jax.tree.map(lambda a, b: jnp.where(k == 0, b, a), post, first)

@@ -231,3 +231,99 @@ def test_simulate_bvrt_small_vmap():
         bvrt.simulate_bvrt(plant, refs, jnp.ones(N), keys[0], approach="kalman", p=N)
     with pytest.raises(ValueError, match="ident"):
         bvrt.simulate_bvrt(plant, refs, jnp.ones(N), keys[0], approach="time", p=N, ident="x")
+
+
+# ---------------------------------------------------------------- LAPACK ordering (the XLA CPU hang)
+
+
+def _hlo_computations(text):
+    """Parse compiled HLO text: {computation: {instr: (operands, called computations, target)}}."""
+    import re
+
+    comps, cur = {}, None
+    for ln in text.splitlines():
+        ln = re.sub(r"/\*.*?\*/", "", ln)
+        head = ln.split("{")[0]
+        if ln.rstrip().endswith("{") and "=" not in head and "->" in ln:
+            cur = re.match(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)", ln).group(1)
+            comps[cur] = {}
+            continue
+        if ln.strip() == "}":
+            cur = None
+            continue
+        m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$", ln)
+        if cur is None or not m:
+            continue
+        body = m.group(2).split(", metadata")[0]
+        called = []
+        for grp in re.findall(r"(?:body|condition|to_apply|calls|branch_computations)=\{?([%\w.\-, ]+)\}?", body):
+            called += [c.strip().lstrip("%") for c in grp.split(",")]
+        tgt = re.search(r'custom_call_target="([^"]+)"', body)
+        ops = [o for o in re.findall(r"%([\w.\-]+)", body) if o not in called]
+        comps[cur][m.group(1)] = (ops, called, tgt.group(1) if tgt else "")
+    return comps
+
+
+def lapack_overlaps(text):
+    """Pairs of LAPACK custom calls (or loops/calls containing one) in one computation
+    with no data path between them: XLA's CPU runtime may run such a pair at once."""
+    comps = _hlo_computations(text)
+    memo = {}
+
+    def has_lapack(c):
+        if c not in memo:
+            memo[c] = False
+            memo[c] = any(t.startswith("lapack") or any(has_lapack(x) for x in cl if x in comps)
+                          for _, cl, t in comps[c].values())
+        return memo[c]
+
+    pairs = []
+    for cname, ins in comps.items():
+        anc = {}
+
+        def ancestors(n, ins=ins, anc=anc):
+            if n not in anc:
+                anc[n] = set()
+                for o in ins[n][0]:
+                    if o in ins:
+                        anc[n] |= {o} | ancestors(o)
+            return anc[n]
+
+        lap = [n for n, (_, cl, t) in ins.items()
+               if t.startswith("lapack") or any(has_lapack(x) for x in cl if x in comps)]
+        pairs += [(cname, a, b) for i, a in enumerate(lap) for b in lap[i + 1:]
+                  if a not in ancestors(b) and b not in ancestors(a)]
+    return pairs
+
+
+def test_after_is_exact_and_keeps_nan_out():
+    x = {"a": jnp.array([1.5, -0.0, 3e300]), "i": jnp.arange(3)}
+    for dep in (jnp.array([2.0, 1.0]), jnp.array([jnp.nan]), jnp.array([jnp.inf]), (jnp.ones(2), jnp.zeros(1))):
+        y = bvrt.after(x, dep)
+        np.testing.assert_array_equal(np.asarray(y["a"]), np.asarray(x["a"]))     # bit-exact values
+        np.testing.assert_array_equal(np.asarray(y["i"]), np.arange(3))
+
+
+def test_lapack_calls_in_simulate_bvrt_run_one_at_a_time():
+    """The intermittent hang of the Ch. 5 Monte-Carlo runs: jaxlib 0.10's batched LAPACK
+    kernels block a pool thread while their pieces wait in XLA's intra-op pool; two such
+    calls ready at once on a 2-thread pool deadlock (gdb: both pool threads in
+    jax::ParallelBatchMap → BlockingCounter::Wait, one in dpotrf, one in dgesdd). The
+    compiled scan body must therefore order every LAPACK call after the previous one."""
+    A = [[0.5145, -0.0460], [0.7359, 0.9745]]
+    N, K = 30, 3
+    plant = bvrt.BVRTPlant.from_matrices(A, [[0.7359], [0.4082]], [[0.0, 0.0938]], [[1.0], [1.0]], 0.01, 1.5, N)
+    refs = jax.vmap(lambda k: bvrt.reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
+    keys = jax.random.split(jax.random.key(0), 4)
+    cases = [("deterministic", dict(ili_method="chol")), ("batch", dict(ili_method="chol")),
+             ("batch", {}), ("time", dict(okid_method="chol")), ("time", {}),
+             ("time", dict(okid_method="chol", R_qilc=0.1))]
+    for ap, kw in cases:
+        f = jax.jit(jax.vmap(lambda k, ap=ap, kw=kw: bvrt.simulate_bvrt(
+            plant, refs, jnp.ones(N), k, approach=ap, p=10, p_obs=6, era_L=10, **kw)))
+        txt = f.lower(keys).compile().as_text()
+        assert txt.count('custom_call_target="lapack') >= 2, (ap, kw)    # the check sees them
+        assert lapack_overlaps(txt) == [], (ap, kw, lapack_overlaps(txt)[:3])
+    # the detector itself: two independent batched factorisations are reported
+    g = jax.jit(jax.vmap(lambda M: (jnp.linalg.cholesky(M), jnp.linalg.eigh(M)[0])))
+    assert len(lapack_overlaps(g.lower(jnp.stack([jnp.eye(3)] * 2)).compile().as_text())) == 1
