@@ -121,23 +121,18 @@ def test_accuracy_300_random_problems():
         stacked = [jnp.asarray(np.stack(z)) for z in zip(*probs, strict=True)]
         sol = _batch_solve(*stacked)
         status = np.asarray(sol.status)
-        assert np.all((status == qp.SOLVED) | (status == qp.MAX_ITER))
         for j, (n, m, prob) in enumerate(sizes):
             x = np.asarray(sol.x[j, :n])
             y = np.asarray(sol.y[j, :m])
             err = np.max(np.abs(x - refs[j]), initial=0.0) / max(1.0, np.max(np.abs(refs[j])))
-            if status[j] != qp.SOLVED:   # flagged, and still close
-                unsolved.append((n, m, err))
-                assert err <= 1e-3
+            if status[j] != qp.SOLVED:
+                unsolved.append((n, m, int(status[j]), err))
                 continue
             worst_err = max(worst_err, err)
             worst_kkt = max(worst_kkt, *_kkt(*prob, x, y))
             count += 1
-    print(f"solved {count}/300, worst rel. error {worst_err:.2e}, worst KKT {worst_kkt:.2e}, "
-          f"unsolved (n, m, err): {unsolved}")
-    # Known limit: a near-degenerate problem (an inactive row at distance 1e-5 of its bound,
-    # 53 equalities, n = 107) can stop at MAX_ITER (flagged); allow at most 1 % of them.
-    assert count >= 297
+    print(f"solved {count}/300, worst rel. error {worst_err:.2e}, worst KKT {worst_kkt:.2e}")
+    assert count == 300, f"not SOLVED (n, m, status, err): {unsolved}"
     assert worst_err <= 1e-7, worst_err
     assert worst_kkt <= 1e-8, worst_kkt
 

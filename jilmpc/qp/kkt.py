@@ -113,50 +113,70 @@ def active_set(A, lo, hi, x, y, c=1.0):
     return up, low & ~up
 
 
-def polish(P, q, A, lo, hi, e, x, y, *, settings):
-    """Active-set polish: solve the exact KKT system of the active set guessed from (x, y).
+def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
+    """Active-set polish: exact KKT solves on a primal–dual active-set sequence.
 
-    The set is OSQP's rule (row i at its upper bound if y_i + (a_iᵀx − hi_i) > 0, at its
-    lower bound if y_i + (a_iᵀx − lo_i) < 0); the solve is :func:`masked_kkt_solve`
-    (fixed size, iterative refinement). Returns (x, y, ok) with ``ok`` a tight KKT test
-    (relative 1e-12) on the given (scaled) data.
+    The first set is OSQP's rule from (x, y) (row i at its upper bound if
+    y_i + (a_iᵀx − hi_i) > 0, at its lower bound if y_i + (a_iᵀx − lo_i) < 0); each solve
+    is :func:`masked_kkt_solve` (fixed size, iterative refinement). While the tight KKT
+    test fails, the same rule is re-applied to the polished pair (the primal–dual
+    active-set / semismooth-Newton step of Hintermüller, Ito & Kunisch 2002: rows with
+    wrong-sign multipliers leave, violated rows enter), at most ``rounds`` times; a
+    repeated set drops its worst wrong-sign row instead (degenerate, dependent rows).
+    The pair with the smallest KKT residual is returned. Returns (x, y, ok) with ``ok``
+    the tight test (relative 1e-12) on the given (scaled) data.
     """
     sg = lax.stop_gradient
-    up, low = sg(active_set(A, lo, hi, x, y))
     hard = e == 0
+    eqr = lo == hi
+    soft_w = jnp.where(e > 0, 1.0 / jnp.where(e > 0, e, 1.0), jnp.inf)
 
     def solve(up, low):
         b = jnp.where(up, _finite_or(hi, 0.0), jnp.where(low, _finite_or(lo, 0.0), 0.0))
         return masked_kkt_solve(P, A, e, up | low, -q, b, sigma=settings.polish_sigma,
                                 delta=settings.polish_delta, n_refine=settings.refine_iter)
 
-    def wrong_sign(up, low, ye):
-        tol = 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(ye), initial=0.0))
-        eqr = lo == hi
-        return hard & ~eqr & ((up & (ye < -tol)) | (low & (ye > tol)))
+    def judge(xe, ye):
+        res = residuals(P, q, A, lo, hi, soft_w, xe, ye)
+        mer = jnp.maximum(jnp.maximum(res[0], res[1]), res[2])
+        mer = jnp.where(jnp.isfinite(mer), mer, jnp.inf)
+        return kkt_ok(res, 1e-12, 1e-12), mer
 
-    # Degenerate (dependent) active rows leave y non-unique and the regularised solve may
-    # give some a wrong sign: drop those rows (x is unchanged when they are redundant).
-    def cond(c):
-        return jnp.any(c[4]) & (c[5] < 5)
+    def next_set(up, low, xe, ye):
+        nu, nl = active_set(A, lo, hi, xe, ye)
+        nu, nl = sg(nu), sg(nl)
+        same = jnp.all(nu == up) & jnp.all(nl == low)
+        # PDAS fixed point but not optimal: drop the worst wrong-sign row (degenerate set)
+        tol = 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(ye), initial=0.0))
+        wrong = hard & ~eqr & ((up & (ye < -tol)) | (low & (ye > tol)))
+        worst = jnp.argmax(jnp.where(wrong, jnp.abs(ye), -1.0))
+        drop = (jnp.arange(ye.shape[0]) == worst) & jnp.any(wrong)
+        nu = jnp.where(same, up & ~drop, nu)
+        nl = jnp.where(same, low & ~drop, nl)
+        stuck = same & ~jnp.any(wrong)
+        return nu, nl, stuck
 
     def body(c):
-        up, low, _, ye, wrong, k = c
-        worst = jnp.argmax(jnp.where(wrong, jnp.abs(ye), -1.0))   # drop one row at a time
-        drop = jnp.arange(ye.shape[0]) == worst
-        up, low = up & ~drop, low & ~drop
-        xe, ye = solve(up, low)
-        return up, low, xe, ye, sg(wrong_sign(up, low, ye)), k + 1
+        up, low, xe, ye, ok, mer, bx, by, bm, stuck, k = c
+        up, low, stuck = next_set(up, low, xe, ye)
+        xn, yn = solve(up, low)
+        okn, mern = judge(xn, yn)
+        better = okn | (mern < bm)
+        bx = jnp.where(better & ~ok, xn, bx)
+        by = jnp.where(better & ~ok, yn, by)
+        bm = jnp.where(better & ~ok, mern, bm)
+        return up, low, xn, yn, ok | okn, mern, bx, by, bm, stuck, k + 1
 
+    up, low = sg(active_set(A, lo, hi, x, y))
     xe, ye = solve(up, low)
-    c0 = (up, low, xe, ye, sg(wrong_sign(up, low, ye)), jnp.asarray(0, jnp.int32))
+    ok, mer = judge(xe, ye)
+    c0 = (up, low, xe, ye, ok, mer, xe, ye, mer, jnp.asarray(False), jnp.asarray(0, jnp.int32))
     if settings.unroll:   # reverse-differentiable: fixed trip count, guarded body
         def guarded(_, c):
             new = body(c)
-            return jax.tree.map(lambda a, b: jnp.where(jnp.any(c[4]), a, b), new, c)
-        _, _, xe, ye, _, _ = lax.fori_loop(0, 5, guarded, c0)
+            run = ~c[4] & ~c[9]
+            return jax.tree.map(lambda a, b: jnp.where(run, a, b), new, c)
+        c = lax.fori_loop(0, rounds, guarded, c0)
     else:
-        _, _, xe, ye, _, _ = lax.while_loop(cond, body, c0)
-    soft_w = jnp.where(e > 0, 1.0 / jnp.where(e > 0, e, 1.0), jnp.inf)
-    ok = kkt_ok(residuals(P, q, A, lo, hi, soft_w, xe, ye), 1e-12, 1e-12)
-    return xe, ye, ok
+        c = lax.while_loop(lambda c: ~c[4] & ~c[9] & (c[10] < rounds), body, c0)
+    return c[6], c[7], c[4]
