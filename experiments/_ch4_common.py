@@ -1,13 +1,11 @@
-"""Shared pieces of the Chapter 4 experiments: the systems of Examples 1–3, a linear
-plant with an additive output disturbance in chosen batches, and figure helpers."""
+"""Shared pieces of the Chapter 4 experiments: the systems of Examples 1–3, the step
+disturbance of (4.69) for jl.LinearPlant, and helpers."""
 
 from __future__ import annotations
 
 import time
 
-import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jilmpc.systems import StateSpace, polymul, tf2ss
@@ -60,51 +58,15 @@ def first_order_step(size: float, start: int, tau: float, N: int, dt: float = 1.
     return w
 
 
-class PlantState(eqx.Module):
-    x: jax.Array
-    k: jax.Array
+def step_disturbance(size: float, at: int, batches) -> tuple:
+    """The output disturbance of (4.69): a step of ``size`` from t = ``at`` through 1/(5s+1)
+    (ZOH), in the listed batches only, as a ``disturbances=`` tuple for jl.LinearPlant."""
+    import jilmpc as jl
 
-
-class DisturbedLinearPlant(eqx.Module):
-    """Linear plant y = C x + w(t) with an additive output disturbance w in some batches.
-
-    Implements the plant protocol of :mod:`jilmpc.plants` (noise-free, as the
-    thesis's Chapter 4 examples). ``signal`` (N+1, n_y) is added to y(t) in every
-    batch listed in ``batches`` (1-based); e.g. a step through 1/(5s+1) (4.69).
-    """
-
-    sys: StateSpace
-    signal: jax.Array
-    batches: jax.Array
-    N: int = eqx.field(static=True)
-    n_u: int = eqx.field(static=True)
-    n_y: int = eqx.field(static=True)
-    n_d: int = eqx.field(static=True)
-    dt: float = eqx.field(static=True)
-
-    def __init__(self, sys, N, signal=None, batches=()):
-        self.sys, self.N = sys, int(N)
-        self.n_u, self.n_y, self.n_d, self.dt = sys.n_u, sys.n_y, 0, sys.dt
-        sig = np.zeros((N + 1, sys.n_y)) if signal is None else np.asarray(signal, float)
-        self.signal = jnp.asarray(sig.reshape(N + 1, sys.n_y))
-        self.batches = jnp.asarray(np.asarray(list(batches) or [-1], dtype=np.int32))
-
-    def reset(self, key, k):
-        del key
-        return PlantState(x=jnp.zeros(self.sys.n_x), k=jnp.asarray(k, jnp.int32))
-
-    def output(self, state, t):
-        on = jnp.any(self.batches == state.k)
-        y = self.sys.C @ state.x + jnp.where(on, self.signal[t], 0.0)
-        return y, y
-
-    def measured_disturbance(self, state, t):
-        del state, t
-        return jnp.zeros((0,))
-
-    def step(self, state, u, t):
-        del t
-        return PlantState(x=self.sys.A @ state.x + self.sys.B @ jnp.asarray(u), k=state.k)
+    batches = [int(b) for b in batches]
+    if not batches:
+        return ()
+    return (jl.Disturbance(float(size), at=int(at), through=([1.0], [5.0, 1.0]), batches=batches),)
 
 
 def point_errors(rec_y, points, n_y: int) -> np.ndarray:

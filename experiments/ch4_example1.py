@@ -20,10 +20,10 @@ from ._ch4_common import (
     POINTS,
     TIMES,
     VALUES,
-    DisturbedLinearPlant,
     first_order_step,
     point_errors,
     siso,
+    step_disturbance,
 )
 from .registry import ThesisValue, register
 
@@ -103,7 +103,8 @@ def run(out_dir, **cfg):
     N = 100
     plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
     w = first_order_step(cfg["disturbance_size"], cfg["disturbance_time"], 5.0, N)
-    plant = DisturbedLinearPlant(plant_sys, N, w[:, None], batches=cfg["disturbance_batches"])
+    plant = jl.LinearPlant(plant_sys, N, disturbances=step_disturbance(
+        cfg["disturbance_size"], cfg["disturbance_time"], cfg["disturbance_batches"]))
     kw = {k: cfg[k] for k in ("observer", "p0", "m0", "Q", "S", "R", "P", "E", "u_max")}
     K = cfg["n_batches"]
     import jax
@@ -155,7 +156,7 @@ def run(out_dir, **cfg):
                                        hline=(res["e_star_max"], "max |e*| (4.68)")),
                   out_dir / "fig4_3_convergence")
     if cfg["constrained_run"]:
-        plant0 = DisturbedLinearPlant(plant_sys, N)
+        plant0 = jl.LinearPlant(plant_sys, N)
         rec_c = jl.simulate(plant0, design(model, y_bounds=(cfg["y_lo"], cfg["y_hi"]), **kw), K,
                             jax.random.key(cfg["seed"]))
         res["constrained"] = summarise(rec_c)

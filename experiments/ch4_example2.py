@@ -13,14 +13,14 @@ import numpy as np
 import jilmpc as jl
 from jilmpc import plotting
 
-from ._ch4_common import POINTS, TIMES, VALUES, DisturbedLinearPlant, point_errors, siso
+from ._ch4_common import POINTS, TIMES, VALUES, point_errors, siso
 from .registry import ThesisValue, register
 
 
 @register(
     "ch4-example2",
     description="PTP ILMPC with R = 0 and R = 0.1 (4.73)-(4.76); figures 4.5, 4.6",
-    params=dict(n_batches=30, R_values=[0.0, 0.1], observer="kalman", p0=100, m0=50, Q=1.0, S=0.0,
+    params=dict(n_batches=30, R_values=[0.0, 0.1], observer="ilo", p0=100, m0=50, Q=1.0, S=0.0,
                 P=0.05, seed=0),
     quick=dict(n_batches=12),
     help=dict(R_values="the weights on δu compared", observer="'kalman' or 'ilo'"),
@@ -30,15 +30,15 @@ from .registry import ThesisValue, register
     ),
     assumptions=(
         "E = 0 in (4.75) is immaterial (no output bounds); jl.ILMPC's default E is used.",
-        "Kalman gain as in Example 1: state (0.1, 0.1), input 0.001, measurement 0.001; "
-        "the default observer is the batch-difference Kalman filter (see ch4-example1).",
+        "Kalman gain and ILO as in Example 1 (as the thesis says): state (0.1, 0.1), input "
+        "0.001, measurement 0.001, L = Cᵀ(CCᵀ)⁻¹, model in observable canonical form.",
         "No input constraints are stated for this example; none are applied.",
     ),
 )
 def run(out_dir, **cfg):
     N = 100
     plant_sys, model = siso(2.5, 4.0, 2.0), siso(1.5, 5.0, 3.0)
-    plant = DisturbedLinearPlant(plant_sys, N)
+    plant = jl.LinearPlant(plant_sys, N)
     K = cfg["n_batches"]
     from jilmpc.analysis import ptp_converged_error
 

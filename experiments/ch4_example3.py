@@ -21,10 +21,9 @@ from ._ch4_common import (
     POINTS,
     TIMES,
     VALUES,
-    DisturbedLinearPlant,
-    first_order_step,
     point_errors,
     siso,
+    step_disturbance,
 )
 from .ch4_example1 import design
 from .registry import ThesisValue, register
@@ -86,8 +85,8 @@ def timed_simulate(plant, ctrl, K, key):
 def run(out_dir, **cfg):
     N = 100
     plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
-    w = first_order_step(cfg["disturbance_size"], cfg["disturbance_time"], 5.0, N)
-    plant = DisturbedLinearPlant(plant_sys, N, w[:, None], batches=[cfg["disturbance_batch"]])
+    plant = jl.LinearPlant(plant_sys, N, disturbances=step_disturbance(
+        cfg["disturbance_size"], cfg["disturbance_time"], [cfg["disturbance_batch"]]))
     K = cfg["n_batches"]
     key = jax.random.key(cfg["seed"])
     mpc_kw = dict(observer=cfg["observer"], p0=cfg["p0"], m0=cfg["m0"], Q=cfg["Q"], S=cfg["S"],
@@ -142,7 +141,7 @@ def run(out_dir, **cfg):
     if cfg["constrained_run"]:
         Kc = cfg["constrained_batches"]
         yb = (cfg["y_lo"], cfg["y_hi"])
-        plant0 = DisturbedLinearPlant(plant_sys, N)
+        plant0 = jl.LinearPlant(plant_sys, N)
         rec_c = jl.simulate(plant0, design(model, y_bounds=yb, **mpc_kw), Kc, key)
         _, rec_ci, _ = run_ilc(plant0, model, Kc, key=key, y_bounds=yb, **ilc_kw)
         res["constrained"] = {}

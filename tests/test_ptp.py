@@ -230,11 +230,10 @@ def test_ptp_ilc_validation():
 
 
 def _closed_loop(plant, model, pts, N, n_batches, *, observer="kalman", **w):
-    from experiments._ch4_common import DisturbedLinearPlant
 
     ctrl = jl.ILMPC(model, points=pts, N=N, p=N, m=N, noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01),
                     observer=observer, **w)
-    rec = jl.simulate(DisturbedLinearPlant(plant, N), ctrl, n_batches, jax.random.key(0))
+    rec = jl.simulate(jl.LinearPlant(plant, N), ctrl, n_batches, jax.random.key(0))
     rows = np.flatnonzero(np.asarray(ctrl.mask).reshape(-1))
     return ctrl, rec, np.asarray(rec.e).reshape(n_batches, -1)[:, rows]
 
@@ -263,10 +262,9 @@ def test_points_at_every_time_equal_full_reference():
     plant, model = _random_pair(21, 3, 2, 2)
     r = np.stack([np.sin(np.arange(1, N + 1) / 3.0), np.cos(np.arange(1, N + 1) / 4.0)], axis=1)
     pts = [[(t, float(r[t - 1, i])) for t in range(1, N + 1)] for i in range(2)]
-    from experiments._ch4_common import DisturbedLinearPlant
 
     kw = dict(N=N, p=10, m=4, Q=1.0, R=1e-3, P=1e-2, noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01))
-    recs = [jl.simulate(DisturbedLinearPlant(plant, N), c, 6, jax.random.key(0))
+    recs = [jl.simulate(jl.LinearPlant(plant, N), c, 6, jax.random.key(0))
             for c in (jl.ILMPC(model, reference=r, **kw), jl.ILMPC(model, points=pts, **kw))]
     np.testing.assert_allclose(np.asarray(recs[1].y), np.asarray(recs[0].y), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(recs[1].error_norm), np.asarray(recs[0].error_norm),
@@ -277,7 +275,6 @@ def test_ilo_output_estimation_error_vanishes():
     """ILO (4.31)-(4.33): y^e_k(t) = y_k(t) − C x̂_k(t|t) → 0 at every t, including the
     first samples where the plain time-wise filter (4.30) leaves an error (plant–model
     mismatch, x̂(0|−1) = 0)."""
-    from experiments._ch4_common import DisturbedLinearPlant
     from jilmpc.simulate import _zero_batch, run_batch
 
     N = 12
@@ -285,7 +282,7 @@ def test_ilo_output_estimation_error_vanishes():
     pts = _points(np.random.default_rng(11), 2, N, 3)
     ctrl = jl.ILMPC(model, points=pts, N=N, p=N, m=N, P=1e-2,
                     noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01), observer="ilo")
-    pl = DisturbedLinearPlant(plant, N)
+    pl = jl.LinearPlant(plant, N)
     runner = ctrl.prepare()
     y0, d0 = _zero_batch(pl, jax.random.key(0))
     mem = runner.init(y0, d0)
@@ -331,7 +328,7 @@ def test_ilo_example1_default_L():
       y^e grows before it vanishes and the loop diverges (measured 1.4 → 7e7 in 20 batches).
     Without the ±20 input bound (4.71) (the gain path, ~4× faster).
     """
-    from experiments._ch4_common import POINTS, DisturbedLinearPlant, siso
+    from experiments._ch4_common import POINTS, siso
     from jilmpc.simulate import _zero_batch, run_batch
     from jilmpc.systems import polymul, tf2ss
 
@@ -339,7 +336,7 @@ def test_ilo_example1_default_L():
     plant, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
     kw = dict(points=POINTS, N=N, p=100, m=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
               noise=jl.Noise(Qx=[0.1, 0.1], Qu=0.001, Rn=0.001))
-    pl = DisturbedLinearPlant(plant, N)
+    pl = jl.LinearPlant(plant, N)
     ilo = jl.ILMPC(model, observer="ilo", **kw)
     A, B, Ca, K = (np.asarray(a) for a in (ilo.A, ilo.B, ilo.C, ilo.K))
     np.testing.assert_allclose(np.asarray(ilo.L), Ca.T / (Ca @ Ca.T), atol=1e-15)
