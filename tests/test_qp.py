@@ -326,6 +326,44 @@ def test_implicit_gradient_matches_finite_differences_and_unrolled():
         np.testing.assert_allclose(g, gu, rtol=1e-6, atol=1e-7, err_msg=name)
 
 
+def test_soft_weight_gradient_matches_finite_differences():
+    """d/dw of a loss of x through soft rows (penalty ½w·dist²) vs central differences."""
+    rng = np.random.default_rng(3)
+    n, m = 8, 12
+    H, f, A, lo, hi = random_qp(rng, n, m, cond=100.0)
+    f = f * 20.0
+    lo[:5] = np.where(np.isfinite(lo[:5]), lo[:5], -1.0)
+    hi[:5] = np.where(np.isfinite(hi[:5]), hi[:5], 1.0)
+    hi[:5] = np.maximum(hi[:5], lo[:5])
+    w0 = np.full(m, np.inf)
+    w0[:5] = [0.5, 2.0, 10.0, 1.0, 3.0]
+    H, f, A, lo, hi = (jnp.asarray(v) for v in (H, f, A, lo, hi))
+
+    def loss(w, f):
+        sol = qp.solve_prepared(qp.prepare(H, A, soft=w), f, lo, hi)
+        return jnp.sum(jnp.arange(1.0, n + 1.0) * sol.x) + 0.3 * jnp.sum(sol.x ** 2)
+
+    sol = qp.solve(H, f, A, lo, hi, soft=w0)
+    Ax = np.asarray(A @ sol.x)
+    dist = np.maximum(np.maximum(Ax - np.asarray(hi), np.asarray(lo) - Ax), 0.0)
+    assert np.all(dist[:5][np.abs(np.asarray(sol.y[:5])) > 0] > 1e-3)   # soft rows in use
+    gw, gf = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(w0), f)
+    assert np.all(np.asarray(gw[5:]) == 0.0) and np.all(np.isfinite(np.asarray(gw)))
+    lj = jax.jit(loss)
+    eps = 1e-6
+    for i in range(5):
+        wp, wm = w0.copy(), w0.copy()
+        wp[i] += eps * w0[i]
+        wm[i] -= eps * w0[i]
+        fd = (float(lj(jnp.asarray(wp), f)) - float(lj(jnp.asarray(wm), f))) / (2 * eps * w0[i])
+        an = float(gw[i])
+        assert abs(fd - an) <= 1e-5 * max(1.0, abs(fd)), (i, fd, an)
+    assert np.max(np.abs(np.asarray(gw[:5]))) > 1e-3     # the weights really matter here
+    d = np.random.default_rng(0).standard_normal(n)    # f gradient with soft rows too
+    fd = (float(lj(jnp.asarray(w0), f + eps * d)) - float(lj(jnp.asarray(w0), f - eps * d))) / (2 * eps)
+    assert abs(fd - float(gf @ d)) <= 1e-5 * max(1.0, abs(fd))
+
+
 def test_gradient_finite_at_degenerate_point_and_box_path():
     # degenerate: a bound is active with zero multiplier and two active rows coincide
     H = jnp.eye(2)

@@ -139,7 +139,8 @@ def admm_solve(pp, f, lo, hi, x0, y0):
     """Solve with a :class:`~jilmpc.qp.types.Prepared` (ADMM kind). Returns a dict."""
     s = pp.settings
     D, E, c, P, As, ws = pp.D, pp.E, pp.c, pp.P, pp.As, pp.ws
-    D, E, c, ws = (lax.stop_gradient(v) for v in (D, E, c, ws))   # solution is scale-free
+    D, E, c = (lax.stop_gradient(v) for v in (D, E, c))   # solution is scale-free
+    ws = c * pp.soft / (E * E)    # = pp.ws, differentiable in soft (unrolled mode)
     q = c * D * f
     l, u = E * lo, E * hi
     e = jnp.where(jnp.isfinite(ws), 1.0 / ws, 0.0)

@@ -66,7 +66,7 @@ def solve_prepared(prepared: Prepared, f, lo=None, hi=None, x0=None, y0=None) ->
             is inactive), None → unbounded on that side. x0, y0: warm start (n,), (m,).
 
     Returns:
-        :class:`QPSolution`; x and y are differentiable w.r.t. H, A (through
+        :class:`QPSolution`; x and y are differentiable w.r.t. H, A, soft (through
         ``prepared``), f, lo, hi by the implicit function theorem (or by unrolled
         autodiff when ``settings.unroll``). Never NaN: check ``status``.
     """
@@ -86,7 +86,7 @@ def solve_prepared(prepared: Prepared, f, lo=None, hi=None, x0=None, y0=None) ->
         sg = jax.lax.stop_gradient
         out = impl(sg(pp), sg(f), sg(lo), sg(hi), x0, y0)
         x, y = sg(_clean(out["x"])), sg(_clean(out["y"]))
-        x, y = implicit_xy(pp.H, pp.A, sg(pp.soft), f, lo, hi, x, y)
+        x, y = implicit_xy(pp.H, pp.A, pp.soft, f, lo, hi, x, y)
     prim, dual = out["res"][0], out["res"][1]
     big = jnp.asarray(jnp.finfo(dt).max, dt)
     return QPSolution(x=x, y=y, status=out["status"], iterations=out["iterations"],

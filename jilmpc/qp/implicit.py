@@ -8,9 +8,11 @@ K [u; v] = [x̄; ȳ_S]:
     f̄ = −u,   H̄ = −½(u xᵀ + x uᵀ),   Ā_S = −(y_S uᵀ + v xᵀ),   b̄_S = v,
 
 b̄ going to ``hi`` on rows at their upper bound and to ``lo`` at their lower bound.
+A soft row (weight w_i, penalty ½w_i·dist², outside its interval) enters F through
+−y_i/w_i, so  w̄_i = −v_i·y_i/w_i²  (zero on hard rows and inside the interval).
 The solve is a dense LU of the masked (n+m) system, slightly regularised and
 refined, so degenerate points (dependent active rows, y_i = 0 at a bound) give
-finite one-sided derivatives. Soft weights get no gradient.
+finite one-sided derivatives.
 """
 
 from __future__ import annotations
@@ -65,8 +67,11 @@ def _bwd(res, ct):
     Abar = -(jnp.outer(y, u) + jnp.outer(v, x))
     hibar = jnp.where(act & (y > 0), v, 0.0)
     lobar = jnp.where(act & (y < 0), v, 0.0)
+    fin = jnp.isfinite(soft)
+    wsafe = jnp.where(fin, soft, 1.0)
+    wbar = jnp.where(act & fin, -v * y / (wsafe * wsafe), 0.0)
     z = jnp.zeros_like
-    return (Hbar, Abar, z(soft), fbar, lobar, hibar, z(x), z(y))
+    return (Hbar, Abar, wbar, fbar, lobar, hibar, z(x), z(y))
 
 
 implicit_xy.defvjp(_fwd, _bwd)
