@@ -303,3 +303,44 @@ def test_ilo_output_error_vanishes_for_every_t_under_mismatch():
     # explicit check of (4.33) on the last update
     v2 = ilo.update_memory(v, ye)
     np.testing.assert_allclose(v2, np.asarray(v) - np.asarray(ye) @ np.asarray(ilo.L).T, atol=1e-14)
+
+
+def test_ilo_iteration_map_4_38_and_deadbeat():
+    # Same input and measurements every batch (plant ≠ model): the ILO's errors obey
+    # y^e_k = (I − GᵉL) y^e_{k−1} (4.38) with Gᵉ of (4.36) built here from powers of
+    # Aᵉ = A − KCA, and with L = Cᵀ(CCᵀ)⁻¹ (CL = I, (4.39) strictly lower triangular)
+    # the first k samples are zero after k updates (dead-beat along the batches).
+    model, K = _ilo_setup()
+    A, C = np.asarray(model.A), np.asarray(model.C)
+    Ap, Bp, Cp = np.array([[0.9, 0.1], [0.0, 0.5]]), np.array([[0.3], [1.2]]), np.array([[0.8, 0.5]])
+    N = 8
+    u = np.cos(np.arange(N) / 2.0)[:, None]
+    y, x = [np.zeros(1)], np.array([1.0, 0.5])
+    for t in range(N):
+        x = Ap @ x + Bp @ u[t]
+        y.append(Cp @ x)
+    ilo = ILO.from_system(model, K)
+    L = np.asarray(ilo.L)
+    Ae = A - K @ C @ A
+    GeL = np.zeros((N, N))
+    for i in range(N):
+        for j in range(i + 1):
+            GeL[i, j] = (C @ np.linalg.matrix_power(Ae, i - j) @ L).item()
+    M = np.eye(N) - GeL
+    assert np.allclose(np.diag(M), 0.0, atol=1e-14)
+
+    v, prev = ilo.init_memory(N), None
+    for k in range(1, N + 2):
+        xh, ye = ilo.init(), []
+        for t in range(1, N + 1):
+            xh = ilo.update(xh, u[t - 1], y[t], v[t - 1])
+            ye.append(float(ilo.output_error(xh, y[t])[0]))
+        ye = np.array(ye)
+        if prev is not None:
+            np.testing.assert_allclose(ye, M @ prev, atol=1e-12)
+            np.testing.assert_allclose(ye[: k - 1], 0.0, atol=1e-12)
+        else:
+            assert np.min(np.abs(ye)) > 1e-3
+        prev = ye
+        v = ilo.update_memory(v, ye[:, None])
+    np.testing.assert_allclose(prev, 0.0, atol=1e-12)
