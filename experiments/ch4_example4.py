@@ -105,7 +105,7 @@ def reactor_points(T_ref=308.15, T_end=303.15, yield_ref=42.0, t_from=30, t_to=8
 
 
 def design(model, *, y_constraint=True, T_max=311.15, p0=100, m0=40, Q=1.0, S=0.0, R=0.01, P=0.02,
-           E=1e5, observer="kalman", qp_max_iter=4000, points=None):
+           E=1e5, observer="ilo", qp_max_iter=4000, points=None):
     """The PTP ILMPC of Example 4 with the constraints (4.80), in deviation variables."""
     import jilmpc as jl
     from jilmpc.qp import QPSettings
@@ -219,7 +219,7 @@ def _register():
         "ch4-example4",
         description="PTP ILMPC of the nonlinear semi-batch reactor (4.78)-(4.80); figures 4.11-4.13; "
                     "thesis model (4.79) or our linearisation",
-        params=dict(n_batches=50, n_batches_unconstrained=5, model="thesis", observer="kalman",
+        params=dict(n_batches=50, n_batches_unconstrained=5, model="thesis", observer="ilo",
                     p0=100, m0=40, R=0.01, P=0.02, E=1e5, qp_max_iter=4000, seed=0),
         quick=dict(n_batches=3, n_batches_unconstrained=0, qp_max_iter=300),
         help=dict(model="'thesis' (4.79) or 'linearised' (ours: jacfwd, ZOH, minreal, incremental)",
@@ -252,7 +252,9 @@ def _register():
             "V·C_C = 42 mol at t = 100. Q̃ = I on all of them.",
             "Kalman covariances diag(0.1, 0.1, 0.1, 0.01, 0.01): state block (0.1 × 3) and input "
             "block (0.01 × 2) of the augmented model; measurement diag(0.001, 0.001). "
-            "Default observer: batch-difference Kalman filter (see ch4-example1 about the ILO).",
+            "Observer: the ILO (4.31)-(4.33) with L = Cᵀ(CCᵀ)⁻¹ of (4.79) as printed "
+            "(‖I − GᵉL‖₂ = 0.0088, ilo_lifted_norm); observer='kalman' gives the same yields "
+            "to 0.01 mol (38.00 / 38.15 / 38.16 at iterations 1 / 3 / 50).",
             "The plant has no noise; the feed is closed on every interval that starts before 31 min.",
             "(4.79) as printed is used as the incremental model (its core Ā, B̄, C̄ augmented by "
             "jl.ILMPC reproduces it exactly).",
@@ -272,8 +274,13 @@ def _register():
                   observer=cfg["observer"], qp_max_iter=cfg["qp_max_iter"])
         key = jax.random.key(cfg["seed"])
         K = cfg["n_batches"]
-        rec = jl.simulate(plant, design(model, **kw), K, key)
+        ctrl = design(model, **kw)
+        rec = jl.simulate(plant, ctrl, K, key)
         res = {"constrained": _summ(rec)}
+        if cfg["observer"] == "ilo":
+            from .ch4_example1 import ilo_lifted_norm
+
+            res["ilo_lifted_norm"] = ilo_lifted_norm(ctrl)
         res["constrained"]["T_max_overall"] = max(res["constrained"]["T_max"])
         res["terminal_yield"] = res["constrained"]["terminal_yield"]
         res["error_max"] = res["constrained"]["error_max"]

@@ -75,6 +75,7 @@ def test_example4(out):
     # the thesis's 42 mol is above that bound for the reactor as printed
     assert r["upper_bound_yield"] < 40.0
     assert r["linearisation"]["minimal_order"] == 3
+    assert r["ilo_lifted_norm"] < 0.05  # the thesis's ILO on (4.79) contracts y^e (4.38)
 
 
 @pytest.fixture(scope="module")
