@@ -29,6 +29,10 @@ C1 = np.array([[0.0, 0.0938]])
 GAMMA1 = np.array([[1.0], [1.0]])
 
 APPROACHES = ("deterministic", "batch", "time")
+# ridge prior S_0 = σ_v²/σ_g² I for identification from measured outputs: σ_v² = 1.5 and
+# σ_g ≈ 0.022, the order of the Markov parameters (rms of C A^i B, i < 100: 0.033); in a
+# trial (N = 200, 8 realisations) prior 100 diverged, 3000 converged after a transient
+MEASURED_RLS_PRIOR = 3000.0
 LABELS = {"deterministic": "deterministic ILC (5.26)", "batch": "approach 1: batch-domain KF",
           "time": "approach 2: time-domain KF (OKID)"}
 
@@ -158,8 +162,11 @@ def norms_figure(summary, floor, title, *, extra=None):
         "batch 1) is impossible with the stated noise if (5.21) sees measured outputs: one unit-step "
         "batch determines each Markov parameter with std ≈ √3 ≈ 1.7 (CB = 0.038). We feed the "
         "identification ((5.21) and OKID for (A, B, C)) the noise-free response G_p u_k (the y_k = "
-        "G_{k-1}u_k of (5.34)); 'ident' switches to 'true'/'measured' (the latter diverges, see "
-        "ident_measured_check). Approach 2's Kalman gain comes from OKID on the measured outputs.",
+        "G_{k-1}u_k of (5.34)); 'ident' switches to 'true'/'measured'. ident_measured_check runs "
+        "all three laws on measured outputs, with U_k^† as printed (each batch identifies "
+        "from itself alone: diverges) and with the identification accumulated over batches "
+        "(bvrt.rls_update, ridge prior 3000): converges after a large transient in batches 2-4. "
+        "Approach 2's Kalman gain comes from OKID on the measured outputs.",
         "(5.21) identifies p_ili = 100 Markov parameters (U_k's first 100 block rows; CA^100B/CB ≈ 4e-6).",
         "Batch KF: P⁻ → ∞ before batch 1, so Ê_1 = Ẽ_1 and P_1 = R; Q = 0.01 I, R = 1.5 I as printed. "
         "Its covariance recursion uses G_1 (identified from the noise-free step response, the same "
@@ -209,15 +216,23 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
     res["claims"]["qilc_worse_with_R"] = bool(all(a < b for a, b in zip(finals[:-1], finals[1:], strict=True)))
 
     if measured_check:
-        # identification from measured outputs: the thesis's law as printed, 4 realisations
-        chk, _ = run_monte_carlo(plant, refs[:7], u1, km, 4, approaches=("deterministic",),
-                                 **{**kw, "ident": "measured"})
-        en = chk["deterministic"]["error_norm"]
-        big = np.nan_to_num(np.max(en, axis=0), nan=1e300, posinf=1e300)
-        res["ident_measured_check"] = {
-            "log10_max_error_norm_per_batch": np.log10(big).tolist(),
-            "diverged_fraction": float(np.mean(~np.isfinite(en[:, -1]) | (en[:, -1] > 10 * floor))),
-        }
+        # identification from measured outputs: (5.21)/(5.48) as printed (U_k^†, each batch
+        # alone) and accumulated over batches (rls_update with a ridge prior), 8 realisations
+        res["ident_measured_check"] = {}
+        for gain, prior in (("pinv", 0.0), ("rls", MEASURED_RLS_PRIOR)):
+            chk, _ = run_monte_carlo(plant, refs, u1, km, 8, bkf_shared=Ks,
+                                     **{**kw, "ident": "measured", "ident_gain": gain, "rls_prior": prior})
+            entry = {"rls_prior": prior}
+            for ap, o in chk.items():
+                en = o["error_norm"]
+                med = np.nan_to_num(np.median(en, axis=0), nan=np.inf) / floor
+                fin = en[:, -tail:].mean(axis=1)
+                entry[ap] = {
+                    "log10_median_over_floor_per_batch": np.log10(med).tolist(),
+                    "final_over_floor_median": float(np.nan_to_num(np.median(fin), nan=np.inf) / floor),
+                    "diverged_fraction": float(np.mean(~np.isfinite(fin) | (fin > 10 * floor))),
+                }
+            res["ident_measured_check"][gain] = entry
 
     # figures
     t = np.arange(1, N + 1)

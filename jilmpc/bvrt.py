@@ -35,7 +35,7 @@ from jax import lax
 from ._checks import as_matrix, as_positive_int, as_weight
 
 __all__ = [
-    "ILIState", "ili_init", "ili_update", "ili_markov",
+    "ILIState", "ili_init", "ili_update", "ili_markov", "RLSState", "rls_init", "rls_update",
     "lifted_from_markov", "input_toeplitz", "markov_of",
     "learning_gain", "ilc_update", "convergence_residual",
     "BatchKFState", "bkf_init", "bkf_predict", "bkf_correct", "bkf_gains",
@@ -186,6 +186,47 @@ def ili_update(state: ILIState, u: jax.Array, y: jax.Array, *, rtol=None, method
     U = input_toeplitz(u, p)
     resid = y.T - state.g @ U
     return ILIState(state.g + _right_solve(resid, U, method, rtol))
+
+
+class RLSState(eqx.Module):
+    """Accumulated identification: estimate g (q, r) and information matrix S (r, r)."""
+
+    g: jax.Array
+    S: jax.Array
+
+
+def rls_init(n_y: int, n_rows: int, *, prior: float = 0.0, g0=None) -> RLSState:
+    """Start :func:`rls_update` with S_0 = prior·I and g_0 = ``g0`` (q, r) or zeros.
+
+    ``prior`` = σ_v²/σ_g² is a ridge (Gaussian prior g ~ N(g0, σ_g² I) under output
+    noise σ_v²); 0 makes the first batch exactly (5.21).
+    """
+    n_y, n_rows = as_positive_int(n_y, "n_y"), as_positive_int(n_rows, "n_rows")
+    if not (np.isfinite(prior) and prior >= 0):
+        raise ValueError(f"prior must be finite and >= 0, got {prior}")
+    g = jnp.zeros((n_y, n_rows)) if g0 is None else jnp.asarray(g0, dtype=jnp.float64)
+    if g.shape != (n_y, n_rows):
+        raise ValueError(f"g0 must have shape {(n_y, n_rows)}, got {g.shape}")
+    return RLSState(g, prior * jnp.eye(n_rows))
+
+
+def rls_update(state: RLSState, U: jax.Array, Y: jax.Array, *, forget: float = 1.0, rtol=None) -> RLSState:
+    """(5.15) with the accumulating gain H_k^M = U_kᵀ S_k^†, S_k = λ S_{k-1} + U_k U_kᵀ.
+
+    g_k = g_{k-1} + (Y_k − g_{k-1}U_k) U_kᵀ S_k^† is the least-squares fit to all batches
+    so far (recursive least squares, the Kalman filter of constant Markov parameters;
+    λ = ``forget`` < 1 discounts old batches). With S_0 = 0 the first batch equals
+    (5.21); (5.21) itself restarts from one batch every time, so with noisy Y_k its error
+    never averages down. U: (r, N) data matrix (:func:`input_toeplitz`, or Ū_k of
+    (5.47)); Y: (q, N). S^† by eigendecomposition, eigenvalues ≤ rtol²·max dropped
+    (rtol default 1e-7), so rank-deficient early batches are handled.
+    """
+    S = forget * state.S + U @ U.T
+    resid = Y - state.g @ U
+    w, V = jnp.linalg.eigh(S)
+    tol = (1e-7 if rtol is None else rtol) ** 2 * w[-1]
+    wi = jnp.where(w > tol, 1.0 / jnp.where(w > tol, w, 1.0), 0.0)
+    return RLSState(state.g + ((resid @ U.T) @ V) * wi[None, :] @ V.T, S)
 
 
 def ili_markov(state: ILIState, n_u: int) -> jax.Array:
@@ -504,7 +545,8 @@ def simulate_bvrt(
     plant: BVRTPlant, refs: jax.Array, u1: jax.Array, key: jax.Array, *, approach: str,
     p: int, p_obs: int = 20, era_order: int = 2, era_L: int = 20, Q_bkf=0.01, R_bkf=1.5,
     R_qilc=None, ident: str = "deterministic", g0=None, ili_method: str = "pinv", ili_rtol=None,
-    bkf_shared=None, okid_method: str = "svd",
+    bkf_shared=None, okid_method: str = "svd", ident_gain: str = "pinv", rls_prior: float = 0.0,
+    rls_forget: float = 1.0,
 ):
     """Run K batches of one approach on one noise realisation (``vmap`` over ``key``).
 
@@ -523,6 +565,10 @@ def simulate_bvrt(
     same for full-row-rank U_k, via the Gram matrix, see :func:`ili_update`) or
     "solve" (p = N, u_k(0) ≠ 0: U_k^† = U_k⁻¹ by a triangular solve, O(N²)).
 
+    ident_gain: "pinv" (U_k^† as printed, (5.21)/(5.48): each batch re-identifies from that
+    batch alone) or "rls" (:func:`rls_update`: (5.15) with H_k^M = U_kᵀS_k^†, the least
+    squares over all batches so far, S_0 = rls_prior·I, forgetting rls_forget; g0 is then
+    the prior mean). With measured outputs only "rls" averages the noise down.
     okid_method: "svd" (both OKIDs by SVD) or "chol" (measured-data OKID by Cholesky
     of the Gram matrix, noise-free-data OKID by its eigendecomposition).
     bkf_shared: optional (K, N q, N q) gains from :func:`bkf_gains` (approach 1 with
@@ -539,6 +585,10 @@ def simulate_bvrt(
         raise ValueError(f"ident must be 'deterministic', 'true' or 'measured', got {ident!r}")
     if ili_method not in ("pinv", "chol", "gram", "solve"):
         raise ValueError(f"ili_method must be 'pinv', 'gram', 'chol' or 'solve', got {ili_method!r}")
+    if ident_gain not in ("pinv", "rls"):
+        raise ValueError(f"ident_gain must be 'pinv' or 'rls', got {ident_gain!r}")
+    if ident_gain == "rls" and ili_method == "solve":
+        raise ValueError("ident_gain='rls' needs ili_method 'pinv', 'gram' or 'chol' (not 'solve')")
     if ili_method == "solve" and (plant.n_u != 1 or p != plant.N):
         raise ValueError("ili_method='solve' needs n_u = 1 and p = N (square U_k); use 'pinv'")
     N, m, q = plant.N, plant.n_u, plant.n_y
@@ -559,15 +609,27 @@ def simulate_bvrt(
             return ILIState(jsl.solve_triangular(U, y, trans="T", lower=False).T)
         return ili_update(ili, u, y, rtol=ili_rtol, method="svd" if ili_method == "pinv" else ili_method)
 
+    rls = ident_gain == "rls"
+
+    def rls_step(st_, ubar, y):          # ubar (N, ·) regressors, y (N, q) = y(1..N)
+        return rls_update(st_, input_toeplitz(ubar, st_.g.shape[1] // ubar.shape[1]), y.T,
+                          forget=rls_forget)
+
     def law(u, G, E):
         return ilc_update(u, G, E, R=R_qilc)
 
     st0 = {"u": u1}
     if approach == "time":
         n = era_order
-        st0.update(okid=okid_init(q, m, p_obs), okid_meas=okid_init(q, m, p_obs))
+        if rls:
+            st0.update(okid=rls_init(q, p_obs * (m + q), prior=rls_prior),
+                       okid_meas=rls_init(q, p_obs * (m + q), prior=rls_prior))
+        else:
+            st0.update(okid=okid_init(q, m, p_obs), okid_meas=okid_init(q, m, p_obs))
     else:
         st0["ili"] = ili_init(q, m, p, g0)
+        if rls:
+            st0["ili"] = rls_init(q, m * p, prior=rls_prior, g0=st0["ili"].g)
     if approach == "batch":
         st0.update(E=jnp.zeros(N * q), P=jnp.zeros((N * q, N * q) if bkf_shared is None else (0,)),
                    G_prev=jnp.zeros((N * q, N * m)), u_prev=jnp.zeros(N * m))
@@ -582,14 +644,22 @@ def simulate_bvrt(
         new = dict(st)
         aux = {}
         if approach == "time":
-            okid = okid_update(st["okid"], u.reshape(N, m), yid,
-                               method="gram" if okid_method != "svd" else "svd")
             # LAPACK calls in sequence (see after): OKID, measured OKID, ERA, Kalman gain, law
-            okm = okid_update(st["okid_meas"], *after((u.reshape(N, m), y_meas), okid.gbar),
-                              method=okid_method)
-            g, _ = observer_to_system(okid.gbar, m, era_L)
-            A, B, C = era(after(g, okm.gbar), n)
-            _, hm = observer_to_system(okm.gbar, m, era_L)
+            if rls:
+                um = u.reshape(N, m)
+                okid = rls_step(st["okid"], jnp.concatenate([um, yid[:N]], axis=1), yid[1:])
+                okm = rls_step(st["okid_meas"], *after(
+                    (jnp.concatenate([um, y_meas[:N]], axis=1), y_meas[1:]), okid.g))
+                gb, gbm = okid.g, okm.g
+            else:
+                okid = okid_update(st["okid"], u.reshape(N, m), yid,
+                                   method="gram" if okid_method != "svd" else "svd")
+                okm = okid_update(st["okid_meas"], *after((u.reshape(N, m), y_meas), okid.gbar),
+                                  method=okid_method)
+                gb, gbm = okid.gbar, okm.gbar
+            g, _ = observer_to_system(gb, m, era_L)
+            A, B, C = era(after(g, gbm), n)
+            _, hm = observer_to_system(gbm, m, era_L)
             Kf, _ = okid_kalman_gain(A, C, hm)
             # keep the filter stable: fall back to the model output (K = 0) otherwise
             rho = jnp.max(jnp.abs(jnp.linalg.eigvals(A - Kf @ C @ A)))
@@ -600,9 +670,12 @@ def simulate_bvrt(
             new["u"] = law(u, G, r_next - yhat)
             aux["CK"] = C @ Kf
         else:
-            ili = ili_step(st["ili"], u.reshape(N, m), yid[1:])
-            if g0 is not None:   # a model known before batch 1: keep it for the first update
-                ili = jax.tree.map(lambda a, b: jnp.where(k == 0, b, a), ili, st["ili"])
+            if rls:
+                ili = rls_step(st["ili"], u.reshape(N, m), yid[1:])
+            else:
+                ili = ili_step(st["ili"], u.reshape(N, m), yid[1:])
+                if g0 is not None:   # a model known before batch 1: keep it for the first update
+                    ili = jax.tree.map(lambda a, b: jnp.where(k == 0, b, a), ili, st["ili"])
             new["ili"] = ili
             G = lifted_from_markov(ili_markov(ili, m), N)
             E_tilde = r_next - y1

@@ -317,7 +317,8 @@ def test_lapack_calls_in_simulate_bvrt_run_one_at_a_time():
     keys = jax.random.split(jax.random.key(0), 4)
     cases = [("deterministic", dict(ili_method="chol")), ("batch", dict(ili_method="chol")),
              ("batch", {}), ("time", dict(okid_method="chol")), ("time", {}),
-             ("time", dict(okid_method="chol", R_qilc=0.1))]
+             ("time", dict(okid_method="chol", R_qilc=0.1)),
+             ("batch", dict(ident_gain="rls", ident="measured")), ("time", dict(ident_gain="rls"))]
     for ap, kw in cases:
         f = jax.jit(jax.vmap(lambda k, ap=ap, kw=kw: bvrt.simulate_bvrt(
             plant, refs, jnp.ones(N), k, approach=ap, p=10, p_obs=6, era_L=10, **kw)))
@@ -327,3 +328,60 @@ def test_lapack_calls_in_simulate_bvrt_run_one_at_a_time():
     # the detector itself: two independent batched factorisations are reported
     g = jax.jit(jax.vmap(lambda M: (jnp.linalg.cholesky(M), jnp.linalg.eigh(M)[0])))
     assert len(lapack_overlaps(g.lower(jnp.stack([jnp.eye(3)] * 2)).compile().as_text())) == 1
+
+
+def test_rls_identification_is_least_squares_over_all_batches():
+    rng = np.random.default_rng(7)
+    A, B, C = random_stable(rng, 3, 1, 2)
+    N, p, K = 30, 8, 6
+    gt = markov_np(A, B, C, p).transpose(1, 0, 2).reshape(2, p)
+    Us, Ys = [], []
+    st0 = bvrt.rls_init(2, p)
+    st, stl = st0, bvrt.rls_init(2, p, prior=5.0)
+    for k in range(K):
+        u = rng.normal(size=(N, 1))
+        y = simulate(A, B, C, u, v=0.3 * rng.normal(size=(N + 1, 2)))[1:]
+        U = bvrt.input_toeplitz(jnp.asarray(u), p)
+        st, stl = bvrt.rls_update(st, U, jnp.asarray(y.T)), bvrt.rls_update(stl, U, jnp.asarray(y.T))
+        Us.append(np.asarray(U))
+        Ys.append(y.T)
+        if k == 0:   # S_0 = 0: the first batch is (5.21)
+            st1 = bvrt.ili_update(bvrt.ili_init(2, 1, p), jnp.asarray(u), jnp.asarray(y))
+            np.testing.assert_allclose(np.asarray(st.g), np.asarray(st1.g), atol=1e-10)
+    Ua, Ya = np.hstack(Us), np.hstack(Ys)
+    g_ls = np.linalg.lstsq(Ua.T, Ya.T, rcond=None)[0].T                       # stacked least squares
+    np.testing.assert_allclose(np.asarray(st.g), g_ls, atol=1e-10)
+    g_ridge = np.linalg.solve(Ua @ Ua.T + 5.0 * np.eye(p), Ua @ Ya.T).T       # ridge closed form
+    np.testing.assert_allclose(np.asarray(stl.g), g_ridge, atol=1e-10)
+    # noise averages down: (5.21) keeps the last batch's error, the accumulated fit ~1/sqrt(K)
+    e_pinv = np.linalg.norm(np.linalg.lstsq(Us[-1].T, Ys[-1].T, rcond=None)[0].T - gt)
+    assert np.linalg.norm(np.asarray(st.g) - gt) < 0.6 * e_pinv
+    with pytest.raises(ValueError, match="prior"):
+        bvrt.rls_init(2, p, prior=-1.0)
+    with pytest.raises(ValueError, match="g0"):
+        bvrt.rls_init(2, p, g0=np.zeros((2, p + 1)))
+
+
+def test_simulate_bvrt_rls_options():
+    A = np.array([[0.5145, -0.0460], [0.7359, 0.9745]])
+    N, K = 40, 6
+    plant = bvrt.BVRTPlant.from_matrices(A, [[0.7359], [0.4082]], [[0.0, 0.0938]], [[1.0], [1.0]], 0.01, 1.5, N)
+    refs = jax.vmap(lambda k: bvrt.reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
+    keys = jax.random.split(jax.random.key(2), 2)
+    # noise-free identification with p = N: every batch fits exactly, so accumulating the
+    # fit over batches changes nothing
+    for ap in ("deterministic", "batch"):
+        a = jax.vmap(lambda k, ap=ap: bvrt.simulate_bvrt(plant, refs, jnp.ones(N), k, approach=ap, p=N))(keys)
+        b = jax.vmap(lambda k, ap=ap: bvrt.simulate_bvrt(plant, refs, jnp.ones(N), k, approach=ap, p=N,
+                                                        ident_gain="rls"))(keys)
+        np.testing.assert_allclose(np.asarray(b["error_norm"]), np.asarray(a["error_norm"]), rtol=1e-4)
+    # approach 2 with OKID accumulated over batches (noise-free Ū_k is rank deficient, the
+    # observer is not unique, so only its tracking is compared): at the noise level from batch 2
+    c = jax.vmap(lambda k: bvrt.simulate_bvrt(plant, refs, jnp.ones(N), k, approach="time", p=N,
+                                              ident_gain="rls"))(keys)["error_norm"]
+    assert np.all(np.asarray(c)[:, 1:] < 0.2 * np.asarray(c)[:, :1])
+    with pytest.raises(ValueError, match="ident_gain"):
+        bvrt.simulate_bvrt(plant, refs, jnp.ones(N), keys[0], approach="batch", p=20, ident_gain="kalman")
+    with pytest.raises(ValueError, match="solve"):
+        bvrt.simulate_bvrt(plant, refs, jnp.ones(N), keys[0], approach="batch", p=N, ident_gain="rls",
+                           ili_method="solve")
