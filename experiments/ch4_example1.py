@@ -94,7 +94,8 @@ def summarise(rec, prefix=""):
         "jl.tf2ss's scaled realization (C ≈ [0.0056, 0]) the same covariances give a slow "
         "filter (max |e| 0.038 at iteration 13, 0.027 at 30 with the Kalman loop) and an ILO "
         "whose y^e grows ‖I − GᵉL‖₂ = 2.6× per batch (the ILO loop diverges); here "
-        "‖I − GᵉL‖₂ = 0.013 and max |e| < 1e-3 of the range from iteration 3.",
+        "‖I − GᵉL‖₂ = 0.013 and max |e| < 1e-3 of the range (0.008) from iteration 5 "
+        "(0.0044 at 13).",
         "The output-constrained run (4.72) has no disturbance; batch 0 (the plant under u ≡ 0) "
         "seeds the controller's memory.",
     ),
