@@ -226,7 +226,7 @@ def _register():
                   n_batches_unconstrained="iterations without T ≤ 311.15 K (Fig. 4.11; 0 skips)"),
         thesis=(
             ThesisValue("terminal yield, iteration 1 (mol)", "38.366", "constrained.terminal_yield.0",
-                        "ours ≈ 38.00 (thesis model, Kalman)"),
+                        "ours ≈ 38.00 (model (4.79), ILO; the Kalman loop the same)"),
             ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2",
                         "ours ≈ 38.15: Q_feed already at its 1.5 L/min bound"),
             ThesisValue("terminal yield, iteration 50 (mol)", "42.000", "constrained.terminal_yield.49",
