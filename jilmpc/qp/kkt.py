@@ -71,13 +71,15 @@ def kkt_ok(res, eps_abs, eps_rel):
     return ok & jnp.isfinite(prim) & jnp.isfinite(dual) & jnp.isfinite(comp)
 
 
-def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine):
+def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine, x0=None, y0=None):
     """Solve [[P, A_Sᵀ], [A_S, −E_S]] [x; y_S] = [rx; ry_S] with y = 0 off S.
 
     Fixed size: ``act`` (m,) bool masks S. Factorises the regularised reduced matrix
     M = P + σI + Aᵀ diag(act/(e + δ)) A once and refines ``n_refine`` times against
-    the unregularised system (converges to a solution when it is singular).
-    Returns (x, y) with y zero off S.
+    the unregularised system (converges to a solution when it is singular). The
+    refinement is a proximal-point iteration, so started from a guess (x0, y0) it ends
+    at a solution near y0: with dependent active rows (y not unique) it keeps the
+    signs of a valid guess instead of the min-norm y. Returns (x, y), y zero off S.
     """
     n = P.shape[0]
     inv = jnp.where(act, 1.0 / (e + delta), 0.0)
@@ -93,16 +95,17 @@ def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine):
     def true_apply(x, y):
         return P @ x + A.T @ y, jnp.where(act, A @ x - e * y, 0.0)
 
-    x, y = reg_solve(rx, ry)
-
     def body(_, xy):
         x, y = xy
         kx, ky = true_apply(x, y)
         dx, dy = reg_solve(rx - kx, ry - ky)
         return x + dx, y + dy
 
-    x, y = lax.fori_loop(0, n_refine, body, (x, y))
-    return x, y
+    if x0 is None:
+        xy = reg_solve(rx, ry)
+    else:
+        xy = body(0, (x0, jnp.where(act, y0, 0.0)))
+    return lax.fori_loop(0, n_refine, body, xy)
 
 
 def active_set(A, lo, hi, x, y, c=1.0):
@@ -131,10 +134,11 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
     eqr = lo == hi
     soft_w = jnp.where(e > 0, 1.0 / jnp.where(e > 0, e, 1.0), jnp.inf)
 
-    def solve(up, low):
+    def solve(up, low, xg, yg):
         b = jnp.where(up, _finite_or(hi, 0.0), jnp.where(low, _finite_or(lo, 0.0), 0.0))
         return masked_kkt_solve(P, A, e, up | low, -q, b, sigma=settings.polish_sigma,
-                                delta=settings.polish_delta, n_refine=settings.refine_iter)
+                                delta=settings.polish_delta, n_refine=settings.refine_iter,
+                                x0=xg, y0=yg)
 
     def judge(xe, ye):
         res = residuals(P, q, A, lo, hi, soft_w, xe, ye)
@@ -159,7 +163,7 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
     def body(c):
         up, low, xe, ye, ok, mer, bx, by, bm, stuck, k = c
         up, low, stuck = next_set(up, low, xe, ye)
-        xn, yn = solve(up, low)
+        xn, yn = solve(up, low, xe, ye)
         okn, mern = judge(xn, yn)
         better = okn | (mern < bm)
         bx = jnp.where(better & ~ok, xn, bx)
@@ -168,7 +172,7 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
         return up, low, xn, yn, ok | okn, mern, bx, by, bm, stuck, k + 1
 
     up, low = sg(active_set(A, lo, hi, x, y))
-    xe, ye = solve(up, low)
+    xe, ye = solve(up, low, sg(x), sg(y))
     ok, mer = judge(xe, ye)
     c0 = (up, low, xe, ye, ok, mer, xe, ye, mer, jnp.asarray(False), jnp.asarray(0, jnp.int32))
     if settings.unroll:   # reverse-differentiable: fixed trip count, guarded body
