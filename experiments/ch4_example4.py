@@ -240,9 +240,11 @@ def _register():
             ThesisValue("eigenvalues of the core of (4.79)", "0.846, 0.973, 1.000",
                         "linearisation.eig_linearised", "ours at the printed x_s: 0.936 = "
                         "e^{−(k1 C_A + k2 C_C)} (C_B, 298.15 K), 0.963 = e^{−UA/(ρCp V)} (V = 100 L), "
-                        "1 (V); the thesis's rates 0.167 and 0.0276 /min fit T ≈ 305 K, V ≈ 136 L "
-                        "(jacfwd there: 0.844, 0.973, 1), not a sampling-time change (ratio 6.0 vs "
-                        "1.8)"),
+                        "1 (V). Not a sampling-time change (rate ratio 6.0 vs 1.8). The T ← T_j "
+                        "column agrees (step response within 1 % over 10 min), the feed column "
+                        "not (10-40 %). Eigenvalues alone fit T ≈ 305 K, V ≈ 136 L, but there the "
+                        "T ← T_j column breaks (0.24 vs 0.32 K/K at 10 min): the thesis's "
+                        "linearisation point is not identifiable from the text"),
         ),
         assumptions=(
             "Deviation variables: the controller's u is [Q_feed, T_j] − u_s, u_s = [0, 298.15], and "
