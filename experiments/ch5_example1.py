@@ -178,7 +178,12 @@ def norms_figure(summary, floor, title, *, extra=None):
         "identified filter A − KCA is unstable its gain is set to 0 (model output).",
         "The error norm is ‖r_k − ỹ_k‖ on measured outputs t = 1..N (what (5.60) bounds); references "
         "are one fixed random sequence (seed), noise varies over realisations.",
-        "(5.60) as printed gives 27.41 for N = 500 (27.44 with t = 0..500); the thesis prints 27.49.",
+        "(5.60) as printed gives 27.41 for N = 500 (27.44 with t = 0..500); the thesis prints 27.49. "
+        "No reading of (5.60) found gives 27.49: a stationary x(0) gives 27.414, the exact ZOH "
+        "matrices (C = 0.09375) 27.414, w as continuous noise (Van Loan) 27.414; the references "
+        "(d_i) do not enter. State noise adds only 0.003 to the per-sample variance 1.5; 27.49 "
+        "would need Q ≈ 0.0375 instead of 0.01. The norm of one sampled noise vector has std "
+        "≈ 0.87 around 27.41, so a value computed from a simulated realisation would fit.",
     ),
 )
 def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, qilc_R,

@@ -5,10 +5,17 @@ N = 500 and 7 reported batches, both over 32 noise realisations (vmap). The
 claims checked: both Kalman approaches end within 10 % above the noise floor
 (5.60); the time-domain approach gets there in fewer batches; the deterministic
 law stays above both (it sits near √2 × floor: it re-injects the last batch's
-noise); Q-ILC converges worse as R grows (Fig. 5.8). The two quick runs are
-marked slow (together ~6 min on the shared 2-core machine); the noise-floor test
-runs by default.
+noise); Q-ILC converges worse as R grows (Fig. 5.8). Both run by default: ~40 s
+(Example 1) and ~90 s (Example 2) wall on the shared, loaded 2-core machine, 25 s
+and 45 s of CPU. Example 2 runs in a subprocess with a timeout: it is the
+configuration that used to hang in XLA's CPU runtime (see bvrt.after), so a
+regression fails here instead of stalling the suite.
 """
+
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -48,7 +55,6 @@ def ex1(tmp_path_factory):
     return run_experiment("ch5-example1", tmp_path_factory.mktemp("ch5"), quick=True)
 
 
-@pytest.mark.slow  # ~130 s here under load (32 realisations × 3 approaches + Q-ILC sweep)
 def test_example1_quick_claims(ex1):
     r = ex1["results"]
     assert r["n_real"] >= 32
@@ -57,10 +63,13 @@ def test_example1_quick_claims(ex1):
     assert len(r["figures"]) == 5
 
 
-@pytest.mark.slow  # ~240 s here under load (N = 500, p_ili = 300, 32 realisations)
 def test_example2_quick_claims(tmp_path):
-    s = run_experiment("ch5-example2", tmp_path, quick=True)
-    r = s["results"]
+    cmd = [sys.executable, "-c", "import sys; from jilmpc.cli import main; sys.exit(main(sys.argv[1:]))",
+           "run", "ch5-example2", "--quick", "--out", str(tmp_path)]
+    # ~45 s of CPU; it used to hang ~3 runs in 5 (batched LAPACK calls deadlocking XLA's pool)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=Path(__file__).parents[1])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads((tmp_path / "ch5-example2" / "summary.json").read_text())["results"]
     assert r["n_real"] >= 32
     assert abs(r["noise_floor"] - 7.57) < 0.01
     _check_claims(r, 7)
