@@ -156,6 +156,17 @@ def norms_figure(summary, floor, title, *, extra=None):
         ThesisValue("approach 1 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "batch.final_over_floor"),
         ThesisValue("approach 2 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "time.final_over_floor"),
         ThesisValue("deterministic final ‖e‖ / floor", "> 1 (Fig. 5.7)", "deterministic.final_over_floor"),
+        ThesisValue("approach 1 final ‖e‖, std over realisations", "—", "batch.final_std",
+                    "mean over the last `tail` batches, per realisation; its mean is final_mean"),
+        ThesisValue("approach 2 final ‖e‖, std over realisations", "—", "time.final_std"),
+        ThesisValue("deterministic final ‖e‖, std over realisations", "—", "deterministic.final_std"),
+        ThesisValue("approach 1: first batch within 10 % of the floor", "later than approach 2",
+                    "batch.batches_to_floor_10pct", "mean over realisations stays ≤ 1.1 × floor from then"),
+        ThesisValue("approach 2: first batch within 10 % of the floor", "earlier (Fig. 5.7)",
+                    "time.batches_to_floor_10pct"),
+        ThesisValue("both Kalman approaches within 10 % of the floor", "True", "claims.kalman_within_10pct"),
+        ThesisValue("approach 2 faster than approach 1", "True", "claims.time_faster_than_batch"),
+        ThesisValue("deterministic above both", "True", "claims.deterministic_above_both"),
     ),
     assumptions=(
         "Identification data: the thesis's Fig. 5.4 (good tracking from batch 2 after a unit-step "
