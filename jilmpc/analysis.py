@@ -467,7 +467,8 @@ def noise_floor(A, C, Gamma, Qw, Rv, N: int) -> jax.Array:
 
     The part of ‖r_k − ỹ_k‖ no controller can remove (state and measurement noise).
     Example 1 of Ch. 5 (A, C of (5.58), Γ = [1, 1]ᵀ, Q = 0.01, R = 1.5, N = 500)
-    gives 27.41 (the thesis prints 27.49).
+    gives 27.41 (the thesis prints 27.49; t = 0..N gives 27.44, a stationary x(0) 27.414:
+    27.49 needs Q ≈ 0.0375, or is one sampled noise vector's norm, std ≈ 0.87).
 
     >>> float(noise_floor([[0.5]], [[1.0]], [[0.0]], 0.0, 1.0, 4))
     2.0

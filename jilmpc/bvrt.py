@@ -60,7 +60,8 @@ def after(x, dep):
     ``after`` leaves at most one of them running, which cannot deadlock. The
     dependency is ``x + 0·s`` with s a finite scalar taken from ``dep`` (a NaN or inf
     in ``dep`` is replaced by 0, so it does not leak into ``x``); XLA does not fold
-    ``0·s`` for floats, so the dependency survives compilation.
+    ``0·s`` for floats, so the dependency survives compilation. Integer leaves of ``x``
+    are returned untied.
     """
     leaves = [jnp.ravel(a)[:1] for a in jax.tree.leaves(dep)]
     s = jnp.sum(jnp.concatenate(leaves)) if leaves else jnp.zeros(())
