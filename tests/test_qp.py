@@ -137,6 +137,39 @@ def test_accuracy_300_random_problems():
     assert worst_kkt <= 1e-8, worst_kkt
 
 
+def degenerate_qp(rng, n):
+    """QP with a known solution x* at a degenerate vertex: 1.5n + 1 active rows (dependent),
+    multipliers y* ≥ 0 (some zero: weakly active), f = −Hx* − A_Sᵀy*; plus inactive rows."""
+    k, m_in = n + n // 2 + 1, 2 * n
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    H = (Q * np.logspace(0, -2, n)) @ Q.T
+    H = 0.5 * (H + H.T)
+    xs = rng.standard_normal(n)
+    A = rng.standard_normal((k + m_in, n))
+    ys = rng.uniform(0.1, 2.0, k) * (rng.uniform(size=k) > 0.25)
+    sign = np.where(rng.uniform(size=k) > 0.5, 1.0, -1.0)     # upper (+) or lower (−) bound
+    Ax = A @ xs
+    lo = Ax - rng.uniform(0.2, 1.0, k + m_in)
+    hi = Ax + rng.uniform(0.2, 1.0, k + m_in)
+    lo[:k] = np.where(sign < 0, Ax[:k], lo[:k])
+    hi[:k] = np.where(sign > 0, Ax[:k], hi[:k])
+    f = -H @ xs - A[:k].T @ (sign * ys)
+    return (H, f, A, lo, hi), xs
+
+
+def test_degenerate_vertices_dependent_active_rows():
+    """Known x* at vertices with more active rows than variables (non-unique y)."""
+    rng = np.random.default_rng(21)
+    for n in (2, 5, 9, 16, 30):
+        for _ in range(3):
+            prob, xs = degenerate_qp(rng, n)
+            sol = qp.solve(*prob)
+            assert int(sol.status) == qp.SOLVED, n
+            x, y = np.asarray(sol.x), np.asarray(sol.y)
+            assert np.max(np.abs(x - xs)) <= 1e-7 * max(1.0, np.max(np.abs(xs))), n
+            assert max(_kkt(*prob, x, y)) <= 1e-8, n
+
+
 def test_matches_osqp_reference_and_box_path():
     rng = np.random.default_rng(1)
     for n, m in [(12, 40)]:
