@@ -160,14 +160,15 @@ def degenerate_qp(rng, n):
 def test_degenerate_vertices_dependent_active_rows():
     """Known x* at vertices with more active rows than variables (non-unique y)."""
     rng = np.random.default_rng(21)
-    for n in (2, 5, 9, 16, 30):
-        for _ in range(3):
-            prob, xs = degenerate_qp(rng, n)
-            sol = qp.solve(*prob)
-            assert int(sol.status) == qp.SOLVED, n
-            x, y = np.asarray(sol.x), np.asarray(sol.y)
-            assert np.max(np.abs(x - xs)) <= 1e-7 * max(1.0, np.max(np.abs(xs))), n
-            assert max(_kkt(*prob, x, y)) <= 1e-8, n
+    probs = [degenerate_qp(rng, n) for n in (2, 3, 5, 9, 12, 16) for _ in range(3)]
+    padded = [pad(*p, 16, 60) for p, _ in probs]
+    sol = _batch_solve(*(jnp.asarray(np.stack(z)) for z in zip(*padded, strict=True)))
+    assert np.all(np.asarray(sol.status) == qp.SOLVED)
+    for j, (prob, xs) in enumerate(probs):
+        n, m = prob[2].shape[1], prob[2].shape[0]
+        x, y = np.asarray(sol.x[j, :n]), np.asarray(sol.y[j, :m])
+        assert np.max(np.abs(x - xs)) <= 1e-7 * max(1.0, np.max(np.abs(xs))), n
+        assert max(_kkt(*prob, x, y)) <= 1e-8, n
 
 
 def test_matches_osqp_reference_and_box_path():
