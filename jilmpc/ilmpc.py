@@ -197,7 +197,8 @@ class ILMPC(eqx.Module):
             ILO gain ``L`` (default Cᵀ(CCᵀ)⁻¹ of the augmented model).
         Bd: (n_x, n_d) measured-disturbance input matrix (default: ``model.Bd``); pd:
             disturbance horizon p_d of (2.61)–(2.62); future disturbances are held at d_k(t).
-        qp_settings: ``jl.qp.QPSettings`` for the constrained QP.
+        qp_settings: ``jl.qp.QPSettings`` for the constrained QP (default
+            ``QPSettings(admm_eps=1e-3, polish_after=30)``).
         Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
     Shapes: n_x here is the incremental state size n̄_x + n_u.
@@ -346,7 +347,9 @@ class ILMPC(eqx.Module):
         if qp_settings is None and blocks:
             from .qp import QPSettings
 
-            qp_settings = QPSettings()
+            # warm-started (shifted) per-step QPs: polish early (ADMM to 1e-3 or 30
+            # iterations), measured 2x faster on ch4-example1 than QPSettings()'s 1e-4 / 300
+            qp_settings = QPSettings(admm_eps=1e-3, polish_after=30)
         f = jnp.asarray
         self.A, self.B, self.C, self.Bd = f(Aa), f(Ba), f(Ca), f(Bda)
         self.G0, self.F0, self.Gd0 = f(G0), f(F0), f(Gd0)
@@ -610,7 +613,12 @@ class ILMPCRunner(eqx.Module):
                 lo, hi = lo.reshape(nb, c.n_z).max(0), hi.reshape(nb, c.n_z).min(0)
                 ysl = jnp.zeros(c.n_z, bool)
             prep = jax.tree.map(lambda a: a[t], self.prep)
-            sol = qp.solve_prepared(prep, f, lo, hi, x0=mem.qx[t], y0=mem.qy[t])
+            # warm start: the previous step's (x, y) shifted one move along the horizon
+            # (_shift); at t = 0 the previous batch's t = 0 solution
+            tp = jnp.maximum(t - 1, 0)
+            x0 = jnp.where(t == 0, mem.qx[0], self._shift(bs.qx[tp], rows=False))
+            y0 = jnp.where(t == 0, mem.qy[0], self._shift(bs.qy[tp], rows=True))
+            sol = qp.solve_prepared(prep, f, lo, hi, x0=x0, y0=y0)
             du = sol.x[:nu]
             Ax = sol.x if c.box else self.Acon[t] @ sol.x
             dist = jnp.maximum(lo - Ax, 0.0) + jnp.maximum(Ax - hi, 0.0)
@@ -621,6 +629,20 @@ class ILMPCRunner(eqx.Module):
         bs = ILMPCBatch(y=bs.y, u=bs.u.at[t].set(u), d=bs.d, dx=dx, du1=du, du2=bs.du1, u_last=u,
                         qx=qx, qy=qy, xh=xh)
         return bs, u, info
+
+    def _shift(self, v, rows: bool):
+        """Shift a QP solution at t−1 to a guess at t: Δu^m (n_z,) drops Δu(t−1) and appends
+        0; multipliers (n_rows,) shift each block by one time (n_u rows for u/δu/Δu, n_y for
+        the outputs) and append 0."""
+        c = self.ctrl
+        if not rows or c.box:
+            return jnp.concatenate([v[c.n_u:], jnp.zeros(c.n_u, v.dtype)])
+        out, i = [], 0
+        for b in c.blocks:
+            size, s = (c.p * c.n_y, c.n_y) if b == "y" else (c.m * c.n_u, c.n_u)
+            out.append(jnp.concatenate([v[i + s:i + size], jnp.zeros(s, v.dtype)]))
+            i += size
+        return jnp.concatenate(out)
 
     def _bounds(self, M, vec, yprev):
         """lo, hi (n_rows,) of (2.43)/(3.12)/(4.29) and the mask of soft output rows."""

@@ -148,3 +148,26 @@ def test_measured_disturbance_feedforward_helps():
     with_ff = jl.simulate(plant, jl.ILMPC(sys, pd=1, **kw), 4, jax.random.key(0))
     no_ff = jl.simulate(plant, jl.ILMPC(jl.StateSpace(A, B, C), **kw), 4, jax.random.key(0))
     assert float(with_ff.error_norm[2]) < 0.8 * float(no_ff.error_norm[2])
+
+
+def test_shifted_warm_start_is_exact_on_a_perfect_model():
+    """Warm start (step's shifted previous solution): with the exact model, no noise and the
+    shrinking horizon p0 = m0 = N, the plan made at t−1 is optimal at t (principle of
+    optimality: every cost term and constraint of (2.31)/(2.41)/(2.43) is per time step), so
+    its shifted (x, y) is a fixed point of ADMM and every step t ≥ 1 stops at the first
+    convergence check, with active input-rate and output bounds (3 blocks shifted)."""
+    plant = CountingPlant(jnp.asarray(A), jnp.asarray(B), jnp.asarray(C), jnp.zeros((N, 2)),
+                          N=N, n_u=1, n_y=1)
+    ref = np.ones((N, 1))
+    ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=ref, p=N, m=N, W=0.01, S=1e-4,
+                    u_bounds=(-3.0, 0.9), du_bounds=(-0.3, 0.3), y_bounds=(-1.0, 0.95), E=100.0,
+                    K=kalman(A, B, C))
+    rec = jl.simulate(plant, ctrl, 3, jax.random.key(0))
+    assert np.all(np.asarray(rec.status) == 0)
+    du = np.abs(np.asarray(rec.du))
+    assert np.isclose(du.max(), 0.3, atol=1e-9)           # the δu bound is active
+    assert float(np.max(rec.slack)) > 1e-4                 # and the soft output bound
+    it = np.asarray(rec.iterations)
+    check = ctrl.qp_settings.check_every
+    np.testing.assert_array_equal(it[:, 1:], check)          # one ADMM block from the guess
+    assert np.all(it[:, 0] >= check)
