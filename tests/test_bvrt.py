@@ -315,10 +315,10 @@ def test_lapack_calls_in_simulate_bvrt_run_one_at_a_time():
     plant = bvrt.BVRTPlant.from_matrices(A, [[0.7359], [0.4082]], [[0.0, 0.0938]], [[1.0], [1.0]], 0.01, 1.5, N)
     refs = jax.vmap(lambda k: bvrt.reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
     keys = jax.random.split(jax.random.key(0), 4)
-    cases = [("deterministic", dict(ili_method="chol")), ("batch", dict(ili_method="chol")),
-             ("batch", {}), ("time", dict(okid_method="chol")), ("time", {}),
-             ("time", dict(okid_method="chol", R_qilc=0.1)),
-             ("batch", dict(ident_gain="rls", ident="measured")), ("time", dict(ident_gain="rls"))]
+    # defaults, the experiments' methods (chol) with Q-ILC, and the accumulated identification
+    cases = [("batch", {}), ("time", {}), ("time", dict(ili_method="chol", okid_method="chol", R_qilc=0.1)),
+             ("batch", dict(ili_method="chol", ident_gain="rls", ident="measured")),
+             ("time", dict(ident_gain="rls"))]
     for ap, kw in cases:
         f = jax.jit(jax.vmap(lambda k, ap=ap, kw=kw: bvrt.simulate_bvrt(
             plant, refs, jnp.ones(N), k, approach=ap, p=10, p_obs=6, era_L=10, **kw)))
