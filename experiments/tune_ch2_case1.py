@@ -55,24 +55,28 @@ def build(N: int = 160, p: int = 80, m: int = 10, W: float = 0.1, E: float = 100
     return plant, ctrl
 
 
-def realisation(plant, ctrl, weights, key, n_batches: int, spread: float, roughness: float):
-    """One realisation: (loss, per-batch ‖e_k‖₂) at ``weights`` = {"W": ...}."""
+def realisation(plant, ctrl, weights, key, n_batches: int, spread: float, roughness: float,
+                remat: bool = False):
+    """One realisation: (loss, per-batch ‖e_k‖₂) at ``weights`` = {"W": ...}; ``remat``:
+    ``jax.checkpoint`` per batch (``jl.simulate(remat=True)``, for the gradient)."""
     import jilmpc as jl
 
     kd, ks = jax.random.split(key)
     resp = plant.exo.out_resp
     scale = 1.0 + spread * jax.random.uniform(kd, (resp.shape[0],), minval=-1.0, maxval=1.0)
     pl = eqx.tree_at(lambda q: q.exo.out_resp, plant, resp * scale[:, None, None])
-    rec = jl.simulate(pl, jl.with_weights(ctrl, W=weights["W"]), n_batches, ks)
+    rec = jl.simulate(pl, jl.with_weights(ctrl, W=weights["W"]), n_batches, ks, remat=remat)
     return jl.tracking_loss(rec, roughness), rec.error_norm
 
 
 def make_loss(plant, ctrl, n_batches: int, n_real: int, spread: float, roughness: float):
-    """loss(weights, key): mean over ``n_real`` realisations (keys split from ``key``)."""
+    """loss(weights, key): mean over ``n_real`` realisations (keys split from ``key``);
+    checkpointed per batch so the gradient's memory does not grow with K's intermediates."""
 
     def loss(weights, key):
         keys = jax.random.split(key, n_real)
-        one = lambda k: realisation(plant, ctrl, weights, k, n_batches, spread, roughness)[0]
+        one = lambda k: realisation(plant, ctrl, weights, k, n_batches, spread, roughness,
+                                    remat=True)[0]
         return jnp.mean(jax.vmap(one)(keys))
 
     return loss

@@ -116,7 +116,7 @@ def _zero_batch(plant, key):
 
 
 @eqx.filter_jit
-def _simulate(plant, controller, n_batches, key):
+def _simulate(plant, controller, n_batches, key, remat):
     runner = controller.prepare()
     keys = jax.random.split(key, n_batches + 1)
     y0, d0 = _zero_batch(plant, keys[0])
@@ -125,6 +125,9 @@ def _simulate(plant, controller, n_batches, key):
     def batch(mem, kk):
         k, key_k = kk
         return run_batch(plant, runner, mem, key_k, k)
+
+    if remat:  # reverse mode keeps only the memory between batches, recomputes each batch
+        batch = jax.checkpoint(batch)
 
     _, (yt, ym, u, sl, st, it) = lax.scan(
         batch, mem, (jnp.arange(1, n_batches + 1, dtype=jnp.int32), keys[1:]))
@@ -136,19 +139,24 @@ def _simulate(plant, controller, n_batches, key):
                   error_norm=jnp.linalg.norm(flat, axis=1), error_max=jnp.max(jnp.abs(flat), axis=1))
 
 
-def simulate(plant, controller, n_batches: int, key) -> Record:
+def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> Record:
     """Run ``n_batches`` closed-loop batches of ``controller`` on ``plant``.
 
     Batch 0 is the zero-input batch (u_0 ≡ 0) whose measured outputs seed the
     controller's memory (batch 1 has no previous batch); batches 1..K are recorded.
-    One jit compilation per (plant, controller structure, n_batches); ``vmap`` over
-    ``key`` for Monte-Carlo runs.
+    One jit compilation per (plant, controller structure, n_batches, remat); ``vmap``
+    over ``key`` for Monte-Carlo runs.
 
     Args:
         plant: a plant (protocol in :mod:`jilmpc.plants`).
         controller: a controller with ``prepare()`` (protocol in this module's docstring).
         n_batches: K, static.
         key: ``jax.random`` key; batch k uses the (k+1)-th of ``split(key, K + 1)``.
+        remat: ``jax.checkpoint`` the body of the scan over batches: reverse-mode
+            gradients store the controller memory between batches (K × one memory)
+            instead of every time step's intermediates of all K batches, and recompute
+            one batch at a time (about one extra forward pass). Same values and
+            gradients; static.
 
     Returns:
         :class:`Record`.
@@ -159,4 +167,6 @@ def simulate(plant, controller, n_batches: int, key) -> Record:
         (20,)
     """
     _check(plant, controller, n_batches)
-    return _simulate(plant, controller, int(n_batches), key)
+    if not isinstance(remat, bool):
+        raise TypeError(f"remat must be True or False, got {remat!r}")
+    return _simulate(plant, controller, int(n_batches), key, remat)

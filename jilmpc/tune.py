@@ -15,10 +15,13 @@ assigning one per subtree (e.g. ``{"Q": LOG, "W": CHOLESKY}``).
 A closed-loop loss is typically built with ``closed_loop_loss``: design the
 controller from the weights → simulate several batches for several
 realisations → mean over realisations of Σ_k ‖e_k‖² + λ·Σ_k Σ_t ‖u_k(t) − u_k(t−1)‖².
-Gradients pass through the QP by its implicit (KKT) VJP. ``remat=True`` wraps
-each realisation's simulation in ``jax.checkpoint`` so the backward pass
-recomputes the forward instead of storing every intermediate (less memory for
-long runs, about twice the compile time; off by default).
+Gradients pass through the QP by its implicit (KKT) VJP. ``remat="batch"``
+checkpoints each batch of the simulation (``simulate(..., remat=True)``): the
+backward pass stores only the controller memory between batches and recomputes
+one batch at a time, so memory grows with K by one memory (not by K batches of
+per-step intermediates); ``remat="realisation"`` checkpoints each realisation's
+whole simulation (recomputed in the backward pass with all its intermediates:
+it defers rather than bounds memory). Off by default.
 """
 
 from __future__ import annotations
@@ -290,21 +293,29 @@ def tracking_loss(rec, roughness: float = 0.0):
 
 
 def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations: int = 1,
-                     roughness: float = 0.0, remat: bool = False,
+                     roughness: float = 0.0, remat: bool | str = False,
                      simulate: Callable | None = None) -> Callable:
     """Build ``loss(weights, key)``: mean over realisations of ``tracking_loss``.
 
     design: ``weights -> controller`` (traceable: the controller design is JAX).
     Realisation i uses ``jax.random.split(key, n_realisations)[i]``, so a fixed
     key is a fixed training set and another key gives held-out realisations.
+    remat: False, ``"batch"`` (or True: ``jax.checkpoint`` per batch inside the
+    simulation, bounds memory) or ``"realisation"`` (module docstring). A custom
+    ``simulate`` must accept ``remat=`` for ``"batch"``.
     """
+    if remat is True:
+        remat = "batch"
+    if remat not in (False, "batch", "realisation"):
+        raise ValueError(f"remat must be False, 'batch' or 'realisation', got {remat!r}")
     if simulate is None:
         from .simulate import simulate
 
     def one(weights, k):
-        return tracking_loss(simulate(plant, design(weights), n_batches, k), roughness)
+        kw = {"remat": True} if remat == "batch" else {}
+        return tracking_loss(simulate(plant, design(weights), n_batches, k, **kw), roughness)
 
-    if remat:
+    if remat == "realisation":
         one = jax.checkpoint(one)
 
     def loss(weights, key):

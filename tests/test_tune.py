@@ -146,6 +146,31 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
         np.testing.assert_allclose(float(res.grads[name][0]), float(fd), rtol=1e-4)
 
 
+def test_per_batch_remat_same_gradient_less_memory():
+    """simulate(remat=True) / closed_loop_loss(remat="batch"): jax.checkpoint over batches
+    gives the gradient of the plain loss (to 1e-12) with a smaller compiled temporary
+    buffer (XLA's memory analysis of the jitted value_and_grad), K = 16 batches."""
+    plant, ctrl = _case()
+    design = lambda w: with_weights(ctrl, W=w["W"], S=w["S"])
+    w0 = {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
+    key = jax.random.key(1)
+    out = {}
+    for remat in (False, "batch"):
+        loss = closed_loop_loss(design, plant, 16, n_realisations=2, roughness=0.1, remat=remat)
+        compiled = jax.jit(jax.value_and_grad(loss)).lower(w0, key).compile()
+        out[remat] = (compiled(w0, key), compiled.memory_analysis().temp_size_in_bytes)
+    (v0, g0), temp0 = out[False]
+    (v1, g1), temp1 = out["batch"]
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)
+    for name in w0:
+        np.testing.assert_allclose(float(g1[name]), float(g0[name]), rtol=1e-12)
+    assert temp1 < 0.8 * temp0, (temp1, temp0)
+    with pytest.raises(ValueError, match="remat"):
+        closed_loop_loss(design, plant, 2, remat="time")
+    with pytest.raises(TypeError, match="remat"):
+        simulate(plant, ctrl, 2, key, remat="batch")
+
+
 @pytest.mark.slow
 def test_experiment_tune_ch2_case1_quick(tmp_path):
     from experiments import run_experiment
