@@ -1,7 +1,7 @@
 """Dense OSQP-style ADMM with Ruiz scaling and a fixed ladder of cached factorisations.
 
-Step-size strategy: :func:`prepare_admm` factorises P̄ + σI + ρ_k ĀᵀĀ (dense Cholesky)
-for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
+Step-size strategy: :func:`prepare_admm` inverts P̄ + σI + ρ_k ĀᵀĀ (dense Cholesky, then
+the explicit inverse, so each x-update is one matrix–vector product) for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
 ``rho_ratio``). Every ``check_every`` iterations ADMM picks the rung nearest to OSQP's
 estimate ρ·sqrt((‖r_p‖/scale_p)/(‖r_d‖/scale_d)); nothing is refactorised at solve
 time, so one :func:`prepare` serves every right-hand side. Rows past a shrinking
@@ -74,12 +74,12 @@ def prepare_admm(H, A, soft, settings):
     rhos = settings.rho * settings.rho_ratio ** ks
     AtA = As.T @ As
     eye = jnp.eye(n, dtype=H.dtype)
-    chol = jax.vmap(lambda r: jnp.linalg.cholesky(P + settings.sigma * eye + r * AtA))(rhos)
-    return D, E, c, P, As, ws, chol, rhos
+    def inverse(r):
+        L = jnp.linalg.cholesky(P + settings.sigma * eye + r * AtA)
+        return jax.scipy.linalg.cho_solve((L, True), eye)
 
-
-def _cho(L, b):
-    return jax.scipy.linalg.cho_solve((L, True), b)
+    Kinv = jax.vmap(inverse)(rhos)
+    return D, E, c, P, As, ws, Kinv, rhos
 
 
 def _prox(v, l, u, rho, w):
@@ -87,9 +87,11 @@ def _prox(v, l, u, rho, w):
     return p + (v - p) * (rho / (rho + w))
 
 
-def _admm_step(P, q, As, l, u, w, L, rho, sigma, alpha, x, z, y):
+def _admm_step(P, q, As, l, u, w, Kinv, k, rho, sigma, alpha, x, z, y):
     rhs = sigma * x - q + As.T @ (rho * z - y)
-    xt = _cho(L, rhs)
+    # every rung's product, then the lane's rung: one GEMM when vmapped over right-hand
+    # sides with a shared preparation (instead of a per-lane gather of an n×n matrix)
+    xt = (Kinv @ rhs)[k]
     zt = As @ xt
     xn = alpha * xt + (1.0 - alpha) * x
     zr = alpha * zt + (1.0 - alpha) * z
@@ -152,7 +154,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
     z = _prox(z + y / pp.rhos[mid], l, u, pp.rhos[mid], ws)
 
     def step(k, x, z, y):
-        return _admm_step(P, q, As, l, u, ws, pp.chol[k], pp.rhos[k], s.sigma, s.alpha, x, z, y)
+        return _admm_step(P, q, As, l, u, ws, pp.Kinv, k, pp.rhos[k], s.sigma, s.alpha, x, z, y)
 
     def unscale(x, y):
         return D * x, E * y / c
@@ -170,7 +172,8 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         xp, yp, _ = kkt.polish(P, q, As, l, u, e, x, y, settings=s)
         return xp, yp
 
-    n_blocks = max(1, -(-s.max_iter // s.check_every))
+    ce = max(1, min(s.check_every, s.max_iter))   # iterations per check
+    n_blocks = max(1, -(-s.max_iter // ce))
 
     def block(k, x, z, y):
         def body(_, st):
@@ -178,9 +181,9 @@ def admm_solve(pp, f, lo, hi, x0, y0):
             xn, zn, yn = step(k, x, z, y)
             return xn, zn, yn, xn - x, yn - y
         zero = (jnp.zeros_like(x), jnp.zeros_like(y))
-        return lax.fori_loop(0, s.check_every, body, (x, z, y) + zero)
+        return lax.fori_loop(0, ce, body, (x, z, y) + zero)
 
-    first = max(1, -(-s.polish_after // s.check_every))
+    first = max(1, -(-s.polish_after // ce))
 
     def inner_cond(st):
         limit = jnp.where(st["round"] == 0, min(first, n_blocks), n_blocks)
@@ -216,7 +219,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         status = jnp.where(kkt.kkt_ok(res, s.eps_abs, s.eps_rel), SOLVED, MAX_ITER)
         xo, yo = unscale(x, y)
         return dict(x=xo, y=yo, status=status.astype(jnp.int32),
-                    iterations=jnp.asarray(n_blocks * s.check_every, jnp.int32), res=res)
+                    iterations=jnp.asarray(n_blocks * ce, jnp.int32), res=res)
 
     def outer_cond(st):
         return (~st["done"]) & (st["round"] < s.polish_rounds) & (st["blocks"] < n_blocks)
@@ -279,4 +282,4 @@ def admm_solve(pp, f, lo, hi, x0, y0):
     ys = jnp.where(infeasible, st["y"], st["by"])
     xo, yo = unscale(xs, ys)
     return dict(x=xo, y=yo, status=st["status"],
-                iterations=(st["blocks"] * s.check_every).astype(jnp.int32), res=full_res(xs, ys))
+                iterations=(st["blocks"] * ce).astype(jnp.int32), res=full_res(xs, ys))

@@ -43,13 +43,13 @@ def prepare(H, A=None, *, soft=None, settings: QPSettings = QPSettings()) -> Pre
         D, P, ws, lip = prepare_box(H, soft, settings)
         eye = jnp.eye(n, dtype=H.dtype)
         return Prepared(H=H, A=eye, soft=soft, D=D, E=1.0 / D, c=jnp.asarray(1.0, H.dtype), P=P,
-                        As=eye, ws=ws, chol=jnp.zeros((0, n, n), H.dtype),
+                        As=eye, ws=ws, Kinv=jnp.zeros((0, n, n), H.dtype),
                         rhos=jnp.zeros((0,), H.dtype), lip=lip, box=True, settings=settings)
     A = jnp.asarray(A, H.dtype)
     m = A.shape[0]
     soft = jnp.full((m,), jnp.inf, H.dtype) if soft is None else jnp.asarray(soft, H.dtype)
-    D, E, c, P, As, ws, chol, rhos = prepare_admm(H, A, soft, settings)
-    return Prepared(H=H, A=A, soft=soft, D=D, E=E, c=c, P=P, As=As, ws=ws, chol=chol, rhos=rhos,
+    D, E, c, P, As, ws, Kinv, rhos = prepare_admm(H, A, soft, settings)
+    return Prepared(H=H, A=A, soft=soft, D=D, E=E, c=c, P=P, As=As, ws=ws, Kinv=Kinv, rhos=rhos,
                     lip=jnp.asarray(0.0, H.dtype), box=False, settings=settings)
 
 

@@ -88,16 +88,17 @@ def box_solve(pp, f, lo, hi, x0, y0):
         return dict(x=xo, y=yo, status=status.astype(jnp.int32),
                     iterations=jnp.asarray(s.max_iter, jnp.int32), res=res)
 
-    n_blocks = max(1, -(-s.max_iter // s.check_every))
+    ce = max(1, min(s.check_every, s.max_iter))   # iterations per check
+    n_blocks = max(1, -(-s.max_iter // ce))
 
-    first = max(1, -(-s.polish_after // s.check_every))
+    first = max(1, -(-s.polish_after // ce))
 
     def cond(st):
         return (~st[4]) & (st[3] < jnp.where(st[6] == 0, min(first, n_blocks), n_blocks))
 
     def body(st):
         x, v, t, b, _, tol, r = st
-        x, v, t = lax.fori_loop(0, s.check_every, fista, (x, v, t))
+        x, v, t = lax.fori_loop(0, ce, fista, (x, v, t))
         fp = jnp.max(jnp.abs(x - proj(x - grad(x))) * D, initial=0.0)
         scale = jnp.maximum(jnp.max(jnp.abs(x * D), initial=0.0), 1.0)
         return x, v, t, b + 1, fp <= tol * scale, tol, r
@@ -141,5 +142,5 @@ def box_solve(pp, f, lo, hi, x0, y0):
     res = full_res(st["bx"], st["by"])
     status = jnp.where(st["done"], SOLVED, MAX_ITER).astype(jnp.int32)
     xo, yo = unscale(st["bx"], st["by"])
-    return dict(x=xo, y=yo, status=status, iterations=(st["blocks"] * s.check_every).astype(
+    return dict(x=xo, y=yo, status=status, iterations=(st["blocks"] * ce).astype(
         jnp.int32), res=res)

@@ -18,7 +18,8 @@ class QPSettings(eqx.Module):
 
     Attributes:
         max_iter: most ADMM (or FISTA) iterations per solve, over all polish rounds.
-        check_every: iterations between convergence / infeasibility checks (and ρ updates).
+        check_every: iterations between convergence / infeasibility checks (and ρ updates);
+            each check costs about as much as a few iterations, so checks are sparse.
         eps_abs, eps_rel: tolerance of ``SOLVED`` on the unscaled KKT residuals
             (primal, dual, complementarity), OSQP's relative form.
         admm_eps: ADMM tolerance at which the first polish is tried; each later
@@ -28,7 +29,7 @@ class QPSettings(eqx.Module):
             admm_eps) and polishes; if that fails, the interior-point fallback runs.
         rho: base ADMM step size in the Ruiz-scaled problem.
         n_rho, rho_ratio: the fixed ladder ρ·rho_ratio^k, k = −(n_rho//2)..n_rho//2,
-            each factorised once in :func:`prepare`; ADMM switches rung by OSQP's rule.
+            each inverted once in :func:`prepare`; ADMM switches rung by OSQP's rule.
         sigma, alpha: ADMM proximal term and over-relaxation.
         scaling: Ruiz equilibration passes (0 disables).
         polish: exact KKT solve on the active set detected after ADMM.
@@ -41,7 +42,7 @@ class QPSettings(eqx.Module):
     """
 
     max_iter: int = eqx.field(static=True, default=10000)
-    check_every: int = eqx.field(static=True, default=10)
+    check_every: int = eqx.field(static=True, default=25)
     eps_abs: float = eqx.field(static=True, default=1e-9)
     eps_rel: float = eqx.field(static=True, default=1e-9)
     admm_eps: float = eqx.field(static=True, default=1e-4)
@@ -102,7 +103,7 @@ class Prepared(eqx.Module):
     P: Float[Array, "n n"]            # scaled Hessian c·D H D
     As: Float[Array, "m n"]           # scaled constraint matrix
     ws: Float[Array, " m"]            # scaled soft weights c·w/E²
-    chol: Float[Array, "k n n"]       # Cholesky factors of P + σI + ρ_k ĀᵀĀ (ADMM) / unused
+    Kinv: Float[Array, "k n n"]       # (P̄ + σI + ρ_k ĀᵀĀ)⁻¹ per ρ rung (ADMM) / unused (box)
     rhos: Float[Array, " k"]
     lip: Float[Array, ""]             # Lipschitz constant (box path)
     box: bool = eqx.field(static=True)
