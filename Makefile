@@ -28,11 +28,11 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: everything but the long Monte-Carlo experiment checks (marked slow).
+# CI's suite: everything but the checks marked slow.
 test: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 --durations=15 -m "not slow"
 
-# The slow experiment checks (Ch. 5 Monte-Carlo claims, tuning smoke run): ~10 min more.
+# The slow checks (the tuning experiment smoke run): a few minutes more.
 test-slow: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 --durations=15 -m slow
 
