@@ -49,8 +49,14 @@ from jax.sharding import PartitionSpec as PS
 
 __all__ = ["grid", "sweep", "sweep_stats", "SweepStats", "plot_sweep", "config_hash"]
 
-DEFAULT_MEMORY_BUDGET = 512 * 2**20  # bytes per chunk when chunk_size is not given
+DEFAULT_MEMORY_BUDGET = 2 * 2**30  # bytes per chunk when chunk_size is not given (an upper bound)
 _MAX_AUTO_CHUNK = 4096
+# Most items per device in an automatic chunk, by platform: on CPU the vmapped closed loop
+# is fastest at 64-256 lanes and slower beyond (cache; ch2-case2 measured 490 batch sims
+# per CPU-second at 256 lanes, 340 at 1024 in one chunk, 460 at 1024 in chunks of 256).
+_MAX_AUTO_PER_DEVICE = {"cpu": 256}
+# (fn, key impl, params structure and shapes, device count) -> bytes per item
+_PER_ITEM: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 # fn -> {(key impl, has params, devices): jitted vmapped runner}: a repeated sweep of the
 # same fn reuses its compiled chunk function (XLA's cache is keyed by the jitted callable).
 _RUNNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -127,23 +133,32 @@ def config_hash(fn: Callable, keys, params, n: int, chunk_size: int, extra: Any 
     return h.hexdigest()
 
 
-def _auto_chunk(batched, key_data, params, idx_n, n_dev: int, total: int, budget: int) -> int:
-    """Chunk size from the traced memory estimate of a batch of ``n_dev`` items."""
+def _auto_chunk(batched, key_data, params, idx_n, devices, total: int, budget: int,
+                per_item_cache: dict) -> int:
+    """Chunk size from XLA's memory analysis of the compiled chunk function on ``n_dev``
+    items (arguments + outputs + temporaries, all charged to the items: an upper bound,
+    as the controller design is shared), capped per device on CPU."""
+    n_dev = len(devices)
     probe = np.arange(min(n_dev, total)) % idx_n
     kd = jnp.asarray(key_data[probe])
     pp = None if params is None else jax.tree.map(lambda a: jnp.asarray(a)[np.zeros_like(probe)],
                                                   params)
-    out = jax.eval_shape(batched, kd, pp)
-    out_bytes = sum(math.prod(s.shape) * s.dtype.itemsize for s in jax.tree.leaves(out))
-    try:
-        cost = jax.jit(batched).lower(kd, pp).cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        accessed = float(cost.get("bytes accessed", 0.0))
-    except Exception:  # pragma: no cover - cost analysis unavailable on this backend
-        accessed = 4.0 * out_bytes
-    per_item = max(out_bytes, accessed, 1.0) / len(probe)
+    sig = (len(probe), str(jax.tree.structure(pp)),
+           tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(pp)))
+    if sig not in per_item_cache:
+        out = jax.eval_shape(batched, kd, pp)
+        out_bytes = sum(math.prod(s.shape) * s.dtype.itemsize for s in jax.tree.leaves(out))
+        try:
+            mem = jax.jit(batched).lower(kd, pp).compile().memory_analysis()
+            used = (mem.temp_size_in_bytes + mem.output_size_in_bytes
+                    + mem.argument_size_in_bytes)
+        except Exception:  # pragma: no cover - memory analysis unavailable on this backend
+            used = 4.0 * out_bytes
+        per_item_cache[sig] = max(float(used), float(out_bytes), 1.0) / len(probe)
+    per_item = per_item_cache[sig]
+    cap = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * n_dev
     chunk = int(budget // per_item)
-    chunk = max(n_dev, min(chunk, total, _MAX_AUTO_CHUNK))
+    chunk = max(n_dev, min(chunk, total, cap, _MAX_AUTO_CHUNK))
     return -(-chunk // n_dev) * n_dev
 
 
@@ -202,9 +217,10 @@ def sweep(
             settings; or a dict of lists, expanded to their cartesian product by
             ``grid`` (P = product of the lengths).
         chunk_size: items per vmapped call (rounded up to a multiple of the
-            device count). ``None``: sized so the traced memory estimate of a
-            chunk (``jax.eval_shape`` outputs and XLA's "bytes accessed") fits
-            ``memory_budget`` bytes.
+            device count). ``None``: sized so a chunk fits ``memory_budget`` bytes
+            by XLA's memory analysis of the chunk function compiled for one item
+            per device (arguments, outputs and temporaries, all counted per item),
+            at most 256 items per device on CPU (larger vmaps run slower there).
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all hosts' devices after ``jax.distributed.initialize``).
         checkpoint_dir: if given, finished chunks are saved there and reused by a
@@ -266,7 +282,12 @@ def sweep(
     batched, run_chunk = per_fn[cache_key]
 
     if chunk_size is None:
-        chunk = _auto_chunk(batched, key_data, params, n, n_dev, total, memory_budget)
+        try:
+            per_item_cache = _PER_ITEM.setdefault(fn, {}).setdefault(cache_key, {})
+        except TypeError:
+            per_item_cache = {}
+        chunk = _auto_chunk(batched, key_data, params, n, devices, total, memory_budget,
+                            per_item_cache)
     else:
         chunk = int(chunk_size)
         if chunk < 1:

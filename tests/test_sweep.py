@@ -114,6 +114,30 @@ def test_bad_arguments():
         sweep(toy, jax.random.key(0), 2, chunk_size=0, progress=False)
 
 
+def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
+    """chunk_size=None: the chunk XLA compiles fits memory_budget (its own memory analysis of
+    a vmap of that many items, measured here), and on CPU a chunk has at most 256 items."""
+    import json
+
+    key = jax.random.key(4)
+
+    def compiled_bytes(b):
+        kd = jax.random.key_data(jax.random.split(key, b))
+        f = jax.jit(jax.vmap(lambda k: toy(jax.random.wrap_key_data(k), None)))
+        m = f.lower(kd).compile().memory_analysis()
+        return m.temp_size_in_bytes + m.output_size_in_bytes + m.argument_size_in_bytes
+
+    budget = 40 * compiled_bytes(1)
+    out = sweep(toy, key, 300, memory_budget=budget, checkpoint_dir=tmp_path / "a",
+                progress=False)
+    chunk = json.loads((tmp_path / "a" / "manifest.json").read_text())["chunk_size"]
+    assert 1 < chunk < 300 and compiled_bytes(chunk) <= budget
+    whole = sweep(toy, key, 300, chunk_size=300, progress=False)
+    np.testing.assert_allclose(out["norm"], whole["norm"], rtol=0, atol=1e-12)
+    sweep(toy, key, 600, checkpoint_dir=tmp_path / "b", progress=False)  # default 2 GiB budget
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["chunk_size"] == 256
+
+
 def test_stats_and_plot():
     v = np.random.default_rng(0).lognormal(size=(50, 6))
     s = sweep_stats(v, q=(0.1, 0.5, 0.9))
