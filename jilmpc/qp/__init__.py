@@ -2,7 +2,7 @@
 
 minimise ½xᵀHx + fᵀx  s.t.  lo ≤ A x ≤ hi (equality, one-sided, inactive and soft rows).
 General A: OSQP-style ADMM (Ruiz scaling, over-relaxation, infeasibility certificates,
-a fixed ladder of cached inverses from Cholesky factors) plus active-set polish; box-only: FISTA plus
+a fixed ladder of cached inverses) plus active-set polish; box-only: FISTA plus
 the same polish. Gradients by the implicit function theorem (custom VJP).
 """
 

@@ -1,7 +1,8 @@
 """Dense OSQP-style ADMM with Ruiz scaling and a fixed ladder of cached factorisations.
 
-Step-size strategy: :func:`prepare_admm` inverts P̄ + σI + ρ_k ĀᵀĀ (dense Cholesky, then
-the explicit inverse, so each x-update is one matrix–vector product) for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
+Step-size strategy: :func:`prepare_admm` inverts P̄ + σI + ρ_k ĀᵀĀ (symmetric
+eigendecomposition; the explicit inverse makes each x-update one matrix–vector product)
+for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
 ``rho_ratio``). Every ``check_every`` iterations ADMM picks the rung nearest to OSQP's
 estimate ρ·sqrt((‖r_p‖/scale_p)/(‖r_d‖/scale_d)); nothing is refactorised at solve
 time, so one :func:`prepare` serves every right-hand side. Rows past a shrinking
@@ -75,8 +76,11 @@ def prepare_admm(H, A, soft, settings):
     AtA = As.T @ As
     eye = jnp.eye(n, dtype=H.dtype)
     def inverse(r):
-        L = jnp.linalg.cholesky(P + settings.sigma * eye + r * AtA)
-        return jax.scipy.linalg.cho_solve((L, True), eye)
+        # symmetric eigendecomposition, not cho_solve(L, I): the matrix-right-hand-side
+        # triangular solve took 15-100 ms at n = 50 on the shared CPU (vs ~1 ms here)
+        lam, V = jnp.linalg.eigh(P + settings.sigma * eye + r * AtA)
+        lam = jnp.maximum(lam, settings.sigma)
+        return (V / lam[None, :]) @ V.T
 
     Kinv = jax.vmap(inverse)(rhos)
     return D, E, c, P, As, ws, Kinv, rhos
