@@ -198,7 +198,7 @@ class ILMPC(eqx.Module):
         Bd: (n_x, n_d) measured-disturbance input matrix (default: ``model.Bd``); pd:
             disturbance horizon p_d of (2.61)–(2.62); future disturbances are held at d_k(t).
         qp_settings: ``jl.qp.QPSettings`` for the constrained QP (default
-            ``QPSettings(admm_eps=1e-3, polish_after=30)``).
+            ``QPSettings(admm_eps=1e-3, polish_after=30, refine_iter=3)``).
         Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
     Shapes: n_x here is the incremental state size n̄_x + n_u.
@@ -348,8 +348,9 @@ class ILMPC(eqx.Module):
             from .qp import QPSettings
 
             # warm-started (shifted) per-step QPs: polish early (ADMM to 1e-3 or 30
-            # iterations), measured 2x faster on ch4-example1 than QPSettings()'s 1e-4 / 300
-            qp_settings = QPSettings(admm_eps=1e-3, polish_after=30)
+            # iterations), measured 2x faster on ch4-example1 than QPSettings()'s 1e-4 / 300;
+            # 3 refinement steps per polish solve (−18 % time, inputs within 1e-11)
+            qp_settings = QPSettings(admm_eps=1e-3, polish_after=30, refine_iter=3)
         f = jnp.asarray
         self.A, self.B, self.C, self.Bd = f(Aa), f(Ba), f(Ca), f(Bda)
         self.G0, self.F0, self.Gd0 = f(G0), f(F0), f(Gd0)
