@@ -4,17 +4,19 @@ For two configurations — ``ch2-case2`` (constrained MIMO, (2.68)-(2.71)) and
 ``ch4-example1`` (PTP ILMPC, (4.69)-(4.72) with output bounds) — this prints:
 
 * batch simulations per second (realisations × batches / wall time) of
-  ``jl.sweep(simulate)`` with 1, 64, 256 and 1024 realisations (one chunk, all
-  devices), and of the NumPy + OSQP reference (benchmarks/numpy_osqp_reference.py,
+  ``jl.sweep(simulate)`` with 1, 64, 256 and 1024 realisations (jl.sweep's
+  automatic chunks, all devices), and of the NumPy + OSQP reference (benchmarks/numpy_osqp_reference.py,
   same controller; its rate does not depend on the number of realisations, it
-  loops), median of repeats, with the ratio;
+  loops), median of repeats, with the ratio; also per CPU-second of the process
+  (robust to other processes sharing the cores);
 * compile time of the jitted sweep (first call minus a warm call), separately;
 * the cost of one tuning gradient (value_and_grad of the mean tracking loss over
-  8 realisations w.r.t. the weights) relative to one forward evaluation;
+  8 realisations w.r.t. the weights) relative to one forward evaluation, and with
+  tune's per-batch ``jax.checkpoint`` (time, XLA temp memory, gradient difference);
 * the maximum trajectory difference between jl.simulate and the reference.
 
-Usage: ``python benchmarks/sweep.py [--quick]``; the table is also written to
-``benchmarks/results_sweep.txt``.
+Usage: ``python benchmarks/sweep.py [--quick]``; the full table is also written to
+``benchmarks/results_sweep.txt`` (``--quick`` only prints, unless ``--out`` is given).
 """
 
 from __future__ import annotations
@@ -86,16 +88,19 @@ class _quiet_stdout:
         os.close(self.saved)
 
 
-def _median_time(fn, repeats: int) -> float:
-    ts = []
+def _median_time(fn, repeats: int, cpu: bool = False):
+    """Median wall time of ``repeats`` calls (and, with ``cpu``, the median process CPU
+    time: all threads, less sensitive than wall time to other processes on the cores)."""
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        cs.append(time.process_time() - c0)
+    return (statistics.median(ts), statistics.median(cs)) if cpu else statistics.median(ts)
 
 
-def bench(name, build, sizes, K, ref_real, repeats, lines):
+def bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=True):
     plant, ctrl, wname = build()
     key = jax.random.key(0)
 
@@ -110,24 +115,27 @@ def bench(name, build, sizes, K, ref_real, repeats, lines):
 
     # reference throughput (loops: rate independent of the number of realisations)
     keys = jax.random.split(jax.random.key(1), ref_real)
-    t_ref = []
+    t_ref, c_ref = [], []
     for _ in range(max(1, repeats // 2)):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         with _quiet_stdout():
             for k in keys:
                 ref.run(plant, K, k)
         t_ref.append(time.perf_counter() - t0)
+        c_ref.append(time.process_time() - c0)
     ref_rate = ref_real * K / statistics.median(t_ref)
+    ref_cpu_rate = ref_real * K / statistics.median(c_ref)
 
     fn = lambda k, p: jl.simulate(plant, ctrl, K, k).error_norm
     rows = []
     for n in sizes:
-        call = lambda n=n: jl.sweep(fn, jax.random.key(2), n, chunk_size=n, progress=False)
+        # jl.sweep's automatic chunks (memory budget; at most 256 realisations per CPU chunk)
+        call = lambda n=n: jl.sweep(fn, jax.random.key(2), n, progress=False)
         t0 = time.perf_counter()
         call()
         first = time.perf_counter() - t0
-        warm = _median_time(call, repeats if n < 256 else 1)
-        rows.append((n, n * K / warm, first - warm))
+        warm, cpu = _median_time(call, repeats if n < 256 else 1, cpu=True)
+        rows.append((n, n * K / warm, n * K / cpu, first - warm))
 
     # tuning gradient vs forward (8 realisations)
     loss = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
@@ -143,26 +151,45 @@ def bench(name, build, sizes, K, ref_real, repeats, lines):
     cg = time.perf_counter() - t0
     tf = _median_time(lambda: f(w0, key), repeats)
     tg = _median_time(lambda: g(w0, key), repeats)
+    remat_line = None
+    if full_grad:  # tune's memory-bounded loss: jax.checkpoint per batch (simulate(remat=True))
+        loss_r = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
+                                     n_realisations=8, remat="batch")
+        cg_r = jax.jit(jax.value_and_grad(loss_r)).lower(w0, key).compile()
+        cg_0 = g.lower(w0, key).compile()
+        tr = _median_time(lambda: cg_r(w0, key), repeats)
+        vr, gr = cg_r(w0, key)
+        v0, g0 = g(w0, key)
+        remat_line = (f"  with remat='batch': value_and_grad {tr * 1e3:.1f} ms → ratio {tr / tf:.2f}; "
+                      f"XLA temp memory {cg_r.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB "
+                      f"vs {cg_0.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB without; "
+                      f"|Δgrad|/|grad| = {abs(float(gr) - float(g0)) / abs(float(g0)):.1e}")
 
     lines.append(f"\n## {name}: N = {ctrl.N}, K = {K} batches per realisation, n_z = {ctrl.n_z}, "
                  f"{ctrl.n_rows} constraint rows, blocks {ctrl.blocks}")
     lines.append(f"max |y_jl − y_ref| = {dy:.2e}, max |u_jl − u_ref| = {du:.2e} "
                  f"(relative to max |u| = {u_scale:.3g}: {du / u_scale:.1e}; K = {K}, key 0)")
-    lines.append(f"NumPy + OSQP reference: {ref_rate:10.1f} batch sims/s "
-                 f"(median of {max(1, repeats // 2)} runs of {ref_real} realisations)")
-    lines.append("| realisations | jl.sweep batch sims/s | × reference | compile (s) |")
-    lines.append("|---:|---:|---:|---:|")
-    for n, rate, comp in rows:
-        lines.append(f"| {n} | {rate:,.1f} | {rate / ref_rate:,.1f} | {comp:.1f} |")
+    lines.append(f"NumPy + OSQP reference: {ref_rate:10.1f} batch sims/s, {ref_cpu_rate:.1f} per "
+                 f"CPU-second (median of {max(1, repeats // 2)} runs of {ref_real} realisations)")
+    lines.append("| realisations | jl.sweep batch sims/s | × reference | sims per CPU-s | "
+                 "× reference (CPU) | compile (s) |")
+    lines.append("|---:|---:|---:|---:|---:|---:|")
+    for n, rate, crate, comp in rows:
+        lines.append(f"| {n} | {rate:,.1f} | {rate / ref_rate:,.1f} | {crate:,.1f} | "
+                     f"{crate / ref_cpu_rate:,.1f} | {comp:.1f} |")
     lines.append(f"tuning gradient ({wname}, 8 realisations): value_and_grad {tg * 1e3:.1f} ms vs "
                  f"forward {tf * 1e3:.1f} ms → ratio {tg / tf:.2f}; compile {cg:.1f} s vs {cf:.1f} s")
+    if remat_line:
+        lines.append(remat_line)
     return {"dy": dy, "du": du, "ref_rate": ref_rate, "rows": rows, "grad_ratio": tg / tf}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="sizes 1, 64; fewer batches and repeats")
-    ap.add_argument("--out", default=str(Path(__file__).with_name("results_sweep.txt")))
+    ap.add_argument("--quick", action="store_true",
+                    help="sizes 1, 64; K = 2, fewer repeats, no remat gradient (a few minutes)")
+    ap.add_argument("--out", default=None,
+                    help="results file (default benchmarks/results_sweep.txt; none with --quick)")
     ap.add_argument("--only", nargs="+", choices=["ch2-case2", "ch4-example1"])
     ap.add_argument("--sizes", nargs="+", type=int, help="realisation counts (default 1 64 256 1024)")
     ap.add_argument("--append", action="store_true", help="append to --out instead of replacing it")
@@ -178,14 +205,20 @@ def main(argv=None):
              f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
              f"jax {jax.__version__} on {dev[0].platform} × {len(dev)} ({dev[0].device_kind})",
              "batch sims/s = realisations × batches / wall time (median of warm calls; one warm "
-             "call from 256 realisations on); compile = first call − warm call"]
+             "call from 256 realisations on); per CPU-s: / process CPU time (all threads); "
+             "jl.sweep's automatic chunks (≤ 256 realisations per CPU chunk); "
+             "compile = first call − warm call"]
     cases = {"ch2-case2": ch2_case2, "ch4-example1": ch4_example1}
-    prev = Path(args.out).read_text() if args.append and Path(args.out).exists() else ""
+    if args.out is None and not args.quick:
+        args.out = str(Path(__file__).with_name("results_sweep.txt"))
+    prev = (Path(args.out).read_text() if args.out and args.append and Path(args.out).exists()
+            else "")
     for name, build in cases.items():
         if args.only and name not in args.only:
             continue
-        bench(name, build, sizes, K, ref_real, repeats, lines)
-        Path(args.out).write_text(prev + "\n".join(lines) + "\n")  # partial results survive
+        bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=not args.quick)
+        if args.out:
+            Path(args.out).write_text(prev + "\n".join(lines) + "\n")  # partial results survive
     print("\n".join(lines))
 
 
