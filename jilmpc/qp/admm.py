@@ -1,7 +1,7 @@
 """Dense OSQP-style ADMM with Ruiz scaling and a fixed ladder of cached factorisations.
 
-Step-size strategy: :func:`prepare_admm` inverts P̄ + σI + ρ_k ĀᵀĀ (symmetric
-eigendecomposition; the explicit inverse makes each x-update one matrix–vector product)
+Step-size strategy: :func:`prepare_admm` inverts P̄ + σI + ρ_k ĀᵀĀ (Gauss–Jordan,
+:func:`spd_inverse`; the explicit inverse makes each x-update one matrix–vector product)
 for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
 ``rho_ratio``). Every ``check_every`` iterations ADMM picks the rung nearest to OSQP's
 estimate ρ·sqrt((‖r_p‖/scale_p)/(‖r_d‖/scale_d)); nothing is refactorised at solve
@@ -63,6 +63,23 @@ def _ruiz(H, A, iters):
     return D, E, c, P, As
 
 
+def spd_inverse(M):
+    """Inverse of an SPD (n, n) matrix by Gauss–Jordan sweeps (no pivoting needed).
+
+    Plain JAX (n rank-1 updates): vmaps into batched elementwise work, and avoids the
+    matrix-right-hand-side triangular solve of cho_solve(L, I), which took 15-100 ms at
+    n = 50 on the shared 2-core CPU. Error ~ eps·cond(M).
+    """
+    def sweep(k, B):
+        p = B[k, k]
+        row, col = B[k, :], B[:, k]
+        B = B - jnp.outer(col, row) / p
+        B = B.at[k, :].set(row / p).at[:, k].set(col / p)
+        return B.at[k, k].set(-1.0 / p)
+
+    return -lax.fori_loop(0, M.shape[0], sweep, M)
+
+
 def prepare_admm(H, A, soft, settings):
     """Scale, then factorise the ADMM matrix for every rung of the ρ ladder."""
     n = H.shape[0]
@@ -75,14 +92,7 @@ def prepare_admm(H, A, soft, settings):
     rhos = settings.rho * settings.rho_ratio ** ks
     AtA = As.T @ As
     eye = jnp.eye(n, dtype=H.dtype)
-    def inverse(r):
-        # symmetric eigendecomposition, not cho_solve(L, I): the matrix-right-hand-side
-        # triangular solve took 15-100 ms at n = 50 on the shared CPU (vs ~1 ms here)
-        lam, V = jnp.linalg.eigh(P + settings.sigma * eye + r * AtA)
-        lam = jnp.maximum(lam, settings.sigma)
-        return (V / lam[None, :]) @ V.T
-
-    Kinv = jax.vmap(inverse)(rhos)
+    Kinv = jax.vmap(lambda r: spd_inverse(P + settings.sigma * eye + r * AtA))(rhos)
     return D, E, c, P, As, ws, Kinv, rhos
 
 
