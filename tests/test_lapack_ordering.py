@@ -42,14 +42,19 @@ def _check(fn, *args):
 
 
 def test_vmapped_closed_loop_orders_its_lapack_calls():
-    keys = jax.random.split(jax.random.key(0), 4)
-    for points in (False, True):
-        plant, ctrl = _case(points)
-        _check(jax.vmap(lambda k, p=plant, c=ctrl: jl.simulate(p, c, 2, k).error_norm), keys)
     # a sweep over a weight re-designs the controller inside vmap (batched factorisations)
+    # and runs the Monte-Carlo loop in the same program: the widest case of the ILMPC
+    keys = jax.random.split(jax.random.key(0), 4)
     plant, ctrl = _case()
     _check(jax.vmap(lambda w, k: jl.simulate(plant, jl.with_weights(ctrl, W=w), 2, k).error_norm),
            jnp.linspace(0.05, 0.2, 4), keys)
+
+
+def test_vmapped_ptp_loop_with_ilo_orders_its_lapack_calls():
+    plant, ctrl = _case(points=True)
+    keys = jax.random.split(jax.random.key(0), 4)
+    _check(jax.vmap(lambda w, k: jl.simulate(plant, jl.with_weights(ctrl, R=w), 2, k).error_norm),
+           jnp.linspace(1e-4, 1e-3, 4), keys)
 
 
 def test_vmapped_qp_orders_its_lapack_calls():
