@@ -10,9 +10,9 @@ K [u; v] = [x̄; ȳ_S]:
 b̄ going to ``hi`` on rows at their upper bound and to ``lo`` at their lower bound.
 A soft row (weight w_i, penalty ½w_i·dist², outside its interval) enters F through
 −y_i/w_i, so  w̄_i = −v_i·y_i/w_i²  (zero on hard rows and inside the interval).
-The solve is a dense LU of the masked (n+m) system, slightly regularised and
-refined, so degenerate points (dependent active rows, y_i = 0 at a bound) give
-finite one-sided derivatives.
+The solve uses the Schur complement of the masked, slightly regularised (quasi-definite)
+system with two Cholesky factorisations, refined against the exact K, so degenerate points
+(dependent active rows, y_i = 0 at a bound) give finite one-sided derivatives.
 """
 
 from __future__ import annotations
@@ -32,6 +32,12 @@ def _fwd(H, A, soft, f, lo, hi, x, y):
 
 
 def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
+    """Solve K [u; v] = [x̄; ȳ_S] with K = [[H, A_Sᵀ], [A_S, −E_S]] (inactive rows: v = 0).
+
+    K is quasi-definite once regularised (H + σI ≻ 0, E_S + δI ≻ 0), so it is solved by the
+    Schur complement S = A_S (H + σI)⁻¹ A_Sᵀ + E_S + δI with two Cholesky factorisations
+    (n and m) instead of an LU of the (n + m) system, then refined against the exact K.
+    """
     n = H.shape[0]
     act = y != 0
     e = jnp.where(jnp.isfinite(soft), 1.0 / jnp.where(jnp.isfinite(soft), soft, 1.0), 0.0)
@@ -40,22 +46,24 @@ def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
     sig = 1e-13 * hs
     dlt = 1e-13 * as2 / hs
     Am = A * act[:, None]
+    d_exact = jnp.where(act, e, 1.0)
+    Lh = jnp.linalg.cholesky(H + sig * jnp.eye(n, dtype=H.dtype))
+    W = jax.scipy.linalg.solve_triangular(Lh, Am.T, lower=True)          # L_h W = A_Sᵀ
+    Ls = jnp.linalg.cholesky(W.T @ W + jnp.diag(jnp.where(act, e + dlt, 1.0)))
 
-    def build(reg):
-        top = jnp.concatenate([H + reg * sig * jnp.eye(n, dtype=H.dtype), Am.T], axis=1)
-        diag = jnp.where(act, -(e + reg * dlt), -1.0)
-        bot = jnp.concatenate([Am, jnp.diag(diag)], axis=1)
-        return jnp.concatenate([top, bot], axis=0)
+    def solve(r1, r2):
+        t = jax.scipy.linalg.cho_solve((Lh, True), r1)
+        v = jax.scipy.linalg.cho_solve((Ls, True), Am @ t - r2)
+        return jax.scipy.linalg.cho_solve((Lh, True), r1 - Am.T @ v), v
 
-    K = build(0.0)
-    Kr = build(1.0)
-    rhs = jnp.concatenate([xbar, jnp.where(act, ybar, 0.0)])
-    lu = jax.scipy.linalg.lu_factor(Kr)
-    z = jax.scipy.linalg.lu_solve(lu, rhs)
+    r1, r2 = xbar, jnp.where(act, ybar, 0.0)
+    u, v = solve(r1, r2)
     for _ in range(n_refine):
-        z = z + jax.scipy.linalg.lu_solve(lu, rhs - K @ z)
-    z = jnp.where(jnp.isfinite(z), z, 0.0)
-    return z[:n], jnp.where(act, z[n:], 0.0), act
+        du, dv = solve(r1 - H @ u - Am.T @ v, r2 - Am @ u + d_exact * v)
+        u, v = u + du, v + dv
+    u = jnp.where(jnp.isfinite(u), u, 0.0)
+    v = jnp.where(jnp.isfinite(v), v, 0.0)
+    return u, jnp.where(act, v, 0.0), act
 
 
 def _bwd(res, ct):
