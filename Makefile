@@ -7,7 +7,7 @@ STAMP_RUN  := $(VENV)/.stamp-run
 STAMP_TEST := $(VENV)/.stamp-test
 STAMP_BENCH := $(VENV)/.stamp-bench
 
-.PHONY: demo test test-slow bench lint clean
+.PHONY: demo test bench lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -28,13 +28,9 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: everything but the checks marked slow.
+# CI's suite: every test, including a quick run of every experiment (~7 min on 2 cores).
 test: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --durations=15 -m "not slow"
-
-# The slow checks (the tuning experiment smoke run): a few minutes more.
-test-slow: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --durations=15 -m slow
+	$(PY) -m pytest -n 2 --durations=15
 
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py

@@ -171,7 +171,6 @@ def test_per_batch_remat_same_gradient_less_memory():
         simulate(plant, ctrl, 2, key, remat="batch")
 
 
-@pytest.mark.slow
 def test_experiment_tune_ch2_case1_quick(tmp_path):
     from experiments import run_experiment
 
