@@ -133,6 +133,26 @@ def norms_figure(summary, floor, title, *, extra=None):
     return fig
 
 
+def monte_carlo_thesis_values(fig: str) -> tuple:
+    """The report rows of the three Monte-Carlo claims of Ch. 5, read from ``fig``'s curves."""
+    return (
+        ThesisValue("approach 1 final ‖e‖ / floor", f"≈ 1 ({fig})", "batch.final_over_floor"),
+        ThesisValue("approach 2 final ‖e‖ / floor", f"≈ 1 ({fig})", "time.final_over_floor"),
+        ThesisValue("deterministic final ‖e‖ / floor", f"> 1 ({fig})", "deterministic.final_over_floor"),
+        ThesisValue("approach 1 final ‖e‖, std over realisations", "—", "batch.final_std",
+                    "mean over the last `tail` batches, per realisation; its mean is final_mean"),
+        ThesisValue("approach 2 final ‖e‖, std over realisations", "—", "time.final_std"),
+        ThesisValue("deterministic final ‖e‖, std over realisations", "—", "deterministic.final_std"),
+        ThesisValue("approach 1: first batch within 10 % of the floor", "later than approach 2",
+                    "batch.batches_to_floor_10pct", "mean over realisations stays ≤ 1.1 × floor from then"),
+        ThesisValue("approach 2: first batch within 10 % of the floor", f"earlier ({fig})",
+                    "time.batches_to_floor_10pct"),
+        ThesisValue("both Kalman approaches within 10 % of the floor", "True", "claims.kalman_within_10pct"),
+        ThesisValue("approach 2 faster than approach 1", "True", "claims.time_faster_than_batch"),
+        ThesisValue("deterministic above both", "True", "claims.deterministic_above_both"),
+    )
+
+
 @register(
     "ch5-example1",
     description="Ch. 5 Example 1: deterministic, batch-domain and time-domain Kalman ILC for random "
@@ -153,20 +173,7 @@ def norms_figure(summary, floor, title, *, extra=None):
     thesis=(
         ThesisValue("noise floor ‖y‖ of (5.60)", "27.49", "noise_floor",
                     "(5.60) as printed; the thesis and the full run use N = 500, --quick a shorter N"),
-        ThesisValue("approach 1 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "batch.final_over_floor"),
-        ThesisValue("approach 2 final ‖e‖ / floor", "≈ 1 (Fig. 5.7)", "time.final_over_floor"),
-        ThesisValue("deterministic final ‖e‖ / floor", "> 1 (Fig. 5.7)", "deterministic.final_over_floor"),
-        ThesisValue("approach 1 final ‖e‖, std over realisations", "—", "batch.final_std",
-                    "mean over the last `tail` batches, per realisation; its mean is final_mean"),
-        ThesisValue("approach 2 final ‖e‖, std over realisations", "—", "time.final_std"),
-        ThesisValue("deterministic final ‖e‖, std over realisations", "—", "deterministic.final_std"),
-        ThesisValue("approach 1: first batch within 10 % of the floor", "later than approach 2",
-                    "batch.batches_to_floor_10pct", "mean over realisations stays ≤ 1.1 × floor from then"),
-        ThesisValue("approach 2: first batch within 10 % of the floor", "earlier (Fig. 5.7)",
-                    "time.batches_to_floor_10pct"),
-        ThesisValue("both Kalman approaches within 10 % of the floor", "True", "claims.kalman_within_10pct"),
-        ThesisValue("approach 2 faster than approach 1", "True", "claims.time_faster_than_batch"),
-        ThesisValue("deterministic above both", "True", "claims.deterministic_above_both"),
+        *monte_carlo_thesis_values("Fig. 5.7"),
     ),
     assumptions=(
         "Identification data: the thesis's Fig. 5.4 (good tracking from batch 2 after a unit-step "

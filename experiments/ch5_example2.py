@@ -25,6 +25,7 @@ from jilmpc.systems import c2d
 
 from .ch5_example1 import (
     LABELS,
+    monte_carlo_thesis_values,
     norms_figure,
     run_monte_carlo,
     shared_gains,
@@ -89,20 +90,7 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
           "tail": "final error = mean over the last `tail` batches"},
     thesis=(
         ThesisValue("noise floor ‖y‖ of (5.60)", "7.57", "noise_floor", "Van Loan discretisation"),
-        ThesisValue("approach 1 final ‖e‖ / floor", "≈ 1 (Fig. 5.12)", "batch.final_over_floor"),
-        ThesisValue("approach 2 final ‖e‖ / floor", "≈ 1 (Fig. 5.12)", "time.final_over_floor"),
-        ThesisValue("deterministic final ‖e‖ / floor", "> 1 (Fig. 5.12)", "deterministic.final_over_floor"),
-        ThesisValue("approach 1 final ‖e‖, std over realisations", "—", "batch.final_std",
-                    "mean over the last `tail` batches, per realisation; its mean is final_mean"),
-        ThesisValue("approach 2 final ‖e‖, std over realisations", "—", "time.final_std"),
-        ThesisValue("deterministic final ‖e‖, std over realisations", "—", "deterministic.final_std"),
-        ThesisValue("approach 1: first batch within 10 % of the floor", "later than approach 2",
-                    "batch.batches_to_floor_10pct", "mean over realisations stays ≤ 1.1 × floor from then"),
-        ThesisValue("approach 2: first batch within 10 % of the floor", "earlier (Fig. 5.12)",
-                    "time.batches_to_floor_10pct"),
-        ThesisValue("both Kalman approaches within 10 % of the floor", "True", "claims.kalman_within_10pct"),
-        ThesisValue("approach 2 faster than approach 1", "True", "claims.time_faster_than_batch"),
-        ThesisValue("deterministic above both", "True", "claims.deterministic_above_both"),
+        *monte_carlo_thesis_values("Fig. 5.12"),
     ),
     assumptions=(
         "The thesis draws the three reference types only in figures: we use a cosine heat-up from 0 "
