@@ -566,13 +566,12 @@ class ILMPCRunner(eqx.Module):
         c = self.ctrl
         tm = jnp.maximum(t - 1, 0)
         first = t == 0
-        ddu = bs.du1 - bs.du2                      # Δδu_k(t−1)
-        ddist = bs.d[tm] - mem.d[tm]               # Δd_k(t−1)
-        pred = c.A @ bs.dx + c.B @ ddu + c.Bd @ ddist
-        pred = jnp.where(first, jnp.zeros_like(pred), pred)
-        dx = pred + c.K @ (y - mem.y[t] - c.C @ pred)
         if c.observer == "kalman":
-            return dx, bs.xh
+            ddu = bs.du1 - bs.du2                      # Δδu_k(t−1)
+            ddist = bs.d[tm] - mem.d[tm]               # Δd_k(t−1)
+            pred = c.A @ bs.dx + c.B @ ddu + c.Bd @ ddist
+            pred = jnp.where(first, jnp.zeros_like(pred), pred)
+            return pred + c.K @ (y - mem.y[t] - c.C @ pred), bs.xh
         du_prev = bs.u_last - jnp.where(t >= 2, bs.u[jnp.maximum(t - 2, 0)], 0.0)  # δu_k(t−1)
         xp = c.A @ bs.xh[tm] + c.B @ du_prev + c.Bd @ bs.d[tm]
         xp = jnp.where(first, jnp.zeros_like(xp), xp)
