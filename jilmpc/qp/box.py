@@ -91,7 +91,7 @@ def box_solve(pp, f, lo, hi, x0, y0):
     ce = max(1, min(s.check_every, s.max_iter))   # iterations per check
     n_blocks = max(1, -(-s.max_iter // ce))
 
-    first = max(1, -(-s.polish_after // ce))
+    first = max(0, -(-s.polish_after // ce))   # 0: polish the warm start first
 
     def cond(st):
         return (~st[4]) & (st[3] < jnp.where(st[6] == 0, min(first, n_blocks), n_blocks))
