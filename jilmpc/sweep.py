@@ -33,7 +33,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import math
 import os
 import re
 import weakref
@@ -55,7 +54,8 @@ _MAX_AUTO_CHUNK = 4096
 # is fastest at 64-256 lanes and slower beyond (cache; ch2-case2 measured 490 batch sims
 # per CPU-second at 256 lanes, 340 at 1024 in one chunk, 460 at 1024 in chunks of 256).
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
-# (fn, key impl, params structure and shapes, device count) -> bytes per item
+# fn -> {(key impl, has params, devices): {(chunk items, params structure, shapes): bytes}}:
+# the compiled chunk's memory (arguments + outputs + temporaries) per chunk size
 _PER_ITEM: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 # fn -> {(key impl, has params, devices): jitted vmapped runner}: a repeated sweep of the
 # same fn reuses its compiled chunk function (XLA's cache is keyed by the jitted callable).
@@ -133,33 +133,48 @@ def config_hash(fn: Callable, keys, params, n: int, chunk_size: int, extra: Any 
     return h.hexdigest()
 
 
-def _auto_chunk(batched, key_data, params, idx_n, devices, total: int, budget: int,
-                per_item_cache: dict) -> int:
-    """Chunk size from XLA's memory analysis of the compiled chunk function on ``n_dev``
-    items (arguments + outputs + temporaries, all charged to the items: an upper bound,
-    as the controller design is shared), capped per device on CPU."""
+def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, budget: int,
+                cache: dict) -> int:
+    """Chunk size from XLA's memory analysis (arguments + outputs + temporaries) of the
+    compiled chunk function itself.
+
+    First the largest chunk wanted (all items, capped per device on CPU) is compiled; if it
+    fits ``budget`` it is used, and its executable is the one the sweep then runs (no extra
+    compile). Otherwise a second compile on ``n_dev`` items gives a linear model
+    (fixed + per-item bytes) and the model's chunk is shrunk until its compiled program fits.
+    Memory per chunk size is cached per function.
+    """
     n_dev = len(devices)
-    probe = np.arange(min(n_dev, total)) % idx_n
-    kd = jnp.asarray(key_data[probe])
-    pp = None if params is None else jax.tree.map(lambda a: jnp.asarray(a)[np.zeros_like(probe)],
-                                                  params)
-    sig = (len(probe), str(jax.tree.structure(pp)),
-           tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(pp)))
-    if sig not in per_item_cache:
-        out = jax.eval_shape(batched, kd, pp)
-        out_bytes = sum(math.prod(s.shape) * s.dtype.itemsize for s in jax.tree.leaves(out))
-        try:
-            mem = jax.jit(batched).lower(kd, pp).compile().memory_analysis()
-            used = (mem.temp_size_in_bytes + mem.output_size_in_bytes
-                    + mem.argument_size_in_bytes)
-        except Exception:  # pragma: no cover - memory analysis unavailable on this backend
-            used = 4.0 * out_bytes
-        per_item_cache[sig] = max(float(used), float(out_bytes), 1.0) / len(probe)
-    per_item = per_item_cache[sig]
+
+    def used(size):
+        probe = np.arange(size) % idx_n
+        pp = None if params is None else jax.tree.map(
+            lambda a: _put(a[np.zeros_like(probe)], shard), params)
+        sig = (size, str(jax.tree.structure(pp)),
+               tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(pp)))
+        if sig not in cache:
+            try:
+                mem = run_chunk.lower(_put(key_data[probe], shard), pp).compile().memory_analysis()
+                cache[sig] = float(mem.temp_size_in_bytes + mem.output_size_in_bytes
+                                   + mem.argument_size_in_bytes)
+            except Exception:  # pragma: no cover - memory analysis unavailable on this backend
+                cache[sig] = 0.0
+        return cache[sig]
+
+    def round_dev(c):
+        return max(n_dev, -(-int(c) // n_dev) * n_dev)
+
     cap = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * n_dev
-    chunk = int(budget // per_item)
-    chunk = max(n_dev, min(chunk, total, cap, _MAX_AUTO_CHUNK))
-    return -(-chunk // n_dev) * n_dev
+    target = round_dev(min(total, cap, _MAX_AUTO_CHUNK))
+    big = used(target)
+    if big <= budget or target == n_dev:
+        return target
+    small = used(n_dev)
+    slope = max((big - small) / (target - n_dev), 1.0)
+    chunk = round_dev(min(target - n_dev, n_dev + (budget - small) // slope))
+    while chunk > n_dev and used(chunk) > budget:
+        chunk = round_dev(chunk * 3 // 4 // n_dev * n_dev)
+    return chunk
 
 
 def _put(arr: np.ndarray, sharding) -> jax.Array:
@@ -286,8 +301,8 @@ def sweep(
             per_item_cache = _PER_ITEM.setdefault(fn, {}).setdefault(cache_key, {})
         except TypeError:
             per_item_cache = {}
-        chunk = _auto_chunk(batched, key_data, params, n, devices, total, memory_budget,
-                            per_item_cache)
+        chunk = _auto_chunk(run_chunk, key_data, params, n, devices, shard, total,
+                            memory_budget, per_item_cache)
     else:
         chunk = int(chunk_size)
         if chunk < 1:
