@@ -198,7 +198,7 @@ class ILMPC(eqx.Module):
         Bd: (n_x, n_d) measured-disturbance input matrix (default: ``model.Bd``); pd:
             disturbance horizon p_d of (2.61)–(2.62); future disturbances are held at d_k(t).
         qp_settings: ``jl.qp.QPSettings`` for the constrained QP (default
-            ``QPSettings(admm_eps=1e-3, polish_after=30, refine_iter=3)`` with output
+            ``QPSettings(admm_eps=1e-3, polish_after=30, refine_iter=1)`` with output
             rows; ``polish_after=0`` (polish the shifted warm start first) without).
         Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
@@ -350,13 +350,14 @@ class ILMPC(eqx.Module):
 
             # warm-started (shifted) per-step QPs: polish early (ADMM to 1e-3 or 30
             # iterations), measured 2x faster on ch4-example1 than QPSettings()'s 1e-4 / 300;
-            # 3 refinement steps per polish solve (−18 % time, inputs within 1e-11).
+            # 1 refinement step per polish solve (the polish's 1e-12 KKT test still decides;
+            # against 3 steps: ch2-case2 −13 %, ch4-example1 −5 % time, inputs within 7e-11).
             # Input rows only (u, δu, Δu): the shifted guess's active set is the answer's,
             # so the warm start is polished before any ADMM (ch2-case2: 76 800 of 76 800
             # QPs, 1.9x faster); with output rows it is wrong in ~20 % of steps
             # (ch4-example1) and each miss costs a tighter ADMM round, so ADMM goes first.
             qp_settings = QPSettings(admm_eps=1e-3, polish_after=30 if "y" in blocks else 0,
-                                     refine_iter=3)
+                                     refine_iter=1)
         f = jnp.asarray
         self.A, self.B, self.C, self.Bd = f(Aa), f(Ba), f(Ca), f(Bda)
         self.G0, self.F0, self.Gd0 = f(G0), f(F0), f(Gd0)
