@@ -116,7 +116,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=True):
     # reference throughput (loops: rate independent of the number of realisations)
     keys = jax.random.split(jax.random.key(1), ref_real)
     t_ref, c_ref = [], []
-    for _ in range(max(1, repeats // 2)):
+    for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()
         with _quiet_stdout():
             for k in keys:
@@ -134,7 +134,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=True):
         t0 = time.perf_counter()
         call()
         first = time.perf_counter() - t0
-        warm, cpu = _median_time(call, repeats if n < 256 else 1, cpu=True)
+        warm, cpu = _median_time(call, repeats if n <= 256 else 1, cpu=True)
         rows.append((n, n * K / warm, n * K / cpu, first - warm))
 
     # tuning gradient vs forward (8 realisations)
@@ -170,7 +170,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=True):
     lines.append(f"max |y_jl − y_ref| = {dy:.2e}, max |u_jl − u_ref| = {du:.2e} "
                  f"(relative to max |u| = {u_scale:.3g}: {du / u_scale:.1e}; K = {K}, key 0)")
     lines.append(f"NumPy + OSQP reference: {ref_rate:10.1f} batch sims/s, {ref_cpu_rate:.1f} per "
-                 f"CPU-second (median of {max(1, repeats // 2)} runs of {ref_real} realisations)")
+                 f"CPU-second (median of {repeats} runs of {ref_real} realisations)")
     lines.append("| realisations | jl.sweep batch sims/s | × reference | sims per CPU-s | "
                  "× reference (CPU) | compile (s) |")
     lines.append("|---:|---:|---:|---:|---:|---:|")
@@ -205,7 +205,7 @@ def main(argv=None):
              f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
              f"jax {jax.__version__} on {dev[0].platform} × {len(dev)} ({dev[0].device_kind})",
              "batch sims/s = realisations × batches / wall time (median of warm calls; one warm "
-             "call from 256 realisations on); per CPU-s: / process CPU time (all threads); "
+             "call at 1024 realisations); per CPU-s: / process CPU time (all threads); "
              "jl.sweep's automatic chunks (≤ 256 realisations per CPU chunk); "
              "compile = first call − warm call"]
     cases = {"ch2-case2": ch2_case2, "ch4-example1": ch4_example1}
