@@ -5,11 +5,13 @@ Step-size strategy: :func:`prepare_admm` inverts P̄ + σI + ρ_k ĀᵀĀ (Gauss
 for a fixed ladder ρ_k = ρ·r^k, k = −K//2..K//2 (``QPSettings.rho``, ``n_rho``,
 ``rho_ratio``). Every ``check_every`` iterations ADMM picks the rung nearest to OSQP's
 estimate ρ·sqrt((‖r_p‖/scale_p)/(‖r_d‖/scale_d)); nothing is refactorised at solve
-time, so one :func:`prepare` serves every right-hand side. Rows past a shrinking
+time, so one :func:`prepare` serves every right-hand side. The first block runs on the
+middle rung, known when tracing (one product per iteration); later blocks, whose rung is
+per problem under vmap, multiply by every rung and select. Rows past a shrinking
 horizon (lo = −inf, hi = +inf) need no special ρ: their multiplier stays 0.
-After ADMM reaches a moderate tolerance, :func:`jilmpc.qp.kkt.polish` solves the
-active set's KKT system exactly; if that fails ADMM continues with a tighter
-tolerance (``polish_rounds`` rounds).
+After ADMM reaches a moderate tolerance (or at once from the warm start, with
+``polish_after=0``), :func:`jilmpc.qp.kkt.polish` solves the active set's KKT system
+exactly; if that fails ADMM continues with a tighter tolerance (``polish_rounds`` rounds).
 
 Iteration (scaled problem, reduced KKT form of OSQP):
     x̃ = (P̄ + σI + ρĀᵀĀ)⁻¹(σx − q̄ + Āᵀ(ρz − y)),  z̃ = Āx̃,

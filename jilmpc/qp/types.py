@@ -27,6 +27,8 @@ class QPSettings(eqx.Module):
         polish_rounds: ADMM → polish rounds before giving up on polish.
         polish_after: the first round stops ADMM after this many iterations (or at
             admm_eps) and polishes; if that fails, the interior-point fallback runs.
+            0 polishes the warm start (x0, y0) before any ADMM (for warm-started
+            sequences whose active set rarely changes).
         rho: base ADMM step size in the Ruiz-scaled problem.
         n_rho, rho_ratio: the fixed ladder ρ·rho_ratio^k, k = −(n_rho//2)..n_rho//2,
             each inverted once in :func:`prepare`; ADMM switches rung by OSQP's rule.
