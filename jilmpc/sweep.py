@@ -56,7 +56,7 @@ _MAX_AUTO_CHUNK = 4096
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
 # fn -> {(key impl, has params, devices): {(chunk items, params structure, shapes): bytes}}:
 # the compiled chunk's memory (arguments + outputs + temporaries) per chunk size
-_PER_ITEM: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_CHUNK_MEMORY: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 # fn -> {(key impl, has params, devices): jitted vmapped runner}: a repeated sweep of the
 # same fn reuses its compiled chunk function (XLA's cache is keyed by the jitted callable).
 _RUNNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -298,11 +298,11 @@ def sweep(
 
     if chunk_size is None:
         try:
-            per_item_cache = _PER_ITEM.setdefault(fn, {}).setdefault(cache_key, {})
+            mem_cache = _CHUNK_MEMORY.setdefault(fn, {}).setdefault(cache_key, {})
         except TypeError:
-            per_item_cache = {}
+            mem_cache = {}
         chunk = _auto_chunk(run_chunk, key_data, params, n, devices, shard, total,
-                            memory_budget, per_item_cache)
+                            memory_budget, mem_cache)
     else:
         chunk = int(chunk_size)
         if chunk < 1:
