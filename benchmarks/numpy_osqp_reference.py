@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 
 def _design_numpy(ctrl):
-    from jilmpc.ilmpc import _design
+    from jilmpc.controllers import _design
 
     H, mats, gains, Acon, soft = eqx.filter_jit(_design)(ctrl)
     to = lambda t: jax.tree.map(np.asarray, t)

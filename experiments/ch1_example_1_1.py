@@ -31,7 +31,7 @@ import numpy as np
 
 from experiments.registry import ThesisValue, register
 from jilmpc import analysis, plotting
-from jilmpc.ilc import general_law, run_lifted
+from jilmpc.controllers import general_law, run_lifted
 from jilmpc.lifted import cumulative_matrix, lifted
 from jilmpc.systems import StateSpace
 

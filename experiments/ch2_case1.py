@@ -22,8 +22,8 @@ import numpy as np
 
 from experiments.registry import register
 from jilmpc import plotting
+from jilmpc.controllers import ILMPC, AbstractController, AbstractRunner, StepInfo
 from jilmpc.estimation import Noise
-from jilmpc.ilmpc import ILMPC, StepInfo
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
@@ -31,7 +31,7 @@ from jilmpc.systems import tf2ss
 DT = 0.25
 
 
-class QILC(eqx.Module):
+class QILC(AbstractController, AbstractRunner):
     """Open-loop Q-ILC (1.15) u_k = u_{k−1} + L e_{k−1}, L = (GᵀQG + R)⁻¹GᵀQ, as a
     controller of :mod:`jilmpc.simulate`'s protocol (its own runner; no in-batch feedback)."""
 
@@ -41,6 +41,10 @@ class QILC(eqx.Module):
     N: int = eqx.field(static=True)
     n_u: int = eqx.field(static=True)
     n_y: int = eqx.field(static=True)
+    n_d: int = eqx.field(static=True, default=0)
+
+    def target(self, mem):
+        return self.reference, self.mask
 
     @classmethod
     def design(cls, model, reference, Q=1.0, R=0.0):

@@ -16,8 +16,8 @@ import numpy as np
 from experiments.ch2_case1 import QILC
 from experiments.registry import register
 from jilmpc import plotting
+from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
-from jilmpc.ilmpc import ILMPC
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss

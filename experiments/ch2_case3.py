@@ -19,8 +19,8 @@ from experiments.ch2_case1 import QILC
 from experiments.ch3_example import reference
 from experiments.registry import ThesisValue, register
 from jilmpc import plotting
+from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
-from jilmpc.ilmpc import ILMPC
 from jilmpc.plants import BatchReactor, Disturbance, from_batch, identify_second_order
 from jilmpc.simulate import simulate
 

@@ -18,9 +18,8 @@ import numpy as np
 
 from experiments.registry import register
 from jilmpc import analysis, plotting
+from jilmpc.controllers import ILMPC, run_open_loop
 from jilmpc.estimation import Noise
-from jilmpc.ilc import run_open_loop
-from jilmpc.ilmpc import ILMPC
 from jilmpc.plants import BatchReactor, Disturbance, reactor_model_thesis
 from jilmpc.simulate import simulate
 

@@ -15,7 +15,7 @@ import numpy as np
 
 import jilmpc as jl
 from jilmpc import plotting
-from jilmpc.ilc import ptp_ilc, simulate_ilc
+from jilmpc.controllers import ptp_ilc, simulate_ilc
 
 from ._ch4_common import (
     POINTS,

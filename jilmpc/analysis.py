@@ -323,7 +323,7 @@ def ptp_points(points, n_y: int, N: int):
 
 def _lifted_weight(W, n_u: int, N: int, name: str) -> np.ndarray:
     """Per-step weight (scalar, (n_u,), (n_u, n_u)) → kron(I_N, W); or a full (N n_u)² matrix."""
-    from ._checks import as_weight
+    from ._misc import as_weight
 
     arr = np.asarray(W, dtype=np.float64)
     if arr.ndim == 2 and arr.shape == (N * n_u, N * n_u) and N > 1:
@@ -409,7 +409,7 @@ def ptp_converged_error(plant, model, points, *, N: int, Q=1.0, S=0.0, R=0.0, x0
         >>> ptp_converged_error(sys, sys, [[(5, 1.0), (10, 0.0)]], N=10)   # S = R = 0
         Array([0., 0.], dtype=float64)
     """
-    from ._checks import as_matrix, as_weight
+    from ._misc import as_matrix, as_weight
     from .lifted import lifted
 
     if plant.n_u != model.n_u or plant.n_y != model.n_y:
@@ -441,7 +441,7 @@ def output_covariance(A, C, Gamma, Qw, Rv, N: int) -> jax.Array:
     Qw (n_w, n_w) state noise, Rv (q, q) measurement noise (scalars/vectors accepted).
     Returns (N, q, q).
     """
-    from ._checks import as_matrix, as_positive_int, as_weight
+    from ._misc import as_matrix, as_positive_int, as_weight
 
     A = as_matrix(A, "A")
     C = as_matrix(C, "C")

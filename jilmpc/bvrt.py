@@ -32,7 +32,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jax import lax
 
-from ._checks import as_matrix, as_positive_int, as_weight
+from ._misc import as_matrix, as_positive_int, as_weight
 
 __all__ = [
     "ILIState", "ili_init", "ili_update", "ili_markov", "RLSState", "rls_init", "rls_update",

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from ._checks import as_matrix, as_weight
+from ._misc import as_matrix, as_weight, concrete
 from .systems import StateSpace, incremental
 
 __all__ = [
@@ -43,22 +43,9 @@ __all__ = [
 # --- helpers --------------------------------------------------------------------
 
 
-def _concrete(*xs):
-    """NumPy copies of ``xs`` if every one is concrete, else ``None`` (inside a trace)."""
-    out = []
-    for x in xs:
-        if isinstance(x, jax.core.Tracer):
-            return None
-        try:
-            out.append(np.asarray(x, dtype=np.float64))
-        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-            return None
-    return out
-
-
 def _weight(value, n: int, name: str, *, definite: bool = False) -> jax.Array:
     """Scalar / (n,) / (n, n) covariance → (n, n) matrix; validated (as_weight) when concrete."""
-    conc = _concrete(value)
+    conc = concrete(value)
     if conc is not None:
         return jnp.asarray(as_weight(conc[0], n, name, definite=definite))
     arr = jnp.asarray(value)
@@ -75,7 +62,7 @@ def _weight(value, n: int, name: str, *, definite: bool = False) -> jax.Array:
 
 def _check_size_free(value, name: str) -> None:
     """Size-independent PSD check of a scalar / vector / matrix covariance (concrete only)."""
-    conc = _concrete(value)
+    conc = concrete(value)
     if conc is None:
         return
     arr = conc[0]
@@ -87,14 +74,6 @@ def _check_size_free(value, name: str) -> None:
     if arr.ndim == 1 and np.any(arr < 0):
         raise ValueError(f"{name} as a vector is a diagonal of variances: entries must be ≥ 0")
     as_weight(arr, n, name)
-
-
-def _sqrt_psd(M: jax.Array) -> jax.Array:
-    """A factor S with S Sᵀ = M for a symmetric PSD M (eigen-decomposition; PSD allowed)."""
-    if M.shape[0] == 0:
-        return M
-    w, V = jnp.linalg.eigh(0.5 * (M + M.T))
-    return V * jnp.sqrt(jnp.clip(w, 0.0))[None, :]
 
 
 # --- noise covariances ---------------------------------------------------------------
@@ -293,7 +272,7 @@ def dare(A, B, Q, R, *, check: bool = True, _names=("A", "B", "Q"), _hint: str =
     Example:
         >>> X = dare(jnp.array([[1.1]]), jnp.array([[1.0]]), jnp.array([[1.0]]), jnp.array([[1.0]]))
     """
-    conc = _concrete(A, B, Q, R) if check else None
+    conc = concrete(A, B, Q, R) if check else None
     if conc is not None:
         An, Bn, Qn, Rn = conc
         An = as_matrix(An, _names[0])
@@ -346,7 +325,7 @@ def kalman_gain(sys: StateSpace, W, Rn, Gamma=None):
     if Gamma is None:
         Gamma = jnp.eye(n_x)
     else:
-        gc = _concrete(Gamma)
+        gc = concrete(Gamma)
         if gc is not None:
             Gamma = jnp.asarray(as_matrix(gc[0], "Gamma"))
         Gamma = jnp.asarray(Gamma, dtype=float)
@@ -396,7 +375,7 @@ def incremental_kalman_gain(model: StateSpace, noise: Noise, Gamma_bar=None, *,
     if Gamma_bar is None:
         Gb = jnp.eye(n_x)
     else:
-        gc = _concrete(Gamma_bar)
+        gc = concrete(Gamma_bar)
         Gb = jnp.asarray(as_matrix(gc[0], "Gamma_bar")) if gc is not None else jnp.asarray(Gamma_bar)
         if Gb.ndim != 2 or Gb.shape[0] != n_x:
             raise ValueError(f"Gamma_bar must be (n_x={n_x}, n_w), got shape {Gb.shape}")
@@ -437,7 +416,7 @@ def _check_gain_shapes(A, B, C, K, Bd):
         Bd = Bd[:, None]
     if Bd.shape[0] != n_x:
         raise ValueError(f"Bd must have n_x = {n_x} rows, got {Bd.shape}")
-    conc = _concrete(A, B, C, K, Bd)
+    conc = concrete(A, B, C, K, Bd)
     if conc is not None and not all(np.all(np.isfinite(v)) for v in conc):
         raise ValueError("KalmanFilter/ILO matrices contain NaN or inf")
     return A, B, C, K, Bd
@@ -549,7 +528,7 @@ class ILO(eqx.Module):
         A, B, C, K, Bd = _check_gain_shapes(A, B, C, K, Bd)
         n_x, n_y = A.shape[0], C.shape[0]
         if L is None:
-            cc = _concrete(C)
+            cc = concrete(C)
             if cc is not None:
                 CCt = cc[0] @ cc[0].T
                 if np.linalg.matrix_rank(CCt) < n_y:
@@ -561,7 +540,7 @@ class ILO(eqx.Module):
                 L = L[:, None]
             if L.shape != (n_x, n_y):
                 raise ValueError(f"L must be (n_x, n_y) = ({n_x}, {n_y}), got {L.shape}")
-        conc = _concrete(C, L)
+        conc = concrete(C, L)
         if conc is not None:
             rho = float(np.max(np.abs(np.linalg.eigvals(np.eye(n_y) - conc[0] @ conc[1]))))
             if not rho < 1.0:

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_positive_int
+from ._misc import as_positive_int
 from .systems import StateSpace, markov_parameters
 
 __all__ = [

@@ -1,8 +1,8 @@
 """Matplotlib figures in the thesis's style: outputs/inputs per batch, error norms.
 
 All functions take NumPy-convertible arrays and return the figure; ``save``
-writes PNG (and SVG on request) and closes it. Uses the non-interactive Agg
-backend unless a backend is already chosen.
+writes PNG (and SVG on request) and closes it. The backend is matplotlib's own choice
+(Agg where there is no display); importing this module changes nothing.
 """
 
 from __future__ import annotations
@@ -10,15 +10,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
-
-if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
-    try:
-        matplotlib.use("Agg")
-    except Exception:  # pragma: no cover - a notebook backend is fine too
-        pass
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def batch_lines(

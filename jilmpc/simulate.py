@@ -1,27 +1,8 @@
-"""Closed-loop batch simulation: ``lax.scan`` over time inside ``lax.scan`` over batches.
+"""The one closed loop: ``lax.scan`` over time inside ``lax.scan`` over batches.
 
-Controller protocol (any ``eqx.Module``; ``jl.ILMPC`` implements it, and so can an
-open-loop ILC law):
-
-    runner = controller.prepare()
-        Offline design, traced inside :func:`simulate` so gradients with respect to the
-        controller's array fields flow; computed once per call and shared by every batch
-        (and, under ``vmap`` over keys, by every realisation). The runner has
-    runner.reference (N, n_y), runner.mask (N, n_y)
-        reference r(1..N) and the 0/1 mask of the points where the error counts (all ones
-        for full-trajectory tracking; the reference points (4.6) for PTP control).
-    runner.init(y0, d0) -> mem
-        Memory before batch 1 from batch 0, the zero-input batch (u_0 ≡ 0) run on the
-        plant: y0 (N+1, n_y) measured outputs, d0 (N+1, n_d) measured disturbances.
-    runner.begin(mem) -> bs
-        In-batch state at t = 0 of the next batch.
-    runner.step(mem, bs, t, y, d) -> (bs, u, info)
-        At time t (int32, 0..N−1): measure y_k(t) (n_y,) and d_k(t) (n_d,), return u_k(t)
-        (n_u,) and ``info`` with fields slack, status, iterations (scalars).
-    runner.end(mem, bs, y, d) -> mem
-        After the last input: y_k(N), d_k(N); memory for batch k+1.
-
-Plant protocol: see :mod:`jilmpc.plants` (reset/output/measured_disturbance/step).
+Any :class:`~jilmpc.plants.AbstractPlant` under any
+:class:`~jilmpc.controllers.AbstractController` (protocols in those modules), checked
+once in Python before tracing.
 """
 
 from __future__ import annotations
@@ -30,6 +11,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+from ._misc import as_positive_int
+from .controllers.base import AbstractController
+from .plants.base import AbstractPlant, open_loop
 
 __all__ = ["Record", "simulate", "run_batch"]
 
@@ -42,7 +27,8 @@ class Record(eqx.Module):
     e (K, N, n_y) e_k(t) = r(t) − y_k(t) for t = 1..N (zero off the reference points for
     PTP control); slack (K, N) max output-bound violation of the QP's prediction;
     status (K, N) QP status (0 solved); iterations (K, N); error_norm (K,) ‖e_k‖₂;
-    error_max (K,) max|e_k| (both over the reference points).
+    error_max (K,) max|e_k| (both over the reference points); reference (K, N, n_y) r_k(1..N)
+    of each batch (constant unless the controller's reference varies by batch, Ch. 5).
     """
 
     y: jax.Array
@@ -55,23 +41,24 @@ class Record(eqx.Module):
     iterations: jax.Array
     error_norm: jax.Array
     error_max: jax.Array
+    reference: jax.Array
 
 
-def _check(plant, controller, n_batches):
-    for name in ("reset", "output", "measured_disturbance", "step", "N", "n_u", "n_y"):
-        if not hasattr(plant, name):
-            raise TypeError(f"plant lacks {name!r}: it must implement the plant protocol (jilmpc.plants)")
-    if not hasattr(controller, "prepare"):
-        raise TypeError("controller must implement the controller protocol (prepare() -> runner)")
-    if isinstance(n_batches, bool) or not isinstance(n_batches, int) or n_batches < 1:
-        raise ValueError(f"n_batches must be a positive int, got {n_batches!r}")
+def _check(plant, controller, n_batches) -> int:
+    if not isinstance(plant, AbstractPlant):
+        raise TypeError(f"plant must subclass jilmpc.plants.AbstractPlant, got {type(plant).__name__}")
+    if not isinstance(controller, AbstractController):
+        raise TypeError("controller must subclass jilmpc.controllers.AbstractController, got "
+                        f"{type(controller).__name__}")
+    n_batches = as_positive_int(n_batches, "n_batches")
     for name in ("N", "n_u", "n_y"):
-        cv = getattr(controller, name, None)
-        if cv is not None and cv != getattr(plant, name):
-            raise ValueError(f"plant.{name} = {getattr(plant, name)} but controller.{name} = {cv}")
-    cd = getattr(controller, "n_d", None)
-    if cd and cd != getattr(plant, "n_d", 0):
-        raise ValueError(f"controller expects {cd} measured disturbances, plant has {getattr(plant, 'n_d', 0)}")
+        if getattr(controller, name) != getattr(plant, name):
+            raise ValueError(f"plant.{name} = {getattr(plant, name)} but controller.{name} = "
+                             f"{getattr(controller, name)}")
+    if controller.n_d and controller.n_d != plant.n_d:
+        raise ValueError(f"controller expects {controller.n_d} measured disturbances, plant has "
+                         f"{plant.n_d}")
+    return n_batches
 
 
 def run_batch(plant, runner, mem, key, k):
@@ -97,46 +84,29 @@ def run_batch(plant, runner, mem, key, k):
     return mem, (yt, ym, u, sl, st, it)
 
 
-def _zero_batch(plant, key):
-    """Batch 0: the plant under u ≡ 0 → measured outputs (N+1, n_y), disturbances (N+1, n_d)."""
-    N = plant.N
-    state = plant.reset(key, jnp.int32(0))
-    u0 = jnp.zeros(plant.n_u)
-
-    def body(state, t):
-        y_meas, _ = plant.output(state, t)
-        d = plant.measured_disturbance(state, t)
-        return plant.step(state, u0, t), (y_meas, d)
-
-    state, (ym, d) = lax.scan(body, state, jnp.arange(N, dtype=jnp.int32))
-    ymN, _ = plant.output(state, jnp.int32(N))
-    dN = plant.measured_disturbance(state, jnp.int32(N))
-    return (jnp.concatenate([ym, ymN[None]], axis=0),
-            jnp.concatenate([jnp.reshape(d, (N, plant.n_d)), jnp.reshape(dN, (1, plant.n_d))], axis=0))
-
-
 @eqx.filter_jit
 def _simulate(plant, controller, n_batches, key, remat):
     runner = controller.prepare()
     keys = jax.random.split(key, n_batches + 1)
-    y0, d0 = _zero_batch(plant, keys[0])
+    y0, _, d0 = open_loop(plant, jnp.zeros((plant.N, plant.n_u)), keys[0], jnp.int32(0))
     mem = runner.init(y0, d0)
 
     def batch(mem, kk):
         k, key_k = kk
-        return run_batch(plant, runner, mem, key_k, k)
+        ref, mask = runner.target(mem)
+        mem, out = run_batch(plant, runner, mem, key_k, k)
+        return mem, (*out, ref, mask)
 
     if remat:  # reverse mode keeps only the memory between batches, recomputes each batch
         batch = jax.checkpoint(batch)
 
-    _, (yt, ym, u, sl, st, it) = lax.scan(
+    _, (yt, ym, u, sl, st, it, ref, mask) = lax.scan(
         batch, mem, (jnp.arange(1, n_batches + 1, dtype=jnp.int32), keys[1:]))
-    mask = jnp.asarray(runner.mask)
-    e = mask[None] * (jnp.asarray(runner.reference)[None] - yt[:, 1:])
+    e = mask * (ref - yt[:, 1:])
     du = jnp.diff(jnp.concatenate([jnp.zeros_like(u[:, :1]), u], axis=1), axis=1)
     flat = e.reshape(n_batches, -1)
     return Record(y=yt, y_meas=ym, u=u, du=du, e=e, slack=sl, status=st, iterations=it,
-                  error_norm=jnp.linalg.norm(flat, axis=1), error_max=jnp.max(jnp.abs(flat), axis=1))
+                  error_norm=jnp.linalg.norm(flat, axis=1), error_max=jnp.max(jnp.abs(flat), axis=1), reference=ref)
 
 
 def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> Record:
@@ -148,8 +118,8 @@ def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> 
     over ``key`` for Monte-Carlo runs.
 
     Args:
-        plant: a plant (protocol in :mod:`jilmpc.plants`).
-        controller: a controller with ``prepare()`` (protocol in this module's docstring).
+        plant: an :class:`~jilmpc.plants.AbstractPlant`.
+        controller: an :class:`~jilmpc.controllers.AbstractController`.
         n_batches: K, static.
         key: ``jax.random`` key; batch k uses the (k+1)-th of ``split(key, K + 1)``.
         remat: ``jax.checkpoint`` the body of the scan over batches: reverse-mode
@@ -166,7 +136,7 @@ def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> 
         >>> rec.error_norm.shape
         (20,)
     """
-    _check(plant, controller, n_batches)
+    n_batches = _check(plant, controller, n_batches)
     if not isinstance(remat, bool):
         raise TypeError(f"remat must be True or False, got {remat!r}")
-    return _simulate(plant, controller, int(n_batches), key, remat)
+    return _simulate(plant, controller, n_batches, key, remat)

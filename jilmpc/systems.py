@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from ._checks import as_matrix
+from ._misc import as_matrix
 
 __all__ = [
     "StateSpace",

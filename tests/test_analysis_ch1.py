@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from jilmpc import analysis
-from jilmpc.ilc import general_law, run_lifted
+from jilmpc.controllers import general_law, run_lifted
 from jilmpc.lifted import lifted
 from jilmpc.systems import StateSpace
 

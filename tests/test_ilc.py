@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jilmpc import analysis
-from jilmpc.ilc import (
+from jilmpc.controllers import (
     amann_law,
     arimoto_law,
     general_law,

@@ -20,12 +20,12 @@ import scipy.sparse as sp
 
 import jilmpc as jl
 import jilmpc.estimation
-from jilmpc.ilmpc import ILMPC, ILMPCBatch, ILMPCMemory
+from jilmpc.controllers import ILMPC, ILMPCBatch, ILMPCMemory
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
 
-class TPlant(eqx.Module):
+class TPlant(jl.AbstractPlant):
     """Noise-free linear test plant x(t+1) = A x + B u, y = C x, x(0) = 0."""
 
     A: jax.Array

@@ -14,7 +14,7 @@ import pytest
 
 import jilmpc as jl
 from jilmpc.analysis import ptp_converged_error, ptp_points
-from jilmpc.ilc import ptp_ilc
+from jilmpc.controllers import ptp_ilc
 from jilmpc.lifted import difference_matrix, extraction_matrix, lifted
 from jilmpc.systems import StateSpace, incremental
 
@@ -275,7 +275,8 @@ def test_ilo_output_estimation_error_vanishes():
     """ILO (4.31)-(4.33): y^e_k(t) = y_k(t) − C x̂_k(t|t) → 0 at every t, including the
     first samples where the plain time-wise filter (4.30) leaves an error (plant–model
     mismatch, x̂(0|−1) = 0)."""
-    from jilmpc.simulate import _zero_batch, run_batch
+    from jilmpc.plants import open_loop
+    from jilmpc.simulate import run_batch
 
     N = 12
     plant, model = _random_pair(1, 4, 2, 2)
@@ -284,7 +285,7 @@ def test_ilo_output_estimation_error_vanishes():
                     noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01), observer="ilo")
     pl = jl.LinearPlant(plant, N)
     runner = ctrl.prepare()
-    y0, d0 = _zero_batch(pl, jax.random.key(0))
+    y0, _, d0 = open_loop(pl, jnp.zeros((pl.N, pl.n_u)), jax.random.key(0), 0)
     mem = runner.init(y0, d0)
     step = jax.jit(lambda m, k: run_batch(pl, runner, m, jax.random.key(1), k)[0])
     A, B, C, K = (np.asarray(a) for a in (ctrl.A, ctrl.B, ctrl.C, ctrl.K))
@@ -329,7 +330,8 @@ def test_ilo_example1_default_L():
     Without the ±20 input bound (4.71) (the gain path, ~4× faster).
     """
     from experiments._ch4_common import POINTS, siso
-    from jilmpc.simulate import _zero_batch, run_batch
+    from jilmpc.plants import open_loop
+    from jilmpc.simulate import run_batch
     from jilmpc.systems import polymul, tf2ss
 
     N, n_batches = 100, 12
@@ -343,7 +345,8 @@ def test_ilo_example1_default_L():
     assert _lifted_ilo_norm(ilo, N) < 0.05                      # measured 0.013
 
     runner = ilo.prepare()
-    mem = runner.init(*_zero_batch(pl, jax.random.key(0)))
+    y0, _, d0 = open_loop(pl, jnp.zeros((pl.N, pl.n_u)), jax.random.key(0), 0)
+    mem = runner.init(y0, d0)
     step = jax.jit(lambda m, k: run_batch(pl, runner, m, jax.random.key(1), k)[0])
     ys, ye, plain = [], [], []
     for k in range(1, n_batches + 1):

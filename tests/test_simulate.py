@@ -12,7 +12,7 @@ import jilmpc as jl
 TRACES = {"n": 0}
 
 
-class CountingPlant(eqx.Module):
+class CountingPlant(jl.AbstractPlant):
     """Noise-free x(t+1) = A x + B u + w(t), y = C x; counts how often reset is traced."""
 
     A: jax.Array

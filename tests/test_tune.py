@@ -9,8 +9,8 @@ import optax
 import pytest
 
 import jilmpc as jl
+from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
-from jilmpc.ilmpc import ILMPC
 from jilmpc.simulate import simulate
 from jilmpc.tune import (
     CHOLESKY,
@@ -71,7 +71,7 @@ def test_tune_rejects_nonpositive_init_and_uses_keys():
 # --- closed loop: small constrained ILMPC on a mismatched plant with noise ------------------
 
 
-class _TinyPlant(eqx.Module):
+class _TinyPlant(jl.AbstractPlant):
     """Linear plant x+ = A x + B u, y = C x + d + v (v ~ N(0, σ²) per sample and batch)."""
 
     A: jax.Array

@@ -1,11 +1,13 @@
 """Design-time validation shared by every module (raised in Python, before tracing).
 
 Errors name the argument and say how to fix it, in the manner of python-control's
-``_check_shape``. Nothing here is traced: call these on concrete values only.
+``_check_shape``. The validators run on concrete values only; ``concrete`` tells whether a value is.
 """
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -92,3 +94,24 @@ def as_positive_int(value, name: str, *, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be ≥ {minimum}, got {value}")
     return int(value)
+
+
+def concrete(*xs):
+    """NumPy copies of ``xs`` if every one is concrete, else ``None`` (inside a trace)."""
+    out = []
+    for x in xs:
+        if isinstance(x, jax.core.Tracer):
+            return None
+        try:
+            out.append(np.asarray(x, dtype=np.float64))
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            return None
+    return out
+
+
+def psd_sqrt(M: jax.Array) -> jax.Array:
+    """A factor S with S Sᵀ = M for a symmetric PSD M (eigen-decomposition; PSD allowed)."""
+    if M.shape[0] == 0:
+        return M
+    w, V = jnp.linalg.eigh(0.5 * (M + M.T))
+    return V * jnp.sqrt(jnp.clip(w, 0.0))[None, :]

@@ -22,9 +22,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ._checks import as_matrix, as_positive_int  # noqa: E402
-from .estimation import Noise, _concrete, _sqrt_psd  # noqa: E402
-from .systems import StateSpace, tf2ss  # noqa: E402
+from .._misc import as_matrix, as_positive_int, concrete, psd_sqrt  # noqa: E402  # noqa: E402
+from ..estimation import Noise  # noqa: E402
+from ..systems import StateSpace, tf2ss  # noqa: E402
+from .base import AbstractPlant, open_loop  # noqa: E402
 
 
 def from_batch(k: int) -> slice:
@@ -126,7 +127,7 @@ class Disturbance(eqx.Module):
         sig = jnp.asarray(signal, dtype=float)
         if sig.ndim > 1:
             raise ValueError(f"signal must be a scalar step size or a 1-D (N+1,) profile, got shape {sig.shape}")
-        conc = _concrete(sig)
+        conc = concrete(sig)
         if conc is not None and not np.all(np.isfinite(conc[0])):
             raise ValueError("signal contains NaN or inf")
         self.signal = sig
@@ -145,7 +146,7 @@ class Disturbance(eqx.Module):
             raise ValueError(f"channel must be 'output' or 'state', got {channel!r}")
         self.channel = channel
         self.direction = None if direction is None else jnp.asarray(
-            as_matrix(direction, "direction", ndim=1) if _concrete(direction) is not None else direction,
+            as_matrix(direction, "direction", ndim=1) if concrete(direction) is not None else direction,
             dtype=float)
         self.batches = _batch_rule(batches)
         self.measured = bool(measured)
@@ -230,7 +231,7 @@ def _noise_factors(noise, n_x, n_u, n_y):
     if not isinstance(noise, Noise):
         raise TypeError(f"noise must be a jilmpc.Noise or None, got {type(noise).__name__}")
     Qx, Qu, Rn = noise.resolve(n_x, n_u, n_y)
-    return True, _sqrt_psd(Qx), _sqrt_psd(Qu), _sqrt_psd(Rn)
+    return True, psd_sqrt(Qx), psd_sqrt(Qu), psd_sqrt(Rn)
 
 
 def _mix(rules, resp, k):
@@ -339,7 +340,7 @@ def _as_plant_system(sys, dt) -> StateSpace:
     raise TypeError("sys must be a jilmpc.StateSpace or a continuous transfer function (num, den, dt)")
 
 
-class LinearPlant(eqx.Module):
+class LinearPlant(AbstractPlant):
     """Linear batch plant with repetitive / non-repetitive disturbances and noise.
 
     ``x(t+1) = A x(t) + B (u(t) + w^u(t)) + w^x(t) + Σ state disturbances``,
@@ -388,7 +389,7 @@ class LinearPlant(eqx.Module):
             self.x0 = jnp.zeros(n_x)
         else:
             self.x0 = jnp.asarray(as_matrix(x0, "x0", shape=(n_x,), ndim=1)
-                                  if _concrete(x0) is not None else x0, dtype=float)
+                                  if concrete(x0) is not None else x0, dtype=float)
         self.exo = Exogenous(disturbances, noise, self.N, self.dt, n_x, n_u, n_y, sys.Bd)
 
     @property
@@ -440,21 +441,8 @@ class LinearPlant(eqx.Module):
         Returns:
             (y_meas, y_true), each (N+1, n_y), t = 0..N.
         """
-        return _open_loop(self, key, k, u)
-
-
-def _open_loop(plant, key, k, u):
-    """Open-loop batch of any protocol plant: (y_meas, y_true), each (N+1, n_y)."""
-    s0 = plant.reset(key, k)
-
-    def body(s, inp):
-        t, u_t = inp
-        ym, yt = plant.output(s, t)
-        return plant.step(s, u_t, t), (ym, yt)
-
-    sN, (ym, yt) = jax.lax.scan(body, s0, (jnp.arange(plant.N, dtype=jnp.int32), u))
-    ymN, ytN = plant.output(sN, jnp.asarray(plant.N, dtype=jnp.int32))
-    return jnp.concatenate([ym, ymN[None]]), jnp.concatenate([yt, ytN[None]])
+        ym, yt, _ = open_loop(self, u, key, k)
+        return ym, yt
 
 
 # --- batch reactor (2.72)-(2.73) and step-test identification ----------------
@@ -472,7 +460,7 @@ BatchReactorState = LinearPlantState
 :class:`LinearPlantState` (n_x = 2, n_u = n_y = 1)."""
 
 
-class BatchReactor(eqx.Module):
+class BatchReactor(AbstractPlant):
     """Jacketed batch reactor with a second-order exothermic reaction A → B, (2.72)-(2.73).
 
     ``dT/dt = −(UA/MC_p)(T − T_j) − (ΔHV/MC_p) k_0 e^{−E/(R T_K)} C_A²``,
@@ -528,15 +516,15 @@ class BatchReactor(eqx.Module):
         vals = {}
         for name, v in (("UA", UA), ("dHV", dHV), ("k0", k0), ("E_R", E_R), ("T0", T0), ("CA0", CA0),
                         ("u_offset", u_offset), ("y_offset", y_offset)):
-            c = _concrete(v)
+            c = concrete(v)
             if c is not None and (c[0].ndim != 0 or not np.isfinite(c[0])):
                 raise ValueError(f"{name} must be a finite scalar, got {v!r}")
             vals[name] = jnp.asarray(v, dtype=float)
         for name in ("UA", "k0", "E_R", "CA0"):
-            c = _concrete(vals[name])
+            c = concrete(vals[name])
             if c is not None and c[0] < 0:
                 raise ValueError(f"{name} must be ≥ 0, got {float(c[0])}")
-        c = _concrete(vals["T0"])
+        c = concrete(vals["T0"])
         if c is not None and c[0] <= -KELVIN:
             raise ValueError(f"T0 is in °C and must be above −273.15, got {float(c[0])}")
         self.UA, self.dHV, self.k0, self.E_R = vals["UA"], vals["dHV"], vals["k0"], vals["E_R"]
@@ -624,7 +612,8 @@ class BatchReactor(eqx.Module):
 
     def open_loop(self, key, k, u):
         """Run batch k open loop with u (N, 1): (y_meas, y_true), each (N+1, 1)."""
-        return _open_loop(self, key, k, u)
+        ym, yt, _ = open_loop(self, u, key, k)
+        return ym, yt
 
 
 @eqx.filter_jit
@@ -765,7 +754,7 @@ class SemiBatchState(_eqx.Module):
     noise: _jax.Array
 
 
-class SemiBatchReactor(_eqx.Module):
+class SemiBatchReactor(AbstractPlant):
     """Jacketed semi-batch reactor with series-parallel reactions A+B→C, B+C→D (4.78).
 
     States x = [T, C_A, C_B, C_C, V] (K, mol/L, mol/L, mol/L, L); inputs
@@ -817,7 +806,7 @@ class SemiBatchReactor(_eqx.Module):
 
     def __init__(self, *, N: int = 100, dt: float = 1.0, feed_start: float = 31.0, x0=None, Rn=0.0,
                  u_offset=None, y_offset=None, rtol: float = 1e-8, atol: float = 1e-8, **params):
-        from ._checks import as_matrix, as_positive_int, as_weight
+        from .._misc import as_matrix, as_positive_int, as_weight
 
         self.N = as_positive_int(N, "N")
         if not (float(dt) > 0.0):

@@ -57,11 +57,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._checks import as_bounds, as_matrix, as_positive_int, as_weight
-from .lifted import horizon_matrices
-from .systems import StateSpace
+from .._misc import as_bounds, as_matrix, as_positive_int, as_weight
+from ..lifted import horizon_matrices
+from ..systems import StateSpace
+from .base import AbstractController, AbstractRunner, StepInfo, no_info
 
-__all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "StepInfo", "reference_from_points"]
+__all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "reference_from_points"]
 
 
 # --------------------------------------------------------------------------- helpers
@@ -133,15 +134,6 @@ def _model_arrays(model):
 # --------------------------------------------------------------------------- runtime pytrees
 
 
-class StepInfo(eqx.Module):
-    """Per-step diagnostics: slack = max dist(ŷ, [y_min, y_max]) over the horizon,
-    QP status (qp.SOLVED = 0, …) and iterations (0 and 0 without a QP)."""
-
-    slack: jax.Array
-    status: jax.Array
-    iterations: jax.Array
-
-
 class ILMPCMemory(eqx.Module):
     """What batch k keeps from batch k−1: measured outputs y (N+1, n_y), inputs
     u (N, n_u), measured disturbances d (N+1, n_d), QP solutions qx (N, n_z) and
@@ -177,7 +169,7 @@ class ILMPCBatch(eqx.Module):
 # --------------------------------------------------------------------------- controller
 
 
-class ILMPC(eqx.Module):
+class ILMPC(AbstractController):
     """ILMPC / PTP ILMPC controller of Chapters 2–4 (one QP, see the module docstring).
 
     Args:
@@ -326,7 +318,7 @@ class ILMPC(eqx.Module):
         if (noise is None) == (K is None):
             raise ValueError("give exactly one of noise=jl.Noise(Qx, Qu, Rn) or K=(n_x+n_u, n_y) gain")
         if K is None:
-            from .estimation import incremental_kalman_gain
+            from ..estimation import incremental_kalman_gain
 
             Km = np.asarray(incremental_kalman_gain(model, noise, Gamma_bar), dtype=np.float64)
         else:
@@ -337,7 +329,7 @@ class ILMPC(eqx.Module):
         if rho >= 1.0:
             raise ValueError(f"K does not stabilise the filter: ρ(A − KCA) = {rho:.4g} ≥ 1")
         if observer == "ilo":  # validation and default L = Cᵀ(CCᵀ)⁻¹ from estimation.ILO
-            from .estimation import ILO
+            from ..estimation import ILO
 
             Lm = np.asarray(ILO(Aa, Ba, Ca, Km, L=None if L is None else as_matrix(L, "L"),
                                 Bd=Bda).L, dtype=np.float64)
@@ -346,7 +338,7 @@ class ILMPC(eqx.Module):
                 raise ValueError("L is the ILO gain: pass observer='ilo' to use it")
             Lm = np.zeros((nx, ny))
         if qp_settings is None and blocks:
-            from .qp import QPSettings
+            from ..qp import QPSettings
 
             # warm-started (shifted) per-step QPs: polish early (ADMM to 1e-3 or 30
             # iterations), measured 2x faster on ch4-example1 than QPSettings()'s 1e-4 / 300;
@@ -412,7 +404,7 @@ def _prepare(c: ILMPC) -> ILMPCRunner:
     H, mats, gains, Acon, soft = _design(c)
     prep = None
     if c.constrained:
-        from . import qp
+        from .. import qp
 
         settings = c.qp_settings
         if c.box:
@@ -502,7 +494,7 @@ def _window(a, t, length):
     return lax.dynamic_slice_in_dim(pad, t, length, axis=0).reshape(-1)
 
 
-class ILMPCRunner(eqx.Module):
+class ILMPCRunner(AbstractRunner):
     """Prepared ILMPC (offline design stacked along t) implementing the controller
     protocol of :mod:`jilmpc.simulate`: ``init``, ``begin``, ``step``, ``end``."""
 
@@ -512,13 +504,10 @@ class ILMPCRunner(eqx.Module):
     Acon: jax.Array
     prep: object
 
-    @property
-    def reference(self):
-        return self.ctrl.reference
-
-    @property
-    def mask(self):
-        return self.ctrl.mask
+    def target(self, mem):
+        """The fixed reference r(1..N) and mask (all ones, or the points of (4.6))."""
+        del mem
+        return self.ctrl.reference, self.ctrl.mask
 
     # ---- observer pieces
     def _ilo_pass(self, y, u, d, v):
@@ -607,10 +596,10 @@ class ILMPCRunner(eqx.Module):
         if not c.constrained:
             g = jax.tree.map(lambda a: a[t], self.gains)
             du = sum(g[k] @ vec[k] for k in vec)
-            info = StepInfo(jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+            info = no_info()
             qx, qy = bs.qx, bs.qy
         else:
-            from . import qp
+            from .. import qp
 
             M = jax.tree.map(lambda a: a[t], self.mats)
             f = sum(M[k] @ vec[k] for k in ("e", "x", "du", "um", "ul", "d"))

@@ -86,7 +86,7 @@ def _lifted_weight1(value, n: int, name: str, *, definite: bool = False):
     """Lifted weight (scalar, (n,) or (n, n)); PSD (PD if ``definite``) checked when concrete."""
     W = _gain(value, (n, n), name)
     if _is_concrete(W):
-        from ._checks import as_weight
+        from .._misc import as_weight
 
         as_weight(_np1.asarray(W), n, name, definite=definite)
     return W
@@ -195,7 +195,7 @@ def arimoto_law(Gamma, *, dt: float = 1.0, e0=None) -> ILCLaw:
 def pid_matrix(N: int, Phi=None, Gamma=None, Psi=None, *, n_u: int = 1, n_y: int = 1,
                dt: float = 1.0):
     """Lifted learning matrix T_e (N n_u, N n_y) of :func:`pid_law` (with e0 = 0)."""
-    from .lifted import cumulative_matrix, difference_matrix
+    from ..lifted import cumulative_matrix, difference_matrix
 
     shape = (n_u, n_y)
     for g in (Phi, Gamma, Psi):
@@ -487,7 +487,7 @@ class PTPILC(_eqx.Module):
             du = self.K_e @ e - self.K_u @ u
             status = _jnp.int32(0)
         else:
-            from . import qp as _qp
+            from .. import qp as _qp
 
             f = -(self.G[_np.asarray(self.rows)].T @ (self.Q @ e)) + self.S @ u
             IL = _jnp.kron(_jnp.eye(self.N) - _jnp.eye(self.N, k=-1), _jnp.eye(self.n_u))
@@ -525,9 +525,9 @@ def ptp_ilc(model, points, *, N: int, Q=1.0, S=0.0, P=0.0, u_bounds=None, du_bou
         >>> ilc = ptp_ilc(sys, [[(5, 1.0), (10, 0.0)]], N=10, P=1e-4)
         >>> s = ilc.init(); s = ilc.update(s, jnp.zeros((10, 1)))
     """
-    from ._checks import as_bounds, as_matrix, as_weight
-    from .analysis import _lifted_weight, ptp_points
-    from .lifted import lifted
+    from .._misc import as_bounds, as_matrix, as_weight
+    from ..analysis import _lifted_weight, ptp_points
+    from ..lifted import lifted
 
     n_u, n_y = model.n_u, model.n_y
     _, rows, r_tilde = ptp_points(points, n_y, N)
@@ -565,7 +565,7 @@ def ptp_ilc(model, points, *, N: int, Q=1.0, S=0.0, P=0.0, u_bounds=None, du_bou
     cat = (lambda xs, shape: _np.concatenate(xs) if xs else _np.zeros(shape))
     prep = None
     if constrained:  # H, A and the soft weights never change: scale and factorise once
-        from . import qp as _qp
+        from .. import qp as _qp
 
         Acat = _np.concatenate(A_rows)
         box = Acat.shape == (N * n_u, N * n_u) and _np.array_equal(Acat, _np.eye(N * n_u))
