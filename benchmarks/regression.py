@@ -37,7 +37,7 @@ def _skip(key: str) -> bool:
     return k in SKIP_KEYS or k.endswith("_s") or "time" in k or "elapsed" in k
 
 
-def snapshot(out: Path) -> None:
+def snapshot(out: Path, only=None) -> None:
     sys.path.insert(0, str(HERE))
     from sweep import ch2_case2, ch4_example1
 
@@ -49,6 +49,8 @@ def snapshot(out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     for name in sorted(REGISTRY):
+        if only and name not in only:
+            continue
         print(f"[regression] {name}", flush=True)
         run_experiment(name, out / "results", quick=True)
     arrays = {}
@@ -91,10 +93,11 @@ def _walk(a, b, path, rtol, bad, counts):
             bad.append((path, f"{a!r} vs {b!r}"))
 
 
-def compare(old: Path, new: Path, rtol: float, ttol: float) -> int:
+def compare(old: Path, new: Path, rtol: float, ttol: float, only=None) -> int:
     bad, counts = [], [0, 0]
     names = sorted({p.parent.name for p in (old / "results").glob("*/summary.json")}
                    | {p.parent.name for p in (new / "results").glob("*/summary.json")})
+    names = [n for n in names if not only or n in only]
     for name in names:
         fo, fn = old / "results" / name / "summary.json", new / "results" / name / "summary.json"
         if not fo.exists() or not fn.exists():
@@ -129,16 +132,18 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("snapshot")
     s.add_argument("out", type=Path)
+    s.add_argument("--only", nargs="+", help="experiment names (default: all)")
     c = sub.add_parser("compare")
     c.add_argument("old", type=Path)
     c.add_argument("new", type=Path)
     c.add_argument("--rtol", type=float, default=1e-9)
     c.add_argument("--ttol", type=float, default=1e-10)
+    c.add_argument("--only", nargs="+", help="experiment names (default: all)")
     args = ap.parse_args(argv)
     if args.cmd == "snapshot":
-        snapshot(args.out)
+        snapshot(args.out, args.only)
         return 0
-    return compare(args.old, args.new, args.rtol, args.ttol)
+    return compare(args.old, args.new, args.rtol, args.ttol, args.only)
 
 
 if __name__ == "__main__":
