@@ -42,6 +42,7 @@ from .controllers import (
 )
 from .estimation import ILO, KalmanFilter, Noise, dare, incremental_kalman_gain, kalman_gain
 from .lifted import (
+    block_toeplitz,
     cumulative_matrix,
     difference_matrix,
     disturbance_matrix,
@@ -49,6 +50,7 @@ from .lifted import (
     extraction_vector,
     first_block,
     horizon_matrices,
+    input_toeplitz,
     lifted,
     stacked_identity,
 )
@@ -77,6 +79,7 @@ from .systems import (
     is_controllable,
     is_observable,
     linearize,
+    markov,
     markov_parameters,
     minimal_realization,
     polymul,

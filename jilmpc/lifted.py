@@ -1,5 +1,6 @@
-"""Lifted (batch-wise) matrices: G, F (1.12)/(2.19), horizon-clipped G, F (2.29), G_d (2.61),
-the two different I_L of the thesis, I_a, I_m, and the point-to-point extraction
+"""Lifted (batch-wise) matrices: the block-Toeplitz builders (lower: G of Markov
+parameters; upper: the input data matrix U_k of (5.14)), G, F (1.12)/(2.19),
+horizon-clipped G, F (2.29), G_d (2.61), the two different I_L of the thesis, I_a, I_m, and the point-to-point extraction
 vector/matrix z, Z, Z^p(t+1) (4.3)–(4.8).
 
 Lifted vectors stack time-major: ``y = [y(1); y(2); …; y(N)]`` with each y(t) of
@@ -19,6 +20,8 @@ from ._misc import as_positive_int
 from .systems import StateSpace, markov_parameters
 
 __all__ = [
+    "block_toeplitz",
+    "input_toeplitz",
     "lifted",
     "horizon_matrices",
     "disturbance_matrix",
@@ -31,18 +34,60 @@ __all__ = [
 ]
 
 
-def _toeplitz(M: jax.Array, rows: int, cols: int) -> jax.Array:
-    """Block lower-triangular Toeplitz matrix with block (i, j) = M[i − j] (i ≥ j), else 0.
+def block_toeplitz(g, rows: int, cols: int | None = None) -> jax.Array:
+    """Lower block-Toeplitz matrix of Markov parameters, G of (1.12)/(2.29)/(5.3).
 
-    M: (≥ rows, a, b) → (rows·a, cols·b).
+    Block (i, j) = g[i − j] for i ≥ j, else 0; a g with fewer than ``rows`` entries is
+    zero-padded (block (i, j) = 0 for i − j ≥ len(g)).
+
+    Args:
+        g: (L, q, m) Markov parameters g[0], g[1], … (may be traced).
+        rows: block rows (static int ≥ 1); cols: block columns (static, default ``rows``).
+
+    Returns:
+        (rows·q, cols·m) array.
+
+    Example:
+        >>> block_toeplitz(jnp.array([[[1.0]], [[2.0]]]), 3)
+        Array([[1., 0., 0.],
+               [2., 1., 0.],
+               [0., 2., 1.]], dtype=float64)
     """
-    a, b = M.shape[1], M.shape[2]
+    rows = as_positive_int(rows, "rows")
+    cols = rows if cols is None else as_positive_int(cols, "cols")
+    g = jnp.asarray(g)
+    if g.ndim != 3:
+        raise ValueError(f"g must be (L, q, m) Markov parameters, got shape {g.shape}")
+    L, q, m = g.shape
+    if L < rows:
+        g = jnp.concatenate([g, jnp.zeros((rows - L, q, m), g.dtype)], axis=0)
     i = np.arange(rows)[:, None]
     j = np.arange(cols)[None, :]
     idx = np.clip(i - j, 0, None)
-    mask = jnp.asarray((i >= j).astype(np.float64))
-    blocks = M[idx] * mask[:, :, None, None]  # (rows, cols, a, b)
-    return blocks.transpose(0, 2, 1, 3).reshape(rows * a, cols * b)
+    blocks = jnp.where(jnp.asarray(i >= j)[:, :, None, None], g[idx], 0.0)  # (rows, cols, q, m)
+    return blocks.transpose(0, 2, 1, 3).reshape(rows * q, cols * m)
+
+
+def input_toeplitz(u, p: int) -> jax.Array:
+    """Upper block-Toeplitz data matrix U_k of (5.14) with p block rows (p = N: square).
+
+    u: (N, m) = u(0..N-1). Block row i, column j is u(j - i) for j ≥ i, else 0;
+    returns (m p, N), so that Y_k = g U_k with Y_k = [y(1) … y(N)] (q, N) and
+    g = [CB, CAB, …] (q, m p). With ū = [u; y] this is Ū_k of (5.47).
+
+    Example:
+        >>> input_toeplitz(jnp.array([[1.0], [2.0], [3.0]]), 2)
+        Array([[1., 2., 3.],
+               [0., 1., 2.]], dtype=float64)
+    """
+    p = as_positive_int(p, "p")
+    u = jnp.asarray(u)
+    if u.ndim != 2:
+        raise ValueError(f"u must be (N, m) inputs, one row per time, got shape {u.shape}")
+    N, m = u.shape
+    idx = jnp.arange(N)[None, :] - jnp.arange(p)[:, None]        # (p, N): j - i
+    blocks = jnp.where((idx >= 0)[:, :, None], u[jnp.clip(idx, 0, N - 1)], 0.0)  # (p, N, m)
+    return blocks.transpose(0, 2, 1).reshape(p * m, N)
 
 
 def _observability_stack(sys: StateSpace, p: int) -> jax.Array:
@@ -90,7 +135,7 @@ def horizon_matrices(sys: StateSpace, p: int, m: int):
     if m > p:
         raise ValueError(f"m (control horizon, {m}) must be ≤ p (prediction horizon, {p})")
     M = markov_parameters(sys, p)
-    return _toeplitz(M, p, m), _observability_stack(sys, p)
+    return block_toeplitz(M, p, m), _observability_stack(sys, p)
 
 
 def disturbance_matrix(sys: StateSpace, p: int, p_d: int, *, hold: bool = False) -> jax.Array:
@@ -113,7 +158,7 @@ def disturbance_matrix(sys: StateSpace, p: int, p_d: int, *, hold: bool = False)
     if sys.n_d == 0:
         return jnp.zeros((p * sys.n_y, 0))
     M = markov_parameters(sys, p, disturbance=True)
-    Gd = _toeplitz(M, p, p_d)
+    Gd = block_toeplitz(M, p, p_d)
     if hold:
         cum = jnp.cumsum(M, axis=0)  # cum[l] = Σ_{q≤l} C A^q Bd
         i = np.arange(p)

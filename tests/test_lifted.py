@@ -1,9 +1,11 @@
 """Tests for jilmpc.lifted against explicit loops and the thesis's Example 4.1."""
 
+import jax
 import numpy as np
 import pytest
 
 from jilmpc.lifted import (
+    block_toeplitz,
     cumulative_matrix,
     difference_matrix,
     disturbance_matrix,
@@ -11,6 +13,7 @@ from jilmpc.lifted import (
     extraction_vector,
     first_block,
     horizon_matrices,
+    input_toeplitz,
     lifted,
     stacked_identity,
 )
@@ -179,3 +182,41 @@ def test_extraction_validation_types_and_window():
         extraction_matrix([[2], [3]], 2, 5, t=5, p=1)
     with pytest.raises(ValueError, match="pad_rows"):
         extraction_matrix([[2], [3]], 2, 5, pad_rows=1)
+
+
+def test_block_toeplitz_explicit_loop_padding_and_cols():
+    rng = np.random.default_rng(11)
+    for L, rows, cols in ((6, 6, None), (3, 6, None), (8, 5, 3), (2, 4, 4)):
+        g = rng.normal(size=(L, 2, 3))
+        T = np.asarray(block_toeplitz(g, rows, cols))
+        c = rows if cols is None else cols
+        ref = np.zeros((rows * 2, c * 3))
+        for i in range(rows):
+            for j in range(c):
+                if i >= j and i - j < L:
+                    ref[2 * i : 2 * i + 2, 3 * j : 3 * j + 3] = g[i - j]
+        np.testing.assert_array_equal(T, ref)
+    gj = jax.jit(lambda g: block_toeplitz(g, 4))(g)
+    np.testing.assert_array_equal(gj, block_toeplitz(g, 4))
+    with pytest.raises(ValueError, match="g must be"):
+        block_toeplitz(np.ones((3, 2)), 3)
+
+
+def test_input_toeplitz_explicit_loop():
+    rng = np.random.default_rng(12)
+    N, m = 6, 2
+    u = rng.normal(size=(N, m))
+    for p in (N, 3):
+        U = np.asarray(input_toeplitz(u, p))
+        ref = np.zeros((m * p, N))
+        for i in range(p):
+            for j in range(N):
+                if j >= i:
+                    ref[m * i : m * i + m, j] = u[j - i]
+        np.testing.assert_array_equal(U, ref)
+    # Y_k = g U_k reproduces the convolution y(t) = Σ_i g_i u(t−1−i), t = 1..N
+    g = rng.normal(size=(N, 1, m))
+    grow = g.transpose(1, 0, 2).reshape(1, N * m)
+    y = grow @ np.asarray(input_toeplitz(u, N))
+    for t in range(1, N + 1):
+        assert abs(y[0, t - 1] - sum(g[i, 0] @ u[t - 1 - i] for i in range(t))) < 1e-12

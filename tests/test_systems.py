@@ -16,6 +16,7 @@ from jilmpc.systems import (
     is_controllable,
     is_observable,
     linearize,
+    markov,
     markov_parameters,
     minimal_realization,
     polymul,
@@ -340,6 +341,28 @@ def test_markov_parameters_explicit_powers():
     A, B, C = (np.asarray(X) for X in (sys.A, sys.B, sys.C))
     for i in range(6):
         np.testing.assert_allclose(M[i], C @ np.linalg.matrix_power(A, i) @ B, atol=1e-14)
+
+
+def test_markov_raw_arrays_explicit_loop_and_traced():
+    rng = np.random.default_rng(16)
+    A = 0.5 * rng.normal(size=(4, 4))
+    B = rng.normal(size=(4, 3))
+    C = rng.normal(size=(2, 4))
+    M = np.asarray(markov(A, B, C, 7))
+    assert M.shape == (7, 2, 3)
+    X = B.copy()
+    for i in range(7):
+        np.testing.assert_allclose(M[i], C @ X, atol=1e-13)
+        X = A @ X
+    # traceable in the matrices; markov_parameters is markov of (A, B or Bd, C)
+    Mj = jax.jit(lambda a, b, c: markov(a, b, c, 7))(A, B, C)
+    np.testing.assert_allclose(Mj, M, atol=1e-14)
+    sys = StateSpace(A, B, C, Bd=B[:, :1])
+    np.testing.assert_array_equal(markov_parameters(sys, 7), markov(sys.A, sys.B, sys.C, 7))
+    np.testing.assert_array_equal(markov_parameters(sys, 7, disturbance=True),
+                                  markov(sys.A, sys.Bd, sys.C, 7))
+    with pytest.raises(ValueError, match="n must be a positive int"):
+        markov(A, B, C, 0)
 
 
 def test_c2d_and_lifted_are_differentiable():
