@@ -11,7 +11,8 @@ DIR/trajectories.npz. Run it once on the commit before a change (e.g. from a
 ``git worktree`` with ``PYTHONPATH`` pointing at it) and once after; ``compare`` walks
 both summaries and lists every number that differs by more than the tolerance
 (relative, with an absolute floor of 1e-12 for values near zero), and exits 1 if any does.
-Timing fields (``elapsed_s``, anything named ``*time*``/``*_s``) and versions are skipped.
+Timing fields (``elapsed_s``, anything named ``*time*``/``*_s``), versions, figure paths
+and the ``figures`` switch are skipped.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-SKIP_KEYS = {"elapsed_s", "versions", "time_s", "seconds", "wall_s", "compile_s"}
+SKIP_KEYS = {"elapsed_s", "versions", "time_s", "seconds", "wall_s", "compile_s", "figures", "files"}
 
 
 def _skip(key: str) -> bool:
