@@ -10,6 +10,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .controllers.ilmpc import KalmanObserver
+from .lifted import parse_points
+
 # --- Chapter 1: lifted ILC error maps ---------------------------------------
 
 
@@ -183,7 +186,7 @@ def ilmpc_batch_map(ctrl, plant) -> np.ndarray:
     """
     if ctrl.constrained:
         raise ValueError("Φ (2.55) is for the unconstrained ILMPC: build the controller without bounds")
-    if ctrl.observer != "kalman":
+    if not isinstance(ctrl.observer, KalmanObserver):
         raise ValueError("Φ (2.55) is derived for the Kalman filter (2.34); observer must be 'kalman'")
     if np.any(np.asarray(ctrl.R)) or np.any(np.asarray(ctrl.S)):
         raise ValueError("with R or S nonzero the batch map depends on u_{k−1}, not only e_{k−1}: "
@@ -276,49 +279,9 @@ def converged_error_scalar(G, Gp, Q, R, r):
 
 
 def ptp_points(points, n_y: int, N: int):
-    """Split ``points=[[(t, value), …] per output]`` into ψ^i and r̃ (4.1)–(4.5).
-
-    Args:
-        points: one list per output of (time, value) pairs, 1 ≤ time ≤ N; a SISO
-            reference may be given as a flat list of pairs.
-        n_y, N: outputs and batch length.
-
-    Returns:
-        ``(times, rows, r_tilde)``: times[i] = sorted ψ^i (lists of ints, the
-        ``times`` of :func:`jilmpc.lifted.extraction_matrix`); rows = 0-based lifted
-        indices of the points in lifted (time-major) order, (n_pts,) int array;
-        r_tilde = the reference values in that order, (n_pts,) float64.
-
-    Example:
-        >>> ptp_points([[(2, 1.0), (4, 2.0)], [(2, 3.0)]], n_y=2, N=5)[1]
-        array([2, 3, 6])
-    """
-    if isinstance(points, (str, bytes)) or not hasattr(points, "__len__"):
-        raise TypeError("points must be a list with one list of (t, value) pairs per output")
-    points = list(points)
-    if n_y == 1 and points and np.ndim(points[0]) == 1:
-        points = [points]  # SISO: a flat list of (t, value) pairs
-    if len(points) != n_y:
-        raise ValueError(f"points must have one list of (t, value) pairs per output: expected "
-                         f"{n_y}, got {len(points)}")
-    times, entries = [], []
-    for i, pts in enumerate(points):
-        pairs = sorted((int(t), float(v)) for t, v in pts)
-        for t, v in pairs:
-            if not 1 <= t <= N:
-                raise ValueError(f"points[{i}] has time {t} outside 1..N = 1..{N}")
-            if not np.isfinite(v):
-                raise ValueError(f"points[{i}] has a non-finite value at t = {t}")
-        ts = [t for t, _ in pairs]
-        if len(set(ts)) != len(ts):
-            raise ValueError(f"points[{i}] lists a time twice; give each reference time once")
-        times.append(ts)
-        entries += [((t - 1) * n_y + i, v) for t, v in pairs]
-    if not entries:
-        raise ValueError("points holds no reference point; give at least one (t, value)")
-    entries.sort()
-    rows = np.array([r for r, _ in entries], dtype=int)
-    return times, rows, np.array([v for _, v in entries])
+    """``(times, rows, r_tilde)`` of :func:`jilmpc.lifted.parse_points` (4.1)–(4.5)."""
+    rp = parse_points(points, n_y, N)
+    return rp.times, rp.rows, rp.r_tilde
 
 
 def _lifted_weight(W, n_u: int, N: int, name: str) -> np.ndarray:
@@ -416,7 +379,8 @@ def ptp_converged_error(plant, model, points, *, N: int, Q=1.0, S=0.0, R=0.0, x0
         raise ValueError(f"plant and model must have the same inputs/outputs: plant "
                          f"({plant.n_u}, {plant.n_y}), model ({model.n_u}, {model.n_y})")
     n_u, n_y = model.n_u, model.n_y
-    _, rows, r_tilde = ptp_points(points, n_y, N)
+    rp = parse_points(points, n_y, N)
+    rows, r_tilde = rp.rows, rp.r_tilde
     Qm = as_weight(Q, rows.shape[0], "Q")
     Sm = _lifted_weight(S, n_u, N, "S")
     Rm = _lifted_weight(R, n_u, N, "R")

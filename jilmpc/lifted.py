@@ -11,6 +11,7 @@ returns jnp float64 arrays (with x64 enabled).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,8 @@ __all__ = [
     "difference_matrix",
     "stacked_identity",
     "first_block",
+    "ReferencePoints",
+    "parse_points",
     "extraction_vector",
     "extraction_matrix",
 ]
@@ -206,45 +209,138 @@ def first_block(m: int, n_u: int) -> jax.Array:
 # --- point-to-point extraction (Section 4.2.1) ----------------------------------
 
 
-def _check_times(times, n_y: int, N: int) -> list[list[int]]:
+class ReferencePoints(NamedTuple):
+    """Reference points of a point-to-point problem (4.1)–(4.6), as parsed by :func:`parse_points`.
+
+    Attributes:
+        times: ``times[i]`` = ψ^i, the increasing reference times (ints in 1..N) of output i.
+        values: ``values[i]`` = r̃^i, the reference values at ``times[i]``.
+        reference: (N, n_y) NumPy; row t−1 is time t, zeros off the points (4.2).
+        mask: (N, n_y) NumPy 0/1; z of (4.6) reshaped (``mask.reshape(-1)`` is z).
+        rows: (n_pts,) int NumPy; lifted row indices (t−1)·n_y + i of the points, in
+            lifted (time-major) order.
+        r_tilde: (n_pts,) NumPy; r̃ of (4.5), the values in the order of ``rows``.
+    """
+
+    times: tuple[tuple[int, ...], ...]
+    values: tuple[tuple[float, ...], ...]
+    reference: np.ndarray
+    mask: np.ndarray
+    rows: np.ndarray
+    r_tilde: np.ndarray
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_list(v) -> bool:
+    return isinstance(v, (Sequence, np.ndarray)) and not isinstance(v, (str, bytes))
+
+
+def _is_pair(v) -> bool:
+    return _is_list(v) and len(v) == 2 and np.ndim(v[0]) == 0
+
+
+def _parse(points, n_y: int, N: int, *, arg: str, pairs: bool) -> ReferencePoints:
+    """The one parser: entries ``(t, value)`` (``pairs``) or bare times ψ^i (values 0)."""
     n_y = as_positive_int(n_y, "n_y")
     N = as_positive_int(N, "N")
-    if isinstance(times, (str, bytes)) or not isinstance(times, (Sequence, np.ndarray)):
-        raise TypeError("times must be a list with one list of reference times ψ^i per output")
-    times = list(times)
-    if n_y == 1 and times and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-                                  for v in times):
-        times = [times]  # SISO given as a flat list
-    if len(times) != n_y:
-        raise ValueError(
-            f"times must have one list ψ^i per output: expected n_y = {n_y} lists, got {len(times)}"
-        )
-    out = []
-    for i, psi in enumerate(times):
-        psi = list(np.asarray(psi).reshape(-1)) if isinstance(psi, np.ndarray) else list(psi)
-        vals = []
-        for v in psi:
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise TypeError(f"times[{i}] must hold integers (time indices), got {v!r}")
-            vals.append(int(v))
-        for v in vals:
-            if not 1 <= v <= N:
-                raise ValueError(f"times[{i}] has time {v} outside 1..N = 1..{N}; reference times must satisfy 0 < t ≤ N")
-        if len(set(vals)) != len(vals):
-            dup = sorted({v for v in vals if vals.count(v) > 1})
-            raise ValueError(f"times[{i}] has duplicated times {dup}; list each reference time once")
-        if vals != sorted(vals):
-            raise ValueError(f"times[{i}] = {vals} is not sorted; give ψ^i in increasing order (4.1)")
-        out.append(vals)
-    return out
+    what = "(t, value) pairs" if pairs else "reference times ψ^i"
+    if not _is_list(points):
+        raise TypeError(f"{arg} must be a list with one list of {what} per output")
+    points = list(points)
+    if n_y == 1 and points and (_is_pair(points[0]) if pairs else np.ndim(points[0]) == 0):
+        points = [points]  # SISO given as a flat list
+    if len(points) != n_y:
+        raise ValueError(f"{arg} must have one list of {what} per output: expected n_y = {n_y} "
+                         f"lists, got {len(points)}")
+    times, values = [], []
+    for i, entries in enumerate(points):
+        if not _is_list(entries):
+            raise TypeError(f"{arg}[{i}] must be a list of {what}, got {type(entries).__name__}")
+        ts, vs = [], []
+        for entry in entries:
+            if pairs:
+                if not _is_pair(entry):
+                    raise TypeError(f"{arg}[{i}] entries must be (t, value) pairs, got {entry!r}")
+                t, v = entry
+            else:
+                t, v = entry, 0.0
+            if not _is_int(t):
+                raise TypeError(f"{arg}[{i}] must hold integers (time indices in 1..N = 1..{N}), "
+                                f"got time {t!r}")
+            t = int(t)
+            if not 1 <= t <= N:
+                raise ValueError(f"{arg}[{i}] has time {t} outside 1..N = 1..{N}; reference "
+                                 "times must satisfy 0 < t ≤ N")
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                raise TypeError(f"{arg}[{i}]: the value at time {t} must be a number, "
+                                f"got {v!r}") from None
+            if not np.isfinite(v):
+                raise ValueError(f"{arg}[{i}]: the value at time {t} is not finite")
+            ts.append(t)
+            vs.append(v)
+        if len(set(ts)) != len(ts):
+            dup = sorted({t for t in ts if ts.count(t) > 1})
+            raise ValueError(f"{arg}[{i}] has duplicated times {dup} (given twice); list each "
+                             "reference time once")
+        if ts != sorted(ts):
+            raise ValueError(f"{arg}[{i}] times {ts} are not sorted; give ψ^i in increasing "
+                             "order (4.1)")
+        times.append(tuple(ts))
+        values.append(tuple(vs))
+    if not any(times):
+        raise ValueError(f"{arg} holds no reference point; give at least one")
+    reference = np.zeros((N, n_y))
+    mask = np.zeros((N, n_y))
+    for i, (ts, vs) in enumerate(zip(times, values, strict=True)):
+        for t, v in zip(ts, vs, strict=True):
+            reference[t - 1, i] = v
+            mask[t - 1, i] = 1.0
+    rows = np.flatnonzero(mask.reshape(-1))
+    return ReferencePoints(tuple(times), tuple(values), reference, mask, rows,
+                           reference.reshape(-1)[rows])
 
 
-def _z(times: list[list[int]], n_y: int, N: int) -> np.ndarray:
-    z = np.zeros(n_y * N)
-    for i, psi in enumerate(times, start=1):
-        for t in psi:
-            z[n_y * t - (n_y - i) - 1] = 1.0  # Ψ^i of (4.3), 1-based → 0-based
-    return z
+def parse_points(points, n_y: int, N: int) -> ReferencePoints:
+    """Parse point-to-point reference points (4.1)–(4.6): the one set of rules.
+
+    Args:
+        points: one list per output of ``(t, value)`` pairs (ψ^i and r̃^i of (4.1)):
+            integer t in 1..N, increasing, no time twice, finite values, at least one
+            point in all; an output may have none (``[]``). For n_y = 1 a flat list of
+            pairs is accepted. A :class:`ReferencePoints` is returned as it is (after a
+            size check).
+        n_y: number of outputs; N: batch length.
+
+    Returns:
+        :class:`ReferencePoints` (times, values, reference (N, n_y), mask (N, n_y), rows,
+        r_tilde).
+
+    Raises:
+        TypeError / ValueError naming ``points[i]`` and the rule it breaks.
+
+    Example (Example 4.1's times):
+        >>> rp = parse_points([[(2, 1.0), (4, 0.5)], [(2, 0.0), (5, 1.0)]], n_y=2, N=5)
+        >>> rp.rows, rp.r_tilde
+        (array([2, 3, 6, 9]), array([1. , 0. , 0.5, 1. ]))
+    """
+    if isinstance(points, ReferencePoints):
+        if points.reference.shape != (N, n_y):
+            raise ValueError(f"points were parsed for (N, n_y) = {points.reference.shape}, "
+                             f"not ({N}, {n_y})")
+        return points
+    return _parse(points, n_y, N, arg="points", pairs=True)
+
+
+def _times_mask(times, n_y: int, N: int) -> np.ndarray:
+    """z of (4.6), (n_y N,), from ``times`` (ψ^i per output) or a :class:`ReferencePoints`."""
+    if isinstance(times, ReferencePoints):
+        return parse_points(times, n_y, N).mask.reshape(-1)
+    return _parse(times, n_y, N, arg="times", pairs=False).mask.reshape(-1)
 
 
 def extraction_vector(times, n_y: int, N: int) -> jax.Array:
@@ -253,6 +349,8 @@ def extraction_vector(times, n_y: int, N: int) -> jax.Array:
     Args:
         times: ``times[i]`` = ψ^i, the increasing reference times (ints in 1..N) of output
             i (4.1); an output may have none (``[]``). For n_y = 1 a flat list is accepted.
+            The rules are those of :func:`parse_points`; a :class:`ReferencePoints` is
+            accepted too.
         n_y: number of outputs; N: batch length.
 
     Returns:
@@ -262,8 +360,7 @@ def extraction_vector(times, n_y: int, N: int) -> jax.Array:
         >>> extraction_vector([[2, 4], [2, 5]], n_y=2, N=5)
         Array([0., 0., 1., 1., 0., 0., 1., 0., 0., 1.], dtype=float64)
     """
-    times = _check_times(times, n_y, N)
-    return jnp.asarray(_z(times, n_y, N))
+    return jnp.asarray(_times_mask(times, n_y, N))
 
 
 def extraction_matrix(times, n_y: int, N: int, t: int | None = None, p: int | None = None,
@@ -292,8 +389,7 @@ def extraction_matrix(times, n_y: int, N: int, t: int | None = None, p: int | No
         >>> extraction_matrix([[2, 4], [2, 5]], n_y=2, N=5, t=2, p=2)
         Array([[0., 0., 1., 0.]], dtype=float64)
     """
-    times = _check_times(times, n_y, N)
-    z = _z(times, n_y, N)
+    z = _times_mask(times, n_y, N)
     if (t is None) != (p is None):
         raise ValueError("give both t and p for Z^p(t+1), or neither for the full Z")
     if t is not None:

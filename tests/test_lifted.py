@@ -15,6 +15,7 @@ from jilmpc.lifted import (
     horizon_matrices,
     input_toeplitz,
     lifted,
+    parse_points,
     stacked_identity,
 )
 from jilmpc.systems import StateSpace
@@ -220,3 +221,57 @@ def test_input_toeplitz_explicit_loop():
     y = grow @ np.asarray(input_toeplitz(u, N))
     for t in range(1, N + 1):
         assert abs(y[0, t - 1] - sum(g[i, 0] @ u[t - 1 - i] for i in range(t))) < 1e-12
+
+
+def test_parse_points_explicit_loop():
+    rng = np.random.default_rng(13)
+    N, n_y = 9, 3
+    pts = [[(int(t), float(rng.normal())) for t in sorted(rng.choice(np.arange(1, N + 1), 3, replace=False))]
+           for _ in range(n_y)]
+    pts[1] = []  # an output without points
+    rp = parse_points(pts, n_y, N)
+    ref, mask, entries = np.zeros((N, n_y)), np.zeros((N, n_y)), []
+    for i, out in enumerate(pts):
+        for t, v in out:
+            ref[t - 1, i], mask[t - 1, i] = v, 1.0
+            entries.append(((t - 1) * n_y + i, v))
+    entries.sort()
+    np.testing.assert_array_equal(rp.reference, ref)
+    np.testing.assert_array_equal(rp.mask, mask)
+    np.testing.assert_array_equal(rp.rows, [r for r, _ in entries])
+    np.testing.assert_array_equal(rp.r_tilde, [v for _, v in entries])
+    assert rp.times == tuple(tuple(t for t, _ in out) for out in pts)
+    assert rp.values == tuple(tuple(v for _, v in out) for out in pts)
+    # z of (4.6) and Z of (4.8) are the mask and the rows
+    np.testing.assert_array_equal(extraction_vector(rp.times, n_y, N), mask.reshape(-1))
+    np.testing.assert_array_equal(extraction_vector(rp, n_y, N), mask.reshape(-1))
+    Z = np.asarray(extraction_matrix(rp.times, n_y, N))
+    np.testing.assert_array_equal(Z @ ref.reshape(-1), rp.r_tilde)
+    assert parse_points(rp, n_y, N) is rp
+    # SISO flat list of pairs, NumPy integer times
+    flat = parse_points([(np.int64(2), 1.0), (4, -1.0)], 1, 5)
+    np.testing.assert_array_equal(flat.rows, [1, 3])
+    assert flat.times == ((2, 4),)
+
+
+@pytest.mark.parametrize(
+    "points, err, match",
+    [
+        ("abc", TypeError, "points must be a list"),
+        ([[(2, 1.0)]], ValueError, "expected n_y = 2"),
+        ([[(2, 1.0)], 3], TypeError, r"points\[1\] must be a list"),
+        ([[(2, 1.0)], [(3,)]], TypeError, r"points\[1\] entries must be \(t, value\) pairs"),
+        ([[(2.0, 1.0)], []], TypeError, r"points\[0\] must hold integers"),
+        ([[(True, 1.0)], []], TypeError, r"points\[0\] must hold integers"),
+        ([[(0, 1.0)], []], ValueError, r"points\[0\] has time 0 outside 1..N"),
+        ([[], [(6, 1.0)]], ValueError, r"points\[1\] has time 6 outside 1..N"),
+        ([[(2, 1.0), (2, 0.0)], []], ValueError, r"points\[0\] has duplicated times \[2\]"),
+        ([[(3, 1.0), (2, 0.0)], []], ValueError, r"points\[0\] times \[3, 2\] are not sorted"),
+        ([[(2, np.nan)], []], ValueError, r"points\[0\]: the value at time 2 is not finite"),
+        ([[(2, "x")], []], TypeError, r"points\[0\]: the value at time 2 must be a number"),
+        ([[], []], ValueError, "no reference point"),
+    ],
+)
+def test_parse_points_rules(points, err, match):
+    with pytest.raises(err, match=match):
+        parse_points(points, n_y=2, N=5)
