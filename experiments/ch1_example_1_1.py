@@ -29,11 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.registry import ThesisValue, register
 from jilmpc import analysis, plotting
 from jilmpc.controllers import general_law, run_lifted
 from jilmpc.lifted import cumulative_matrix, lifted
 from jilmpc.systems import StateSpace
+
+from .registry import ThesisValue, register
 
 
 def plant() -> StateSpace:

@@ -20,13 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.registry import register
 from jilmpc import plotting
 from jilmpc.controllers import ILMPC, AbstractController, AbstractRunner, StepInfo
 from jilmpc.estimation import Noise
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
+
+from .registry import register
 
 DT = 0.25
 

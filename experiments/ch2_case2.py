@@ -13,14 +13,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.ch2_case1 import QILC
-from experiments.registry import register
 from jilmpc import plotting
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
+
+from .ch2_case1 import QILC
+from .registry import register
 
 PLANT_NUM = [[[1.9], [1.4]], [[1.2], [2.3]]]
 PLANT_DEN = [[[240.0, 31.0, 1.0], [130.0, 23.0, 1.0]], [[180.0, 28.0, 1.0], [96.0, 20.0, 1.0]]]

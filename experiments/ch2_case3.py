@@ -15,14 +15,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.ch2_case1 import QILC
-from experiments.ch3_example import reference
-from experiments.registry import ThesisValue, register
 from jilmpc import plotting
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
 from jilmpc.plants import BatchReactor, Disturbance, from_batch, identify_second_order
 from jilmpc.simulate import simulate
+
+from .ch2_case1 import QILC
+from .ch3_example import reference
+from .registry import ThesisValue, register
 
 
 @register(

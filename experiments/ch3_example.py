@@ -16,12 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.registry import register
 from jilmpc import analysis, plotting
 from jilmpc.controllers import ILMPC, run_open_loop
 from jilmpc.estimation import Noise
 from jilmpc.plants import BatchReactor, Disturbance, reactor_model_thesis
 from jilmpc.simulate import simulate
+
+from .registry import register
 
 
 def reference(N: int, size: float = 5.0, tau: float = 10.0) -> np.ndarray:
