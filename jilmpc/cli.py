@@ -34,10 +34,10 @@ def _registry():
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import experiments
-    from experiments import registry
+    import jilmpc_experiments
+    from jilmpc_experiments import registry
 
-    return experiments, registry
+    return jilmpc_experiments, registry
 
 
 def _parse_sets(name: str, pairs: Sequence[str] | None) -> dict[str, str]:
@@ -137,7 +137,7 @@ def _cmd_run(args, parser_run) -> int:
         summary = registry.run_experiment(exp.name, args.out, sets, quick=args.quick)
     out_dir = Path(args.out) / exp.name
     print(f"{exp.name}: done in {summary['elapsed_s']:.1f} s -> {out_dir / 'summary.json'}")
-    from experiments._report import thesis_rows
+    from jilmpc_experiments._report import thesis_rows
 
     rows = thesis_rows(exp, summary["results"])
     if rows:
@@ -151,7 +151,7 @@ def _cmd_reproduce(args) -> int:
     from tqdm.auto import tqdm
 
     _, registry = _registry()
-    from experiments._report import write_report
+    from jilmpc_experiments._report import write_report
 
     names = sorted(registry.REGISTRY)
     if args.only:
