@@ -27,11 +27,14 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import analysis, plotting
-from jilmpc.controllers import general_law, run_lifted
+from jilmpc.controllers import ILCController, general_law
 from jilmpc.lifted import cumulative_matrix, lifted
+from jilmpc.plants import LinearPlant
+from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
 from .registry import ThesisValue, register
@@ -89,13 +92,18 @@ def run(out_dir: Path, *, N: int = 100, n_batches: int = 30, figures: bool = Tru
     out_dir = Path(out_dir)
     Ts = lifted(plant(), N)[0]
     r_full = reference(N)
-    r = jnp.asarray(r_full[1:])
+    r = jnp.asarray(r_full[1:, None])
     names = list(models())
     Gms = [lifted(m, N)[0] for m in models().values()]
     Tes = jnp.stack([jnp.linalg.pinv(Gm) for Gm in Gms])
 
-    # one vmapped batch loop over the three learning matrices
-    rec = jax.vmap(lambda Te: run_lifted(general_law(jnp.eye(N), Te), Ts, r, n_batches))(Tes)
+    # the plant (1.19) in the closed loop, whose lifted map is T_s; one vmapped run over
+    # the three learning matrices; u_1 = 0 (batch 0 of simulate is not learned from)
+    def run_law(Te):
+        ctrl = ILCController(general_law(jnp.eye(N), Te), reference=r, u1=0.0)
+        return simulate(LinearPlant(plant(), N), ctrl, n_batches, jax.random.key(0))
+
+    rec = jax.vmap(run_law)(Tes)
 
     IL = cumulative_matrix(N, 1)
     norms, norms_1, norms_inf, rho, step_norms, cond = {}, {}, {}, {}, {}, {}
@@ -117,8 +125,6 @@ def run(out_dir: Path, *, N: int = 100, n_batches: int = 30, figures: bool = Tru
     files: list[str] = []
     if figures:
         t = np.arange(N + 1)
-        import matplotlib.pyplot as plt
-
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
         ax.plot(t, r_full, "k-", lw=1.4)
         ax.set_xlabel("time")
@@ -127,8 +133,7 @@ def run(out_dir: Path, *, N: int = 100, n_batches: int = 30, figures: bool = Tru
         ax.grid(True, alpha=0.3)
         fig.tight_layout()
         files += plotting.save(fig, out_dir / "fig1_2_reference.png")
-        Y = np.asarray(rec.y)  # (3, K, N): y(1..N)
-        Yfull = np.concatenate([np.zeros(Y.shape[:2] + (1,)), Y], axis=2)  # y(0) = 0
+        Yfull = np.asarray(rec.y)[..., 0]  # (3, K, N+1): y(0..N)
         K = n_batches
         for i, (name, fig_no) in enumerate(zip(names, ("1_3", "1_4", "1_5"), strict=True)):
             batches = sorted({1, 2, 3, 5, K} if name != "model3" else {1, 2, 3, 4})

@@ -1,11 +1,14 @@
 """Chapter 1 analysis (jilmpc.analysis, Ch. 1 section) against NumPy and simulation."""
 
+import jax
 import numpy as np
 import pytest
 
 from jilmpc import analysis
-from jilmpc.controllers import general_law, run_lifted
+from jilmpc.controllers import ILCController, general_law
 from jilmpc.lifted import lifted
+from jilmpc.plants import Disturbance, LinearPlant
+from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
 PLANT = StateSpace([[-0.8, -0.2], [1.0, 0.0]], [0.5, 1.0], [1.0, 0.5])  # (1.19)
@@ -50,15 +53,16 @@ def test_error_map_and_converged_error_vs_simulation():
     T_e = 0.8 * np.linalg.pinv(Gm)
     # T_u = I: e_{k+1} = (I − T_s T_e) e_k
     Me = np.asarray(analysis.ilc_error_map(G, T_e))
-    rec = run_lifted(general_law(np.eye(N), T_e), G, r, 5, d=d)
-    E = np.asarray(rec.e)
+    plant = LinearPlant(PLANT, N, disturbances=(Disturbance(np.r_[0.0, d]),))  # y = G u + d
+    rec = simulate(plant, ILCController(general_law(np.eye(N), T_e), r, u1=0.0), 5, jax.random.key(0))
+    E = np.asarray(rec.e)[..., 0]
     np.testing.assert_allclose(E[1:], E[:-1] @ Me.T, atol=1e-12)
     np.testing.assert_allclose(analysis.ilc_input_map(G, T_e), np.eye(N) - T_e @ G, atol=0)
     # T_u ≠ I (Q-filter): affine error recursion, differences follow M_e; limit (1.17)
     T_u = 0.95 * np.eye(N)
     Me = np.asarray(analysis.ilc_error_map(G, T_e, T_u=T_u))
-    rec = run_lifted(general_law(T_u, T_e), G, r, 300, d=d)
-    E = np.asarray(rec.e)
+    rec = simulate(plant, ILCController(general_law(T_u, T_e), r, u1=0.0), 300, jax.random.key(0))
+    E = np.asarray(rec.e)[..., 0]
     dE = np.diff(E[:6], axis=0)
     np.testing.assert_allclose(dE[1:], dE[:-1] @ Me.T, atol=1e-11)
     e_star = np.asarray(analysis.ilc_converged_error(G, T_e, r, T_u=T_u, d=d))

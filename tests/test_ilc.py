@@ -1,4 +1,5 @@
-"""Chapter 1 ILC laws (jilmpc.ilc) against explicit NumPy loops and closed forms."""
+"""Chapter 1 ILC laws run by jl.ILCController under jl.simulate on a jl.LinearPlant,
+against explicit lifted NumPy loops (e_k = r − G u_k − d) and closed forms."""
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +8,7 @@ import pytest
 
 from jilmpc import analysis
 from jilmpc.controllers import (
+    ILCController,
     amann_law,
     arimoto_law,
     general_law,
@@ -14,12 +16,13 @@ from jilmpc.controllers import (
     lee_law,
     pid_law,
     pid_matrix,
-    run_lifted,
     tao_law,
     tao_matrices,
     togai_yamano_law,
 )
 from jilmpc.lifted import lifted
+from jilmpc.plants import Disturbance, LinearPlant
+from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
 PLANT = StateSpace([[-0.8, -0.2], [1.0, 0.0]], [0.5, 1.0], [1.0, 0.5])  # (1.19)
@@ -33,6 +36,23 @@ def _G(sys=PLANT, n=N):
 def _ref(n=N, n_y=1):
     t = np.arange(1, n + 1)
     return np.concatenate([np.sin(0.4 * t + i)[:, None] for i in range(n_y)], axis=1).reshape(-1)
+
+
+def _run(law, r, K, *, sys=PLANT, u1=0.0, d=None, key=0):
+    """``law`` under jl.simulate on a LinearPlant of ``sys``: r and d lifted (N n_y,), d an
+    output disturbance on y(1..N) (SISO); u1 = 0 by default (batch 1 = the zero input)."""
+    n_y = sys.n_y
+    n = r.shape[0] // n_y
+    dist = () if d is None else (Disturbance(np.r_[0.0, d]),)
+    plant = LinearPlant(sys, n, disturbances=dist)
+    ctrl = ILCController(law, reference=jnp.reshape(r, (n, n_y)), n_u=sys.n_u, u1=u1)
+    return simulate(plant, ctrl, K, jax.random.key(key))
+
+
+def _lifted(rec):
+    """(u (K, N n_u), e (K, N n_y)) of a Record, lifted per batch."""
+    K = rec.u.shape[0]
+    return np.asarray(rec.u).reshape(K, -1), np.asarray(rec.e).reshape(K, -1)
 
 
 def _loop(G, r, T_u, T_e, K, u1=None, d=None):
@@ -54,21 +74,40 @@ def test_general_law_matches_explicit_loop():
     T_e = 0.5 * np.linalg.pinv(G)
     u1 = rng.normal(size=N)
     d = 0.1 * rng.normal(size=N)
-    rec = run_lifted(general_law(T_u, T_e), G, r, 15, u1=u1, d=d)
-    assert rec.u.shape == (15, N) and rec.e.shape == (15, N)
+    rec = _run(general_law(T_u, T_e), r, 15, u1=u1, d=d)
+    U, E = _lifted(rec)
+    assert U.shape == (15, N) and E.shape == (15, N)
     np.testing.assert_allclose(rec.error_norm, _loop(G, r, T_u, T_e, 15, u1, d), rtol=1e-12)
-    np.testing.assert_allclose(rec.u[0], u1)
-    np.testing.assert_allclose(rec.e, r[None, :] - np.asarray(rec.y), atol=1e-14)
+    np.testing.assert_allclose(U[0], u1)
+    np.testing.assert_allclose(E, r[None, :] - np.asarray(rec.y)[:, 1:, 0], atol=1e-14)
+    # the applied inputs are the loop's u_k
+    u = u1
+    for k in range(15):
+        np.testing.assert_allclose(U[k], u, rtol=1e-11, atol=1e-12)
+        u = T_u @ u + T_e @ (r - G @ u - d)
+
+
+def test_default_first_batch_learns_from_zero_input_batch():
+    """u1=None: simulate's batch 0 (u ≡ 0) is the law's first batch, so batch k of the
+    record is batch k + 1 of a loop that starts from u = 0 (the ILMPC's convention)."""
+    G = _G()
+    r = _ref()
+    T_e = 0.5 * np.linalg.pinv(G)
+    rec = _run(general_law(np.eye(N), T_e), r, 6, u1=None)
+    np.testing.assert_allclose(rec.error_norm, _loop(G, r, np.eye(N), T_e, 7)[1:], rtol=1e-12)
+    np.testing.assert_allclose(_lifted(rec)[0][0], T_e @ r, rtol=1e-12)
+    assert int(np.max(np.asarray(rec.status))) == 0 and int(np.max(np.asarray(rec.iterations))) == 0
+    np.testing.assert_allclose(rec.reference[:, :, 0], np.tile(r, (6, 1)), atol=0)
 
 
 def test_lee_law_one_step_with_exact_model_and_R0():
     G = _G()
     r = _ref()
-    rec = run_lifted(lee_law(G, Q=1.0, R=0.0), G, r, 3)
+    rec = _run(lee_law(G, Q=1.0, R=0.0), r, 3)
     assert rec.error_norm[0] > 1.0
     assert rec.error_norm[1] < 1e-10  # exact inverse: zero error after one update
     # R > 0: monotone decrease (‖I − G(GᵀG+R)⁻¹Gᵀ‖₂ < 1)
-    rec = run_lifted(lee_law(G, Q=1.0, R=0.1), G, r, 20)
+    rec = _run(lee_law(G, Q=1.0, R=0.1), r, 20)
     assert np.all(np.diff(np.asarray(rec.error_norm)) < 0)
     T_e = np.linalg.solve(G.T @ G + 0.1 * np.eye(N), G.T)
     np.testing.assert_allclose(rec.error_norm, _loop(G, r, np.eye(N), T_e, 20), rtol=1e-10, atol=1e-12)
@@ -78,7 +117,7 @@ def test_amann_law_matches_closed_form():
     G = _G()
     r = _ref()
     Q, R = 2.0, np.linspace(4.0, 6.0, N)  # scalar Q, diagonal R as a vector
-    rec = run_lifted(amann_law(G, Q=Q, R=R), G, r, 10)
+    rec = _run(amann_law(G, Q=Q, R=R), r, 10)
     T_e = np.diag(1.0 / R) @ G.T * Q
     np.testing.assert_allclose(rec.error_norm, _loop(G, r, np.eye(N), T_e, 10), rtol=1e-12)
     with pytest.raises(ValueError, match="positive definite"):
@@ -112,9 +151,9 @@ def test_arimoto_convergence_rate_is_one_minus_CB_gamma():
         T_e = np.asarray(pid_matrix(N, Gamma=gamma))
         M = analysis.ilc_input_map(G, T_e)
         np.testing.assert_allclose(analysis.spectral_radius(M), abs(1 - CB * gamma), atol=1e-14)
-        rec = run_lifted(arimoto_law(gamma), G, r, 200)
+        rec = _run(arimoto_law(gamma), r, 200)
         assert rec.error_norm[-1] < 1e-6 * rec.error_norm[0]  # ρ < 1: converges
-    rec = run_lifted(arimoto_law(2.5), G, r, 60)  # ρ = 1.5 > 1
+    rec = _run(arimoto_law(2.5), r, 60)  # ρ = 1.5 > 1
     assert rec.error_norm[-1] > 1e3 * rec.error_norm[0]
 
 
@@ -127,8 +166,12 @@ def test_togai_yamano_three_gains_C_identity():
     G = np.asarray(lifted(sys, n)[0])
     r = rng.normal(size=2 * n)
     for method, kw in (("steepest", {"K": 0.8}), ("newton", {}), ("gauss_newton", {})):
-        rec = run_lifted(togai_yamano_law(B, method=method, **kw), G, r, 120)
+        rec = _run(togai_yamano_law(B, method=method, **kw), r, 120, sys=sys)
         assert rec.error_norm[-1] < 1e-8 * rec.error_norm[0], method
+    # steepest descent against the explicit lifted loop: T_e = I ⊗ K Bᵀ
+    rec = _run(togai_yamano_law(B, method="steepest", K=0.8), r, 30, sys=sys)
+    T_e = np.kron(np.eye(n), 0.8 * B.T)
+    np.testing.assert_allclose(rec.error_norm, _loop(G, r, np.eye(2 * n), T_e, 30), rtol=1e-10)
     # gauss-newton = lifted pseudo-inverse of the one-step map: T_e = I ⊗ B⁻¹
     law = togai_yamano_law(B, method="gauss_newton")
     e = rng.normal(size=2 * n)
@@ -155,12 +198,12 @@ def test_tao_law_and_converged_error_117():
     law = tao_law(CB, Q=1.0, R=0.05)
     T_u, T_e = (np.asarray(X) for X in tao_matrices(N, CB, Q=1.0, R=0.05))
     np.testing.assert_allclose(T_u, np.eye(N) / 1.05, atol=1e-15)
-    rec = run_lifted(law, G, r, 400)
+    rec = _run(law, r, 400)
     np.testing.assert_allclose(rec.error_norm, _loop(G, r, T_u, T_e, 400), rtol=1e-10, atol=1e-12)
     e_star = np.asarray(analysis.ilc_converged_error(G, T_e, r, T_u=T_u))
     # R > 0 on u: error converges, but not to zero, and to (1.17)
     assert np.linalg.norm(e_star) > 1e-3
-    np.testing.assert_allclose(rec.e[-1], e_star, atol=1e-9)
+    np.testing.assert_allclose(_lifted(rec)[1][-1], e_star, atol=1e-9)
 
 
 def test_higher_order_law():
@@ -168,12 +211,12 @@ def test_higher_order_law():
     r = _ref()
     T_e = np.linalg.pinv(G)
     # n = 0 reduces to the general law
-    rec0 = run_lifted(higher_order_law(np.eye(N)[None], 0.6 * T_e[None]), G, r, 8)
+    rec0 = _run(higher_order_law(np.eye(N)[None], 0.6 * T_e[None]), r, 8)
     np.testing.assert_allclose(rec0.error_norm, _loop(G, r, np.eye(N), 0.6 * T_e, 8), rtol=1e-12)
     # n = 1 against an explicit loop
     L = np.stack([0.7 * np.eye(N), 0.3 * np.eye(N)])
     Gm = np.stack([0.5 * T_e, 0.2 * T_e])
-    rec = run_lifted(higher_order_law(L, Gm), G, r, 30)
+    rec = _run(higher_order_law(L, Gm), r, 30)
     u_hist = [np.zeros(N), np.zeros(N)]
     e_hist = [np.zeros(N), np.zeros(N)]
     norms = []
@@ -192,15 +235,15 @@ def test_vmap_over_references_and_gains_and_jit():
     G = jnp.asarray(_G())
     rs = jnp.stack([jnp.asarray(_ref()), 2 * jnp.asarray(_ref())])
     law = lee_law(G, R=0.1)
-    rec = jax.vmap(lambda r: run_lifted(law, G, r, 5))(rs)
+    rec = jax.vmap(lambda r: _run(law, r, 5))(rs)
     np.testing.assert_allclose(rec.error_norm[1], 2 * rec.error_norm[0], rtol=1e-12)  # linear in r
     gammas = jnp.array([0.3, 0.6, 0.9])
-    norms = jax.jit(jax.vmap(lambda g: run_lifted(arimoto_law(g), G, rs[0], 6).error_norm))(gammas)
+    norms = jax.jit(jax.vmap(lambda g: _run(arimoto_law(g), rs[0], 6).error_norm))(gammas)
     for i, g in enumerate(np.asarray(gammas)):
-        np.testing.assert_allclose(norms[i], run_lifted(arimoto_law(float(g)), G, rs[0], 6).error_norm,
+        np.testing.assert_allclose(norms[i], _run(arimoto_law(float(g)), rs[0], 6).error_norm,
                                    rtol=1e-12)
     # gradient w.r.t. a gain flows through the batch loop (vs central difference)
-    f = lambda g: run_lifted(arimoto_law(g), G, rs[0], 4).error_norm[-1]  # noqa: E731
+    f = lambda g: _run(arimoto_law(g), rs[0], 4).error_norm[-1]  # noqa: E731
     h = 1e-6
     fd = (f(0.5 + h) - f(0.5 - h)) / (2 * h)
     np.testing.assert_allclose(jax.grad(f)(0.5), fd, rtol=1e-6)
@@ -215,18 +258,27 @@ def test_law_validation():
         pid_law(Phi=np.ones((1, 2)), Gamma=np.ones((2, 2)))
     with pytest.raises(ValueError, match="positive definite"):
         lee_law(np.zeros((3, 3)), R=0.0)
-    with pytest.raises(ValueError, match="r"):
-        run_lifted(lee_law(_G(), R=0.1), _G(), np.ones(N + 1), 2)
+    with pytest.raises(ValueError, match="reference"):
+        ILCController(lee_law(_G(), R=0.1), reference=np.ones(N + 1))
+    with pytest.raises(ValueError, match="u1 must be"):
+        ILCController(lee_law(_G(), R=0.1), reference=np.ones(N), u1=np.ones(N + 1))
+    with pytest.raises(ValueError, match="n_u"):
+        ILCController(lee_law(_G(), R=0.1), reference=np.ones(N), n_u=2)
+    with pytest.raises(TypeError, match="ILCLaw"):
+        ILCController(_G(), reference=np.ones(N))
+    with pytest.raises(ValueError, match="n_u"):  # the plant has 1 input, the controller 2
+        simulate(LinearPlant(PLANT, N), ILCController(general_law(np.eye(2 * N), np.ones((2 * N, N))),
+                                                       reference=np.ones(N), n_u=2), 2, jax.random.key(0))
 
 
-def test_run_lifted_compiles_once():
+def test_simulate_compiles_once_over_reference_and_gain():
     G = jnp.asarray(_G())
     traces = []
 
     @jax.jit
     def run(r, R):
         traces.append(1)
-        return run_lifted(lee_law(G, R=R), G, r, 4).error_norm
+        return _run(lee_law(G, R=R), r, 4).error_norm
 
     run(jnp.asarray(_ref()), 0.1)
     out = run(2 * jnp.asarray(_ref()), 0.2)

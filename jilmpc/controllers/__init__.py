@@ -2,13 +2,13 @@
 the open-loop PTP ILC."""
 
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
-from .ilc import (
-    PTPILC,
+from .ilc import PTPILC, ILCRecord, PTPILCState, ptp_ilc, run_open_loop, simulate_ilc
+from .ilmpc import ILMPC, ILMPCBatch, ILMPCMemory, ILMPCRunner, reference_from_points
+from .laws import (
+    ILCController,
     ILCLaw,
-    ILCRecord,
+    ILCRunner,
     ILCState,
-    LiftedRecord,
-    PTPILCState,
     amann_law,
     arimoto_law,
     general_law,
@@ -16,12 +16,7 @@ from .ilc import (
     lee_law,
     pid_law,
     pid_matrix,
-    ptp_ilc,
-    run_lifted,
-    run_open_loop,
-    simulate_ilc,
     tao_law,
     tao_matrices,
     togai_yamano_law,
 )
-from .ilmpc import ILMPC, ILMPCBatch, ILMPCMemory, ILMPCRunner, reference_from_points
