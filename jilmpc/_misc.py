@@ -1,7 +1,9 @@
 """Design-time validation shared by every module (raised in Python, before tracing).
 
 Errors name the argument and say how to fix it, in the manner of python-control's
-``_check_shape``. The validators run on concrete values only; ``concrete`` tells whether a value is.
+``_check_shape``. The ``as_*`` validators run on concrete values only (``concrete`` tells
+whether a value is); ``weight``, ``lifted_weight`` and ``positive_vector`` also accept
+traced values (validated when concrete, else only shape-checked).
 """
 
 from __future__ import annotations
@@ -63,6 +65,76 @@ def as_weight(value, n: int, name: str, *, definite: bool = False, tol: float = 
     return 0.5 * (mat + mat.T)
 
 
+def weight(value, n: int, name: str, definite: bool = False) -> jax.Array:
+    """Weight or covariance as an (n, n) jnp matrix, safe inside a trace.
+
+    Concrete values are validated by :func:`as_weight` (symmetric PSD, PD if
+    ``definite``); a traced value is only shape-checked and built with jnp: a scalar
+    times I, a length-n vector as the diagonal, or an (n, n) matrix, symmetrised.
+
+    Example:
+        >>> weight([1.0, 2.0], 2, "Q")
+        Array([[1., 0.],
+               [0., 2.]], dtype=float64)
+    """
+    conc = concrete(value)
+    if conc is not None:
+        return jnp.asarray(as_weight(conc[0], n, name, definite=definite))
+    arr = jnp.asarray(value)
+    if arr.ndim == 0:
+        return arr * jnp.eye(n, dtype=arr.dtype)
+    if arr.ndim == 1:
+        if arr.shape[0] != n:
+            raise ValueError(f"{name} as a vector must have length {n}, got {arr.shape[0]}")
+        return jnp.diag(arr)
+    if arr.shape != (n, n):
+        raise ValueError(f"{name} must be ({n}, {n}), got {arr.shape}")
+    return 0.5 * (arr + arr.T)
+
+
+def lifted_weight(value, n: int, N: int, name: str, definite: bool = False) -> jax.Array:
+    """Lifted weight (N n, N n) over a batch of N steps, safe inside a trace.
+
+    A per-step weight (scalar, (n,) or (n, n), as :func:`weight`) gives kron(I_N, W);
+    an (N n, N n) matrix is taken as the lifted weight itself (for N > 1; with N = 1
+    the two readings coincide).
+
+    Example:
+        >>> lifted_weight(2.0, 1, 3, "S")
+        Array([[2., 0., 0.],
+               [0., 2., 0.],
+               [0., 0., 2.]], dtype=float64)
+    """
+    n = as_positive_int(n, "n")
+    N = as_positive_int(N, "N")
+    if N > 1 and np.ndim(value) == 2 and np.shape(value) == (N * n, N * n):
+        return weight(value, N * n, name, definite)
+    return jnp.kron(jnp.eye(N), weight(value, n, name, definite))
+
+
+def positive_vector(value, n: int, name: str) -> jax.Array:
+    """Diagonal weight (e.g. the slack weight E) as a positive (n,) jnp vector.
+
+    A scalar is repeated n times. Concrete values must be finite and > 0 (ValueError
+    naming ``name``); a traced value is only shape-checked.
+
+    Example:
+        >>> positive_vector(100.0, 2, "E")
+        Array([100., 100.], dtype=float64)
+    """
+    conc = concrete(value)
+    arr = jnp.asarray(value if conc is None else conc[0])
+    if arr.ndim == 0:
+        arr = jnp.full(n, arr, dtype=arr.dtype)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must be a positive finite scalar or ({n},) vector (a diagonal "
+                         f"weight), got shape {tuple(arr.shape)}")
+    if conc is not None and not (np.all(np.isfinite(np.asarray(arr))) and np.all(np.asarray(arr) > 0)):
+        raise ValueError(f"{name} must be a positive finite scalar or ({n},) vector (a diagonal "
+                         "weight); pass entries > 0")
+    return arr
+
+
 def as_bounds(bounds, n: int, name: str) -> tuple[np.ndarray, np.ndarray]:
     """``None`` or ``(lo, hi)`` with scalars or length-n vectors (±inf allowed) → two (n,) arrays."""
     if bounds is None:
@@ -115,3 +187,33 @@ def psd_sqrt(M: jax.Array) -> jax.Array:
         return M
     w, V = jnp.linalg.eigh(0.5 * (M + M.T))
     return V * jnp.sqrt(jnp.clip(w, 0.0))[None, :]
+
+
+def after(x, dep):
+    """``x`` (any pytree), made to depend on ``dep``; numerically ``x`` exactly (public: ``jl.after``).
+
+    Why: jaxlib 0.10's CPU LAPACK kernels (potrf, syevd, gesdd, getrf, trsm, …) split a
+    vmapped batch over XLA's intra-op thread pool and block until the pieces are done.
+    XLA's CPU runtime runs independent operations concurrently on the same pool, so
+    when as many batched LAPACK calls as the pool has threads are ready at once, every
+    pool thread waits for work queued behind it and the program hangs (seen in the
+    Ch. 5 Monte-Carlo runs). Chaining every LAPACK call in a scan body through
+    ``after`` leaves at most one of them running, which cannot deadlock. The
+    dependency is ``x + 0·s`` with s a finite scalar taken from ``dep`` (a NaN or inf
+    in ``dep`` is replaced by 0, so it does not leak into ``x``); XLA does not fold
+    ``0·s`` for floats, so the dependency survives compilation. Integer leaves of ``x``
+    are returned untied.
+
+    Example:
+        >>> L = jnp.linalg.cholesky(M)
+        >>> w = jnp.linalg.eigvalsh(after(M2, L))      # eigh starts after the Cholesky
+    """
+    leaves = [jnp.ravel(a)[:1] for a in jax.tree.leaves(dep)]
+    s = jnp.sum(jnp.concatenate(leaves)) if leaves else jnp.zeros(())
+    s = jnp.where(jnp.isfinite(s), s, 0.0)
+
+    def tie(a):
+        a = jnp.asarray(a)
+        return a + (0.0 * s).astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.inexact) else a
+
+    return jax.tree.map(tie, x)
