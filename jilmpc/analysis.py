@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._misc import lifted_weight
 from .controllers.ilmpc import KalmanObserver
 from .lifted import parse_points
 
@@ -285,13 +286,8 @@ def ptp_points(points, n_y: int, N: int):
 
 
 def _lifted_weight(W, n_u: int, N: int, name: str) -> np.ndarray:
-    """Per-step weight (scalar, (n_u,), (n_u, n_u)) → kron(I_N, W); or a full (N n_u)² matrix."""
-    from ._misc import as_weight
-
-    arr = np.asarray(W, dtype=np.float64)
-    if arr.ndim == 2 and arr.shape == (N * n_u, N * n_u) and N > 1:
-        return as_weight(arr, N * n_u, name)
-    return np.kron(np.eye(N), as_weight(arr, n_u, name))
+    """NumPy :func:`jilmpc._misc.lifted_weight`, kept for ``controllers.ilc`` until it imports that."""
+    return np.asarray(lifted_weight(W, n_u, N, name))
 
 
 def ptp_converged_error_lifted(Gp, Gm, rows, r_tilde, Q, S, R, *, free=None, u_prev=None,
@@ -382,8 +378,8 @@ def ptp_converged_error(plant, model, points, *, N: int, Q=1.0, S=0.0, R=0.0, x0
     rp = parse_points(points, n_y, N)
     rows, r_tilde = rp.rows, rp.r_tilde
     Qm = as_weight(Q, rows.shape[0], "Q")
-    Sm = _lifted_weight(S, n_u, N, "S")
-    Rm = _lifted_weight(R, n_u, N, "R")
+    Sm = lifted_weight(S, n_u, N, "S")
+    Rm = lifted_weight(R, n_u, N, "R")
     Gp, Fp = lifted(plant, N)
     Gm, _ = lifted(model, N)
     free = None if x0 is None else Fp @ jnp.asarray(as_matrix(x0, "x0", shape=(plant.n_x,), ndim=1))
