@@ -8,33 +8,12 @@ import time
 import jax
 import numpy as np
 
-from jilmpc.systems import StateSpace, polymul, tf2ss
+from jilmpc.systems import StateSpace, observable_form, polymul, tf2ss
 
 # Example 1/3 (4.69)-(4.72) and Example 2 (4.73)-(4.76): reference points.
 TIMES = (20, 40, 60, 70, 80, 100)
 VALUES = (0.0, 5.0, -3.0, -3.0, 3.0, 0.0)
 POINTS = [[(t, v) for t, v in zip(TIMES, VALUES, strict=True)]]
-
-
-def observable_form(sys: StateSpace) -> StateSpace:
-    """Observable canonical form of a discrete SISO system: x(t+1) = A x + b u, y = x_1.
-
-    A = [[−a1, 1, 0, …], [−a2, 0, 1, …], …, [−an, 0, …, 0]] with det(zI − A) =
-    zⁿ + a1 zⁿ⁻¹ + … + an, C = [1, 0, …, 0], and b from the Markov parameters h_k = C A^{k−1} B:
-    b_k = h_k + Σ_{j<k} a_j h_{k−j}. Same transfer function; the first state is the output,
-    so a state covariance such as diag(0.1, 0.1) of §4.4.1 is in output units.
-    """
-    A, B, C = (np.asarray(a, dtype=np.float64) for a in (sys.A, sys.B, sys.C))
-    if B.shape[1] != 1 or C.shape[0] != 1:
-        raise ValueError("observable_form needs a SISO system")
-    n = A.shape[0]
-    a = np.real(np.poly(A))[1:]
-    h = [(C @ np.linalg.matrix_power(A, k) @ B).item() for k in range(n)]
-    b = [h[k] + sum(a[j] * h[k - 1 - j] for j in range(k)) for k in range(n)]
-    Ao = np.zeros((n, n))
-    Ao[:, 0] = -a
-    Ao[:-1, 1:] = np.eye(n - 1)
-    return StateSpace(Ao, np.array(b)[:, None], np.eye(1, n), dt=sys.dt)
 
 
 def siso(gain: float, tau1: float, tau2: float, dt: float = 1.0) -> StateSpace:

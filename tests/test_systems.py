@@ -19,8 +19,10 @@ from jilmpc.systems import (
     markov,
     markov_parameters,
     minimal_realization,
+    observable_form,
     polymul,
     tf2ss,
+    van_loan,
     velocity,
     velocity_observable,
 )
@@ -387,3 +389,53 @@ def test_c2d_and_lifted_are_differentiable():
             E[i, j] = h
             fd[i, j] = (f(sys.A + E) - f(sys.A - E)) / (2 * h)
     np.testing.assert_allclose(g, fd, atol=1e-8)
+
+
+def test_van_loan_closed_form_and_quadrature():
+    # scalar: ∫₀^dt e^{2aτ} q dτ = q (e^{2 a dt} − 1) / (2a)
+    a, q, dt = -0.7, 2.5, 0.3
+    np.testing.assert_allclose(van_loan([[a]], [[q]], dt), [[q * np.expm1(2 * a * dt) / (2 * a)]],
+                               rtol=1e-13)
+    # matrix: trapezoidal quadrature of scipy.linalg.expm(A τ) Q expm(A τ)ᵀ
+    rng = np.random.default_rng(21)
+    A = rng.normal(size=(3, 3)) - 2 * np.eye(3)
+    X = rng.normal(size=(3, 3))
+    Q = X @ X.T
+    taus = np.linspace(0.0, 0.5, 2001)
+    vals = np.stack([scipy.linalg.expm(A * t) @ Q @ scipy.linalg.expm(A * t).T for t in taus])
+    ref = np.trapezoid(vals, taus, axis=0) if hasattr(np, "trapezoid") else np.trapz(vals, taus, axis=0)
+    Qd = np.asarray(van_loan(A, Q, 0.5))
+    np.testing.assert_allclose(Qd, ref, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(Qd, Qd.T)
+    # the discrete covariance recursion: Q_d(2 dt) = Φ Q_d(dt) Φᵀ + Q_d(dt), Φ = e^{A dt}
+    Phi = scipy.linalg.expm(A * 0.25)
+    Q1 = np.asarray(van_loan(A, Q, 0.25))
+    np.testing.assert_allclose(Qd, Phi @ Q1 @ Phi.T + Q1, rtol=1e-11, atol=1e-13)
+    with pytest.raises(ValueError, match="Qc must be"):
+        van_loan(A, np.eye(2), 0.5)
+    with pytest.raises(ValueError, match="dt must be"):
+        van_loan(A, Q, 0.0)
+
+
+def test_observable_form_same_markov_parameters():
+    rng = np.random.default_rng(22)
+    sys = _random_system(rng, 3, 1, 1)
+    obs = observable_form(sys)
+    np.testing.assert_array_equal(obs.C, [[1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(markov_parameters(obs, 12), markov_parameters(sys, 12), atol=1e-12)
+    # A in observable companion form: first column −a (the characteristic polynomial)
+    np.testing.assert_allclose(np.asarray(obs.A)[:, 0], -np.poly(np.asarray(sys.A))[1:], atol=1e-13)
+    np.testing.assert_array_equal(np.asarray(obs.A)[:-1, 1:], np.eye(2))
+    with pytest.raises(ValueError, match="SISO"):
+        observable_form(_random_system(rng, 3, 2, 1))
+
+
+def test_systems_package_reexports():
+    import jilmpc.systems as systems
+
+    for name in systems.__all__:
+        assert getattr(systems, name).__module__.startswith("jilmpc.systems.")
+    assert {"StateSpace", "c2d", "tf2ss", "polymul", "incremental", "velocity", "is_observable",
+            "is_controllable", "incremental_observable", "velocity_observable",
+            "minimal_realization", "linearize", "markov_parameters", "markov", "van_loan",
+            "observable_form"} <= set(systems.__all__)
