@@ -13,18 +13,17 @@ x_add``, ``y = C x + y_dist + v``).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
+import jilmpc as jl
+
 
 def _design_numpy(ctrl):
-    from jilmpc.controllers import _design
-
-    H, mats, gains, Acon, soft = eqx.filter_jit(_design)(ctrl)
+    H, mats, gains, Acon, soft = ctrl.design()
     to = lambda t: jax.tree.map(np.asarray, t)
     return to(H), to(mats), to(gains), np.asarray(Acon), np.asarray(soft)
 
@@ -38,7 +37,7 @@ class ReferenceILMPC:
     """NumPy/OSQP implementation of the online ILMPC step; one OSQP object per t."""
 
     def __init__(self, ctrl, *, eps: float = 1e-10):
-        if ctrl.observer != "kalman":
+        if not isinstance(ctrl.observer, jl.KalmanObserver):
             raise ValueError("the reference implements the Kalman observer only")
         self.c = c = ctrl
         self.H, self.mats, self.gains, self.Acon, self.soft = _design_numpy(ctrl)

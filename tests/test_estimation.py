@@ -344,3 +344,36 @@ def test_ilo_iteration_map_4_38_and_deadbeat():
         prev = ye
         v = ilo.update_memory(v, ye[:, None])
     np.testing.assert_allclose(prev, 0.0, atol=1e-12)
+
+
+def test_ilo_batch_pass_step_and_learn_match_explicit_loop():
+    # The pieces the ILMPC runner uses: ILO.step (x̂(0|−1) = 0 and no correction at t = 0),
+    # ILO.estimate_batch (a whole batch) and ILO.learn ((4.33) from y and x̂), with a
+    # measured disturbance, against (4.31)/(4.33) written out; KalmanFilter.step likewise.
+    model, K = _ilo_setup()
+    A, B, C = (np.asarray(m) for m in (model.A, model.B, model.C))
+    Bd = np.array([[0.3], [-0.2]])
+    ilo = ILO(A, B, C, K, Bd=Bd)
+    kf = KalmanFilter(A, B, C, K, Bd)
+    rng = np.random.default_rng(8)
+    N = 7
+    y, u, v, d = (rng.normal(size=s) for s in ((N + 1, 1), (N, 1), (N, 2), (N + 1, 1)))
+    x, xs, xk, xks = np.zeros(2), [], np.zeros(2), []
+    for t in range(N + 1):
+        pred = np.zeros(2) if t == 0 else A @ x + B @ u[t - 1] + Bd @ d[t - 1]
+        x = pred + K @ (y[t] - C @ pred) - (np.zeros(2) if t == 0 else v[t - 1])
+        xs.append(x)
+        predk = np.zeros(2) if t == 0 else A @ xk + B @ u[t - 1] + Bd @ d[t - 1]
+        xk = predk + K @ (y[t] - C @ predk)
+        xks.append(xk)
+    xs, xks = np.array(xs), np.array(xks)
+    xb = np.asarray(ilo.estimate_batch(jnp.asarray(y), jnp.asarray(u), jnp.asarray(v), jnp.asarray(d)))
+    np.testing.assert_allclose(xb, xs, atol=1e-13)
+    for t in (0, 3):
+        tm = max(t - 1, 0)
+        np.testing.assert_allclose(ilo.step(t, xs[tm], u[tm], y[t], v[tm], d[tm]), xs[t], atol=1e-13)
+        np.testing.assert_allclose(kf.step(t, xks[tm], u[tm], y[t], d[tm]), xks[t], atol=1e-13)
+    L = np.asarray(ilo.L)
+    v_next = v - (y[1:] - xs[1:] @ C.T) @ L.T
+    np.testing.assert_allclose(ilo.learn(jnp.asarray(v), jnp.asarray(y), jnp.asarray(xb)), v_next,
+                               atol=1e-13)

@@ -333,9 +333,12 @@ def test_validation_errors():
         ILMPC(StateSpace(np.eye(2) * 0.5, np.eye(2), np.ones((1, 2))), reference=r, p=5, W=0.1,
               K=np.zeros((4, 1)))
     with pytest.raises(ValueError, match="Theorem 4.1"):
-        ILMPC(m, reference=r, p=5, W=0.1, K=K, observer="ilo", L=np.array([[3.0], [0.0]]))
-    with pytest.raises(ValueError, match="observer='ilo'"):
+        ILMPC(m, reference=r, p=5, W=0.1, K=K, observer=jl.LearningObserver(L=np.array([[3.0], [0.0]])))
+    # the ILO gain lives in the observer object: no L keyword valid for one observer only
+    with pytest.raises(TypeError, match="'L'"):
         ILMPC(m, reference=r, p=5, W=0.1, K=K, L=np.array([[1.0], [0.0]]))
+    with pytest.raises(ValueError, match="jl.KalmanObserver"):
+        ILMPC(m, reference=r, p=5, W=0.1, K=K, observer="luenberger")
     with pytest.raises(ValueError, match="singular"):
         ILMPC(m, points=[[(10, 1.0)]], N=10, p=3, K=K)
 

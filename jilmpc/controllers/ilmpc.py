@@ -29,7 +29,13 @@ unconstrained gain, stacked along t. Online (``step``): the linear term, the QP 
 the precomputed gain when there are no constraints), the first move, and the
 batch-difference filter (2.34) (or the iterative learning observer (4.31)–(4.33)).
 
-ILO (``observer="ilo"``): the ILO (4.31) estimates the absolute state x̂_k(t|t) of the
+Observer (``observer=``): :class:`KalmanObserver` (alias ``"kalman"``) runs
+``jl.estimation.KalmanFilter`` (2.34) on batch differences; :class:`LearningObserver`
+(alias ``"ilo"``, ILO gain ``L`` in the object) runs ``jl.estimation.ILO``. The runner
+holds the estimator object (``ILMPCRunner.estimator``) and calls its ``step``,
+``estimate_batch`` and ``learn``.
+
+ILO: the ILO (4.31) estimates the absolute state x̂_k(t|t) of the
 incremental model (2.5) along time with the correction −v_k(t−1), and (4.33) learns v
 between batches. The prediction (4.17) uses Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t), both
 ILO estimates, x̂_{k−1} as batch k−1 made it (with v_{k−1}; ``ILMPCMemory.xh``). The
@@ -57,12 +63,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .. import qp
 from .._misc import as_bounds, as_matrix, as_positive_int, as_weight
+from ..estimation import ILO, KalmanFilter, incremental_kalman_gain
 from ..lifted import horizon_matrices
-from ..systems import StateSpace
+from ..systems import StateSpace, incremental, incremental_observable
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
 
-__all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "reference_from_points"]
+__all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "KalmanObserver",
+           "LearningObserver", "reference_from_points"]
 
 
 # --------------------------------------------------------------------------- helpers
@@ -131,6 +140,59 @@ def _model_arrays(model):
     return A, B, C, Bd, float(getattr(model, "dt", 1.0))
 
 
+# --------------------------------------------------------------------------- observers
+
+
+class KalmanObserver(eqx.Module):
+    """``observer=`` of :class:`ILMPC`: the steady-state Kalman filter (2.34) on batch
+    differences (Δx̂, Δδu, Δy, Δd) of the incremental model; alias ``"kalman"``.
+
+    Example:
+        >>> ctrl = jl.ILMPC(model, reference=r, p=10, K=K, observer=jl.KalmanObserver())
+    """
+
+    def build(self, A, B, C, K, Bd) -> KalmanFilter:
+        """The estimator the runner uses: ``jl.estimation.KalmanFilter(A, B, C, K, Bd)``."""
+        return KalmanFilter(A, B, C, K, Bd)
+
+
+class LearningObserver(eqx.Module):
+    """``observer=`` of :class:`ILMPC`: the iterative learning observer (4.31)–(4.33) on
+    the absolute incremental state, Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t); alias ``"ilo"``.
+
+    Args:
+        L: (n_x + n_u, n_y) iteration-wise gain of (4.33) on the incremental state, with
+            ρ(I − C L) < 1 (Theorem 4.1); ``None`` → Cᵀ(CCᵀ)⁻¹ of the incremental model.
+            ``ILMPC`` stores the observer with its resolved gain.
+
+    Example:
+        >>> ctrl = jl.ILMPC(model, points=pts, N=100, p=100, K=K,
+        ...                 observer=jl.LearningObserver(L=0.5 * C.T))
+    """
+
+    L: jax.Array | None
+
+    def __init__(self, L=None):
+        self.L = None if L is None else jnp.asarray(as_matrix(L, "LearningObserver.L"))
+
+    def build(self, A, B, C, K, Bd) -> ILO:
+        """The estimator the runner uses: ``jl.estimation.ILO(A, B, C, K, L, Bd)`` (validates
+        L by Theorem 4.1 and computes the default when the arguments are concrete)."""
+        return ILO(A, B, C, K, self.L, Bd)
+
+
+_OBSERVER_ALIASES = {"kalman": KalmanObserver, "ilo": LearningObserver}
+
+
+def _as_observer(observer):
+    if isinstance(observer, (KalmanObserver, LearningObserver)):
+        return observer
+    if isinstance(observer, str) and observer in _OBSERVER_ALIASES:
+        return _OBSERVER_ALIASES[observer]()
+    raise ValueError(f"observer must be jl.KalmanObserver(), jl.LearningObserver(L=...) or one "
+                     f"of the aliases 'kalman', 'ilo'; got {observer!r}")
+
+
 # --------------------------------------------------------------------------- runtime pytrees
 
 
@@ -185,8 +247,9 @@ class ILMPC(AbstractController):
             ±inf allowed; bounds on u, δu (time increment), Δu (batch increment), y (soft).
         noise: ``jl.Noise(Qx, Qu, Rn)`` → steady-state gain (2.63) of the augmented
             model (2.58); or ``K`` (n_x + n_u, n_y) directly.
-        observer: "kalman" (2.34) on batch differences, or "ilo" (4.31)–(4.33) with
-            ILO gain ``L`` (default Cᵀ(CCᵀ)⁻¹ of the augmented model).
+        observer: :class:`KalmanObserver` (2.34) on batch differences (alias "kalman"), or
+            :class:`LearningObserver` (4.31)–(4.33) holding the ILO gain L (alias "ilo":
+            default L = Cᵀ(CCᵀ)⁻¹ of the augmented model).
         Bd: (n_x, n_d) measured-disturbance input matrix (default: ``model.Bd``); pd:
             disturbance horizon p_d of (2.61)–(2.62); future disturbances are held at d_k(t).
         qp_settings: ``jl.qp.QPSettings`` for the constrained QP (default
@@ -211,7 +274,7 @@ class ILMPC(AbstractController):
     F0: jax.Array
     Gd0: jax.Array
     K: jax.Array
-    L: jax.Array
+    observer: KalmanObserver | LearningObserver
     reference: jax.Array
     mask: jax.Array
     Q: jax.Array
@@ -237,14 +300,12 @@ class ILMPC(AbstractController):
     n_x: int = eqx.field(static=True)
     n_d: int = eqx.field(static=True)
     pd: int = eqx.field(static=True)
-    observer: str = eqx.field(static=True)
     blocks: tuple = eqx.field(static=True)  # which constraint blocks exist: subset of u, du, Du, y
     dt: float = eqx.field(static=True)
 
     def __init__(self, model, reference=None, *, points=None, N=None, p=None, m=None,
                  Q=1.0, R=0.0, S=0.0, P=0.0, W=0.0, E=100.0, u_bounds=None, du_bounds=None,
-                 Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", L=None,
-                 Bd=None, pd=1, qp_settings=None, Gamma_bar=None):
+                 Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", Bd=None, pd=1, qp_settings=None, Gamma_bar=None):
         Ab, Bb, Cb, Bdb, dt = _model_arrays(model)
         nxb, nu, ny = Ab.shape[0], Bb.shape[1], Cb.shape[0]
         if Bd is not None:
@@ -284,13 +345,11 @@ class ILMPC(AbstractController):
         if pd > p:
             raise ValueError(f"pd={pd} exceeds p={p}")
         # incremental model (2.2)
-        Aa = np.block([[Ab, Bb], [np.zeros((nu, nxb)), np.eye(nu)]])
-        Ba = np.vstack([Bb, np.eye(nu)])
-        Ca = np.hstack([Cb, np.zeros((ny, nu))])
-        Bda = np.vstack([Bdb, np.zeros((nu, nd))])
-        nx = nxb + nu
-        obs = np.linalg.matrix_rank(np.vstack([Ca @ np.linalg.matrix_power(Aa, i) for i in range(nx)]))
-        if obs < nx:
+        base = StateSpace(Ab, Bb, Cb, dt=dt, Bd=Bdb if nd else None)
+        inc = incremental(base)
+        Aa, Ba, Ca, Bda = (np.asarray(M, dtype=np.float64) for M in (inc.A, inc.B, inc.C, inc.Bd))
+        nx = inc.n_x
+        if not incremental_observable(base):
             raise ValueError(
                 "the incremental model (2.2) is not observable (Prop. 2.1): (C̄, Ā) must be "
                 "observable and [[Ā−I, B̄], [C̄, 0]] of full column rank (n_u ≤ n_y)")
@@ -313,14 +372,11 @@ class ILMPC(AbstractController):
             if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
                 blocks.append(name)
         # observer gain
-        if observer not in ("kalman", "ilo"):
-            raise ValueError(f"observer must be 'kalman' or 'ilo', got {observer!r}")
+        observer = _as_observer(observer)
         if (noise is None) == (K is None):
             raise ValueError("give exactly one of noise=jl.Noise(Qx, Qu, Rn) or K=(n_x+n_u, n_y) gain")
         if K is None:
-            from ..estimation import incremental_kalman_gain
-
-            Km = np.asarray(incremental_kalman_gain(model, noise, Gamma_bar), dtype=np.float64)
+            Km = np.asarray(incremental_kalman_gain(base, noise, Gamma_bar), dtype=np.float64)
         else:
             Km = as_matrix(K, "K")
         if Km.shape != (nx, ny):
@@ -328,32 +384,21 @@ class ILMPC(AbstractController):
         rho = _spectral_radius(Aa - Km @ Ca @ Aa)
         if rho >= 1.0:
             raise ValueError(f"K does not stabilise the filter: ρ(A − KCA) = {rho:.4g} ≥ 1")
-        if observer == "ilo":  # validation and default L = Cᵀ(CCᵀ)⁻¹ from estimation.ILO
-            from ..estimation import ILO
-
-            Lm = np.asarray(ILO(Aa, Ba, Ca, Km, L=None if L is None else as_matrix(L, "L"),
-                                Bd=Bda).L, dtype=np.float64)
-        else:
-            if L is not None:
-                raise ValueError("L is the ILO gain: pass observer='ilo' to use it")
-            Lm = np.zeros((nx, ny))
+        if isinstance(observer, LearningObserver):  # Theorem 4.1 check and default L by the ILO
+            observer = LearningObserver(observer.build(Aa, Ba, Ca, Km, Bda).L)
         if qp_settings is None and blocks:
-            from ..qp import QPSettings
-
-            # warm-started (shifted) per-step QPs: polish early (ADMM to 1e-3 or 30
-            # iterations), measured 2x faster on ch4-example1 than QPSettings()'s 1e-4 / 300;
-            # 1 refinement step per polish solve (the polish's 1e-12 KKT test still decides;
-            # against 3 steps: ch2-case2 −13 %, ch4-example1 −5 % time, inputs within 7e-11).
-            # Input rows only (u, δu, Δu): the shifted guess's active set is the answer's,
-            # so the warm start is polished before any ADMM (ch2-case2: 76 800 of 76 800
-            # QPs, 1.9x faster); with output rows it is wrong in ~20 % of steps
-            # (ch4-example1) and each miss costs a tighter ADMM round, so ADMM goes first.
-            qp_settings = QPSettings(admm_eps=1e-3, polish_after=30 if "y" in blocks else 0,
-                                     refine_iter=1)
+            # the per-step QPs are warm-started from the shifted previous solution, so the
+            # polish comes early (ADMM to 1e-3 or 30 iterations) with 1 refinement step per
+            # polish solve (the polish's 1e-12 KKT test still accepts or rejects). With input
+            # rows only (u, δu, Δu) the shifted guess's active set is the answer's, so the warm
+            # start is polished before any ADMM; with output rows it often is not, and each
+            # miss costs a tighter ADMM round, so ADMM goes first.
+            qp_settings = qp.QPSettings(admm_eps=1e-3, polish_after=30 if "y" in blocks else 0,
+                                        refine_iter=1)
         f = jnp.asarray
         self.A, self.B, self.C, self.Bd = f(Aa), f(Ba), f(Ca), f(Bda)
         self.G0, self.F0, self.Gd0 = f(G0), f(F0), f(Gd0)
-        self.K, self.L = f(Km), f(Lm)
+        self.K, self.observer = f(Km), observer
         self.reference, self.mask = f(r), f(z)
         self.Q, self.S, self.R, self.P, self.W, self.E = f(Qm), f(Sm), f(Rm), f(Pm), f(Wm), f(Ev)
         self.u_lo, self.u_hi = f(bnds["u"][0]), f(bnds["u"][1])
@@ -362,7 +407,7 @@ class ILMPC(AbstractController):
         self.y_lo, self.y_hi = f(bnds["y"][0]), f(bnds["y"][1])
         self.qp_settings = qp_settings
         self.N, self.p, self.m, self.n_u, self.n_y, self.n_x, self.n_d = N, p, m, nu, ny, nx, nd
-        self.pd, self.observer, self.blocks, self.dt = pd, observer, tuple(blocks), dt
+        self.pd, self.blocks, self.dt = pd, tuple(blocks), dt
         # design-time check: every per-step Hessian positive definite
         H = np.asarray(_hessians(self))
         eig = np.min(np.linalg.eigvalsh(H))
@@ -370,6 +415,13 @@ class ILMPC(AbstractController):
             raise ValueError(
                 "the QP Hessian is singular at some time step: add weight on the input "
                 "(W on Δδu, P on Δu, R on δu or S on u)")
+
+    @property
+    def L(self) -> jax.Array:
+        """(n_x, n_y) ILO gain of (4.33) (:class:`LearningObserver`); zeros with the Kalman observer."""
+        if isinstance(self.observer, LearningObserver):
+            return self.observer.L
+        return jnp.zeros((self.n_x, self.n_y))
 
     # -- static sizes
     @property
@@ -398,20 +450,25 @@ class ILMPC(AbstractController):
         """Offline design (pure JAX; differentiable in the weights): returns the runner."""
         return _prepare(self)
 
+    def design(self):
+        """The stacked per-step design (module docstring), jitted: H (N, n_z, n_z), the
+        linear-term maps and unconstrained gains (dicts of (N, ...) arrays), the constraint
+        matrices (N, n_rows, n_z) and the soft-row weights (n_rows,) (inf: hard row)."""
+        return _design_jit(self)
+
 
 @eqx.filter_jit
 def _prepare(c: ILMPC) -> ILMPCRunner:
     H, mats, gains, Acon, soft = _design(c)
     prep = None
     if c.constrained:
-        from .. import qp
-
         settings = c.qp_settings
         if c.box:
             prep = jax.vmap(lambda h: qp.prepare(h, None, settings=settings))(H)
         else:
             prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
-    return ILMPCRunner(c, mats, gains, Acon, prep)
+    estimator = c.observer.build(c.A, c.B, c.C, c.K, c.Bd)
+    return ILMPCRunner(c, mats, gains, Acon, prep, estimator)
 
 
 def _masks(N, p0, m0, ny, nu):
@@ -481,6 +538,9 @@ def _hessians(c):
     return _design(c)[0]
 
 
+_design_jit = eqx.filter_jit(_design)
+
+
 def _meas(d, n_d, lead=()):
     """Measured disturbances as (*lead, n_d); a controller without Bd ignores the plant's."""
     if n_d == 0:
@@ -503,34 +563,12 @@ class ILMPCRunner(AbstractRunner):
     gains: dict
     Acon: jax.Array
     prep: object
+    estimator: KalmanFilter | ILO
 
     def target(self, mem):
         """The fixed reference r(1..N) and mask (all ones, or the points of (4.6))."""
         del mem
         return self.ctrl.reference, self.ctrl.mask
-
-    # ---- observer pieces
-    def _ilo_pass(self, y, u, d, v):
-        """Absolute ILO estimates x̂(t|t), t = 0..N, of one batch (4.31) (used for batch 0;
-        the same recursion as ``_estimate``)."""
-        c = self.ctrl
-        du = jnp.diff(jnp.concatenate([jnp.zeros((1, c.n_u)), u], axis=0), axis=0)
-
-        def body(x, t):
-            pred = c.A @ x + c.B @ du[t - 1] + c.Bd @ d[t - 1]
-            pred = jnp.where(t == 0, jnp.zeros_like(x), pred)
-            vt = jnp.where(t == 0, jnp.zeros(c.n_x), v[jnp.maximum(t - 1, 0)])
-            xn = pred + c.K @ (y[t] - c.C @ pred) - vt
-            return xn, xn
-
-        _, xs = lax.scan(body, jnp.zeros(c.n_x), jnp.arange(c.N + 1))
-        return xs
-
-    def _ilo_learn(self, v, y, xh):
-        """(4.33): v_{k+1}(t) = v_k(t) − L y^e_k(t+1), y^e = y − C x̂(t|t)."""
-        c = self.ctrl
-        ye = y[1:] - xh[1:] @ c.C.T
-        return v - ye @ c.L.T
 
     # ---- protocol
     def init(self, y0, d0) -> ILMPCMemory:
@@ -540,9 +578,11 @@ class ILMPCRunner(AbstractRunner):
         v0 = jnp.zeros((c.N, c.n_x))
         y0 = jnp.asarray(y0, float)
         d0 = _meas(d0, c.n_d, (c.N + 1,))
-        if c.observer == "ilo":
-            xh = self._ilo_pass(y0, u0, d0, v0)
-            v = self._ilo_learn(v0, y0, xh)   # v_1 = −L y^e_0
+        est = self.estimator
+        if isinstance(est, ILO):
+            du0 = jnp.diff(jnp.concatenate([jnp.zeros((1, c.n_u)), u0], axis=0), axis=0)  # δu
+            xh = est.estimate_batch(y0, du0, v0, d0)
+            v = est.learn(v0, y0, xh)   # v_1 = −L y^e_0
         else:
             xh = v = jnp.zeros((0, c.n_x))
         return ILMPCMemory(y=y0, u=u0, d=d0, qx=jnp.zeros((c.N, c.n_z)),
@@ -555,25 +595,19 @@ class ILMPCRunner(AbstractRunner):
                           dx=z(c.n_x), du1=z(c.n_u), du2=z(c.n_u), u_last=z(c.n_u),
                           qx=z((c.N, c.n_z)), qy=z((c.N, c.n_rows)), xh=z(mem.xh.shape))
 
-    def _estimate(self, mem, bs, t, y, d):
-        """(Δx̂_k(t|t), ILO estimates): Δx̂ by the batch-difference recursion (2.34), or
-        with the ILO x̂_k(t|t) − x̂_{k−1}(t|t) of (4.31) (module docstring), x̂_k(t|t)
-        stored at row t."""
-        c = self.ctrl
+    def _estimate(self, mem, bs, t, y):
+        """(Δx̂_k(t|t), ILO estimates): Δx̂ by the estimator's step on batch differences
+        (2.34), or with the ILO x̂_k(t|t) − x̂_{k−1}(t|t) of (4.31) (module docstring),
+        x̂_k(t|t) stored at row t."""
+        est = self.estimator
         tm = jnp.maximum(t - 1, 0)
-        first = t == 0
-        if c.observer == "kalman":
-            ddu = bs.du1 - bs.du2                      # Δδu_k(t−1)
-            ddist = bs.d[tm] - mem.d[tm]               # Δd_k(t−1)
-            pred = c.A @ bs.dx + c.B @ ddu + c.Bd @ ddist
-            pred = jnp.where(first, jnp.zeros_like(pred), pred)
-            return pred + c.K @ (y - mem.y[t] - c.C @ pred), bs.xh
-        du_prev = bs.u_last - jnp.where(t >= 2, bs.u[jnp.maximum(t - 2, 0)], 0.0)  # δu_k(t−1)
-        xp = c.A @ bs.xh[tm] + c.B @ du_prev + c.Bd @ bs.d[tm]
-        xp = jnp.where(first, jnp.zeros_like(xp), xp)
-        vt = jnp.where(first, jnp.zeros(c.n_x), mem.v[tm])
-        x = xp + c.K @ (y - c.C @ xp) - vt          # (4.31)
-        return x - mem.xh[t], bs.xh.at[t].set(x)
+        if isinstance(est, ILO):
+            du_prev = bs.u_last - jnp.where(t >= 2, bs.u[jnp.maximum(t - 2, 0)], 0.0)  # δu_k(t−1)
+            x = est.step(t, bs.xh[tm], du_prev, y, mem.v[tm], bs.d[tm])
+            return x - mem.xh[t], bs.xh.at[t].set(x)
+        # Δδu_k(t−1), Δy_k(t), Δd_k(t−1)
+        dx = est.step(t, bs.dx, bs.du1 - bs.du2, y - mem.y[t], bs.d[tm] - mem.d[tm])
+        return dx, bs.xh
 
     def step(self, mem: ILMPCMemory, bs: ILMPCBatch, t, y, d):
         """Time t of batch k: measure y_k(t) (n_y,) and d_k(t) (n_d,), return (bs, u_k(t), info)."""
@@ -582,7 +616,7 @@ class ILMPCRunner(AbstractRunner):
         y = jnp.asarray(y, float)
         d = _meas(d, c.n_d)
         bs = eqx.tree_at(lambda b: (b.y, b.d), bs, (bs.y.at[t].set(y), bs.d.at[t].set(d)))
-        dx, xh = self._estimate(mem, bs, t, y, d)
+        dx, xh = self._estimate(mem, bs, t, y)
         e_prev = c.reference - mem.y[1:]
         vec = dict(
             e=_window(e_prev, t, p0),
@@ -599,8 +633,6 @@ class ILMPCRunner(AbstractRunner):
             info = no_info()
             qx, qy = bs.qx, bs.qy
         else:
-            from .. import qp
-
             M = jax.tree.map(lambda a: a[t], self.mats)
             f = sum(M[k] @ vec[k] for k in ("e", "x", "du", "um", "ul", "d"))
             lo, hi, ysl = self._bounds(M, vec, _window(mem.y[1:], t, p0))
@@ -677,8 +709,8 @@ class ILMPCRunner(AbstractRunner):
         Y = bs.y.at[c.N].set(yN)
         D = bs.d.at[c.N].set(_meas(d, c.n_d))
         xh, v = mem.xh, mem.v
-        if c.observer == "ilo":
+        if isinstance(self.estimator, ILO):
             bs2 = eqx.tree_at(lambda b: (b.y, b.d), bs, (Y, D))
-            _, xh = self._estimate(mem, bs2, c.N, yN, D[c.N])   # x̂_k(t|t), t = 0..N
-            v = self._ilo_learn(mem.v, Y, xh)                    # v_{k+1} (4.33)
+            _, xh = self._estimate(mem, bs2, c.N, yN)          # x̂_k(t|t), t = 0..N
+            v = self.estimator.learn(mem.v, Y, xh)             # v_{k+1} (4.33)
         return ILMPCMemory(y=Y, u=bs.u, d=D, qx=bs.qx, qy=bs.qy, xh=xh, v=v)

@@ -133,9 +133,9 @@ class ILO(eqx.Module):
         Returns:
             (N+1, n_x); row t is x̂_k(t|t).
         """
+        y, u, v = (jnp.asarray(a, dtype=float) for a in (y, u, v))
         N = u.shape[0]
-        if d is None:
-            d = jnp.zeros((N + 1, self.filter.Bd.shape[1]), y.dtype)
+        d = jnp.zeros((N + 1, self.filter.Bd.shape[1])) if d is None else jnp.asarray(d, dtype=float)
 
         def body(x, t):
             tm = jnp.maximum(t - 1, 0)
