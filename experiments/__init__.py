@@ -1,13 +1,23 @@
-"""Thesis experiments. Every module in this package registers itself on import
-(``experiments.registry.register``), so adding an experiment is adding a file."""
+"""Thesis experiments, installed as ``jilmpc_experiments``. Each module registers one
+experiment on import (``registry.register``: a configuration, ``run(**cfg) -> results``
+and ``figures(results, cfg)``); ``jilmpc list`` shows them."""
 
-import importlib
-import pkgutil
+from . import (
+    ch1_example_1_1,
+    ch2_case1,
+    ch2_case2,
+    ch2_case3,
+    ch3_example,
+    ch4_example1,
+    ch4_example2,
+    ch4_example3,
+    ch4_example4,
+    ch5_example1,
+    ch5_example2,
+    tune_ch2_case1,
+)
+from ._report import fmt_value, thesis_rows, write_report
+from .registry import REGISTRY, Experiment, ThesisValue, register, resolve, run_experiment
 
-from .registry import REGISTRY, ThesisValue, register, run_experiment
-
-for _mod in sorted(m.name for m in pkgutil.iter_modules(__path__)):
-    if _mod not in ("registry",) and not _mod.startswith("_"):
-        importlib.import_module(f"{__name__}.{_mod}")
-
-__all__ = ["REGISTRY", "ThesisValue", "register", "run_experiment"]
+__all__ = ["REGISTRY", "Experiment", "ThesisValue", "fmt_value", "register", "resolve",
+           "run_experiment", "thesis_rows", "write_report"]

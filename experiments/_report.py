@@ -3,9 +3,8 @@
 Per experiment: description, status and time, the assumptions it states, a
 table "quantity | thesis | jilmpc | note" built from its ``ThesisValue`` rows
 (``registry.lookup`` into the results), its configuration and its figures
-(linked in the Markdown, base64-embedded in the HTML). Not an experiment
-module (the leading underscore keeps ``experiments/__init__`` from importing
-it as one).
+(the PNG files its summary lists; linked in the Markdown, base64-embedded in
+the HTML). Not an experiment module (the leading underscore).
 """
 
 from __future__ import annotations
@@ -63,9 +62,11 @@ def thesis_rows(exp: Experiment, results: dict | None) -> list[tuple[str, str, s
     return rows
 
 
-def _figures(out_root: Path, name: str) -> list[Path]:
-    d = out_root / name
-    return sorted(d.glob("*.png")) if d.is_dir() else []
+def _figures(out_root: Path, name: str, summary: dict | None) -> list[Path]:
+    """The PNG figures the run wrote (listed in its summary), that exist."""
+    files = [] if summary is None else summary.get("figures", [])
+    paths = (out_root / name / f for f in files if f.endswith(".png"))
+    return [p for p in paths if p.is_file()]
 
 
 def _md_cell(text: str) -> str:
@@ -139,7 +140,7 @@ def write_report(out_root: str | Path, entries: Sequence[dict], *, quick: bool,
             md += [f"Configuration: `{_md_cell(cfg)}` — {summary.get('elapsed_s', 0.0):.1f} s", ""]
             body.append(f"<p class='cfg'>Configuration: <code>{html.escape(cfg)}</code> — "
                         f"{summary.get('elapsed_s', 0.0):.1f} s</p>")
-        for fig in _figures(out_root, exp.name):
+        for fig in _figures(out_root, exp.name, summary):
             rel = fig.relative_to(out_root).as_posix()
             md += [f"![{exp.name}: {fig.stem}]({rel})", ""]
             data = base64.b64encode(fig.read_bytes()).decode("ascii")

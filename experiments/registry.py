@@ -1,11 +1,20 @@
-"""Registry of thesis experiments: each module registers a ``run`` function.
+"""Registry of thesis experiments: one declarative shape for all of them.
 
-An experiment is ``run(out_dir: pathlib.Path, **params) -> dict``: it writes its
-figures into ``out_dir`` and returns a JSON-serialisable result dict. The
-registry validates parameter overrides, runs it with float64 enabled, and
-writes ``summary.json`` (schema version, configuration, package versions,
-seed, results). ``thesis`` rows pair a number printed in the thesis with a
-dotted key into the results, for the reproduction report.
+An experiment module calls :func:`register` once with
+
+* its configuration: ``params`` (defaults), ``quick`` (overrides of ``--quick``),
+  ``help``, ``thesis`` rows (a number printed in the thesis and the dotted key of
+  jilmpc's value in the results) and ``assumptions``;
+* ``run(**cfg) -> dict``: computes only (no files). Keys starting with ``"_"`` may
+  carry arrays or records for the figures; they are not written to summary.json;
+* ``figures(results, cfg) -> dict[str, Figure]`` (optional): matplotlib figures by
+  file stem, built from the shared helpers (``jilmpc.plotting``, ``._figures``).
+
+:func:`run_experiment` resolves and validates the configuration, runs with float64
+enabled, writes ``summary.json`` atomically (schema version, configuration, seed,
+package versions, results, figure files) and saves the figures (PNG, and SVG
+with ``svg=True``). Figures are the registry's switch, not a parameter: on by
+default, off for quick configurations unless asked for.
 """
 
 from __future__ import annotations
@@ -13,13 +22,20 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import json
+import os
 import platform
+import tempfile
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-SCHEMA_VERSION = 1
+import jax
+import numpy as np
+
+from jilmpc import plotting
+
+SCHEMA_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,14 +50,19 @@ class ThesisValue:
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
+    """A registered experiment: configuration, ``run(**cfg) -> results`` and
+    ``figures(results, cfg) -> {stem: Figure}`` (None: no figures)."""
+
     name: str
     description: str
     run: Callable[..., dict]
+    figures: Callable[[Mapping[str, Any], Mapping[str, Any]], dict] | None
     params: Mapping[str, Any]
     quick: Mapping[str, Any]
     help: Mapping[str, str]
     thesis: tuple[ThesisValue, ...]
     assumptions: tuple[str, ...]
+    legacy: bool = False  # run(out_dir, **cfg) writing its own figures (being converted)
 
 
 REGISTRY: dict[str, Experiment] = {}
@@ -52,23 +73,44 @@ def register(
     *,
     description: str,
     params: Mapping[str, Any],
+    run: Callable[..., dict] | None = None,
+    figures: Callable[[Mapping[str, Any], Mapping[str, Any]], dict] | None = None,
     quick: Mapping[str, Any] | None = None,
     help: Mapping[str, str] | None = None,
     thesis: tuple[ThesisValue, ...] = (),
     assumptions: tuple[str, ...] = (),
 ):
-    """Decorator: register ``run(out_dir, **params)`` under ``name``."""
+    """Register an experiment under ``name`` and return its :class:`Experiment`.
+
+    Example::
+
+        EXPERIMENT = register("ch9-demo", description="...", params={"n_batches": 10},
+                              quick={"n_batches": 3}, run=run, figures=figures)
+
+    Without ``run`` it returns a decorator for the old ``run(out_dir, **cfg)`` style
+    (kept only while the experiments are converted).
+    """
+    if name in REGISTRY:
+        raise ValueError(f"experiment {name!r} registered twice")
+    unknown = set(quick or {}) - set(params)
+    if unknown:
+        raise ValueError(f"{name}: quick overrides {sorted(unknown)} are not parameters")
+    reserved = {"figures", "svg"} & set(params) if run is not None else set()
+    if reserved:
+        raise ValueError(f"{name}: {sorted(reserved)} are run_experiment's switches, not "
+                         "parameters; drop them from params")
+
+    def make(fn: Callable[..., dict], legacy: bool) -> Experiment:
+        exp = Experiment(name, description, fn, figures, dict(params), dict(quick or {}),
+                         dict(help or {}), tuple(thesis), tuple(assumptions), legacy)
+        REGISTRY[name] = exp
+        return exp
+
+    if run is not None:
+        return make(run, legacy=False)
 
     def deco(fn: Callable[..., dict]) -> Callable[..., dict]:
-        if name in REGISTRY:
-            raise ValueError(f"experiment {name!r} registered twice")
-        unknown = set(quick or {}) - set(params)
-        if unknown:
-            raise ValueError(f"{name}: quick overrides {sorted(unknown)} are not parameters")
-        REGISTRY[name] = Experiment(
-            name, description, fn, dict(params), dict(quick or {}), dict(help or {}),
-            tuple(thesis), tuple(assumptions),
-        )
+        make(fn, legacy=True)
         return fn
 
     return deco
@@ -111,8 +153,10 @@ def resolve(name: str, overrides: Mapping[str, Any] | None = None, *, quick: boo
         cfg.update(exp.quick)
     for key, val in (overrides or {}).items():
         if key not in exp.params:
+            hint = (" (figures and svg are run_experiment's figures=/svg= switches, "
+                    "--figures/--svg on the command line)" if key in ("figures", "svg") else "")
             raise ValueError(
-                f"{name}: unknown parameter {key!r}; valid: {', '.join(sorted(exp.params))}"
+                f"{name}: unknown parameter {key!r}; valid: {', '.join(sorted(exp.params))}{hint}"
             )
         cfg[key] = coerce(name, key, val, exp.params[key]) if isinstance(val, str) else val
     return cfg
@@ -129,8 +173,6 @@ def _versions() -> dict[str, str]:
 
 
 def _jsonable(obj: Any) -> Any:
-    import numpy as np
-
     if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -143,6 +185,11 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     return obj
+
+
+def public(results: Mapping[str, Any]) -> dict:
+    """The results without the figure-only entries (top-level keys starting with "_")."""
+    return {k: v for k, v in results.items() if not str(k).startswith("_")}
 
 
 def lookup(results: Mapping[str, Any], dotted: str) -> Any:
@@ -158,30 +205,69 @@ def lookup(results: Mapping[str, Any], dotted: str) -> Any:
     return cur
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_figures(figs: Mapping[str, Any], out_dir: Path, *, svg: bool = False) -> list[str]:
+    """Save ``{stem: Figure}`` as ``out_dir/stem.png`` (and ``.svg``); names relative to out_dir."""
+    files = []
+    for stem, fig in figs.items():
+        files += [Path(p).name for p in plotting.save(fig, out_dir / stem, svg=svg)]
+    return files
+
+
 def run_experiment(
     name: str, out_root: str | Path = "results", overrides: Mapping[str, Any] | None = None,
-    *, quick: bool = False,
+    *, quick: bool = False, figures: bool | None = None, svg: bool = False,
 ) -> dict:
-    """Run one experiment; write ``out_root/name/summary.json``; return the summary."""
-    import jax
+    """Run one experiment; write ``out_root/name/summary.json`` (and its figures); return
+    the summary.
 
+    figures: save the experiment's figures; None (default): yes unless ``quick``, or
+    when ``svg`` asks for them. svg: also write each figure as SVG beside its PNG.
+    """
     jax.config.update("jax_enable_x64", True)
     cfg = resolve(name, overrides, quick=quick)
+    exp = REGISTRY[name]
+    draw = (svg or not quick) if figures is None else bool(figures)
     out_dir = Path(out_root) / name
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    results = REGISTRY[name].run(out_dir, **cfg)
+    if exp.legacy:
+        if "figures" in exp.params and (figures is not None or svg):
+            cfg["figures"] = draw
+        if "svg" in exp.params:
+            cfg["svg"] = svg
+        results = exp.run(out_dir, **cfg)
+    else:
+        results = exp.run(**cfg)
     elapsed = time.perf_counter() - t0
+    files: list[str] = []
+    t0 = time.perf_counter()
+    if draw and exp.figures is not None:
+        files = save_figures(exp.figures(results, cfg), out_dir, svg=svg)
+    elif exp.legacy:
+        files = sorted(p.name for p in out_dir.glob("*.png"))
     summary = {
         "schema_version": SCHEMA_VERSION,
         "experiment": name,
         "config": _jsonable(cfg),
         "quick": quick,
+        "seed": _jsonable(cfg.get("seed")),
         "versions": _versions(),
         "elapsed_s": elapsed,
-        "results": _jsonable(results),
+        "figures_s": time.perf_counter() - t0,
+        "figures": files,
+        "results": _jsonable(public(results)),
     }
-    tmp = out_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(out_dir / "summary.json")
+    _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -20,7 +20,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
+import jilmpc as jl
+
+from . import _figures
 from .registry import ThesisValue, register
 
 ASSUMPTIONS = (
@@ -39,8 +43,6 @@ ASSUMPTIONS = (
 
 def build(N: int = 160, p: int = 80, m: int = 10, W: float = 0.1, E: float = 100.0):
     """(plant, controller) of constrained Case 1: (2.64)-(2.67), dt = 0.25."""
-    import jilmpc as jl
-
     dt = 0.25
     plant = jl.LinearPlant(
         ([0.8], [15.0, 8.0, 1.0], dt), N=N,
@@ -59,8 +61,6 @@ def realisation(plant, ctrl, weights, key, n_batches: int, spread: float, roughn
                 remat: bool = False):
     """One realisation: (loss, per-batch ‖e_k‖₂) at ``weights`` = {"W": ...}; ``remat``:
     ``jax.checkpoint`` per batch (``jl.simulate(remat=True)``, for the gradient)."""
-    import jilmpc as jl
-
     kd, ks = jax.random.split(key)
     resp = plant.exo.out_resp
     scale = 1.0 + spread * jax.random.uniform(kd, (resp.shape[0],), minval=-1.0, maxval=1.0)
@@ -82,7 +82,52 @@ def make_loss(plant, ctrl, n_batches: int, n_real: int, spread: float, roughness
     return loss
 
 
-@register(
+def run(*, N, p, m, n_batches, n_train, n_test, steps, lr, dist_spread, roughness, seed, W0, E):
+    """Tune W on ``n_train`` realisations, evaluate thesis and tuned W on ``n_test`` others."""
+    plant, ctrl = build(N, p, m, W0, E)
+    loss = make_loss(plant, ctrl, n_batches, n_train, dist_spread, roughness)
+    key_train, key_test = jax.random.split(jax.random.key(seed))
+    res = jl.tune(loss, {"W": float(W0)}, optimizer=optax.adam(lr), steps=steps, key=key_train)
+    W_tuned = float(res.best_weights["W"])
+
+    # held-out realisations (other keys), both weight settings in one sharded sweep
+    out = jl.sweep(lambda k, w: realisation(plant, ctrl, w, k, n_batches, dist_spread, roughness),
+                   key_test, n_test, params={"W": [float(W0), W_tuned]}, progress=False)
+    test_loss, norms = np.asarray(out[0]), np.asarray(out[1])  # (2, n_test), (2, n_test, K)
+    before, after = float(test_loss[0].mean()), float(test_loss[1].mean())
+    stats = [jl.sweep_stats(norms[i]).as_dict() for i in range(2)]
+    return {
+        "initial_weights": {"W": float(W0), "E": float(E)},
+        "tuned_weights": {"W": W_tuned, "E": float(E)},
+        "train_loss": {"before": float(res.loss[0]), "after": float(np.min(res.loss)),
+                       "per_step": res.loss.tolist()},
+        "test_loss": {"before": before, "after": after,
+                      "relative_change": (after - before) / before,
+                      "per_realisation_before": test_loss[0].tolist(),
+                      "per_realisation_after": test_loss[1].tolist()},
+        "weights_history": {"W": np.asarray(res.weights_history["W"]).tolist()},
+        "grad_norm": res.grad_norm.tolist(),
+        "error_norm": {"thesis_weights": stats[0], "tuned_weights": stats[1]},
+        "_heldout_norms": norms,
+    }
+
+
+def figures(res, cfg):
+    """Training loss per Adam iterate; held-out ‖e_k‖₂ bands with thesis and tuned W."""
+    W0, W = res["initial_weights"]["W"], res["tuned_weights"]["W"]
+    norms = res["_heldout_norms"]
+    return {
+        "loss_per_step": _figures.convergence(
+            {"training loss": np.asarray(res["train_loss"]["per_step"])},
+            xlabel="iterate (1: initial W)", ylabel="training loss",
+            title="tune-ch2-case1: training loss per Adam step"),
+        "heldout_error_norms": _figures.quantile_bands(
+            {f"thesis W = {W0:g} (median)": norms[0], f"tuned W = {W:.4g} (median)": norms[1]},
+            title="held-out realisations: ‖e_k‖₂ per batch"),
+    }
+
+
+EXPERIMENT = register(
     "tune-ch2-case1",
     description="Gradient tuning (optax Adam on log W) of constrained Case 1's Δδu weight "
                 "through the differentiable closed loop; held-out evaluation with jl.sweep",
@@ -106,53 +151,6 @@ def make_loss(plant, ctrl, n_batches: int, n_real: int, spread: float, roughness
                     "lower than with the thesis weights"),
     ),
     assumptions=ASSUMPTIONS,
+    run=run,
+    figures=figures,
 )
-def run(out_dir, *, N, p, m, n_batches, n_train, n_test, steps, lr, dist_spread, roughness,
-        seed, W0, E):
-    import optax
-
-    import jilmpc as jl
-
-    plant, ctrl = build(N, p, m, W0, E)
-    loss = make_loss(plant, ctrl, n_batches, n_train, dist_spread, roughness)
-    key_train, key_test = jax.random.split(jax.random.key(seed))
-    res = jl.tune(loss, {"W": float(W0)}, optimizer=optax.adam(lr), steps=steps, key=key_train)
-    W_tuned = float(res.best_weights["W"])
-
-    # held-out realisations (other keys), both weight settings in one sharded sweep
-    out = jl.sweep(lambda k, w: realisation(plant, ctrl, w, k, n_batches, dist_spread, roughness),
-                   key_test, n_test, params={"W": [float(W0), W_tuned]}, progress=False)
-    test_loss, norms = np.asarray(out[0]), np.asarray(out[1])  # (2, n_test), (2, n_test, K)
-    before, after = float(test_loss[0].mean()), float(test_loss[1].mean())
-
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    ax.plot(np.arange(len(res.loss)), res.loss, "o-", ms=3)
-    ax.set_xlabel("optimisation step")
-    ax.set_ylabel("training loss")
-    ax.set_yscale("log")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.set_title("tune-ch2-case1: training loss per Adam step")
-    fig.tight_layout()
-    jl.plotting.save(fig, out_dir / "loss_per_step")
-    fig = jl.plot_sweep(norms[0], label=f"thesis W = {W0:g} (median)")
-    jl.plot_sweep(norms[1], ax=fig.axes[0], label=f"tuned W = {W_tuned:.4g} (median)")
-    fig.axes[0].set_title("held-out realisations: ‖e_k‖₂ per batch")
-    fig.tight_layout()
-    jl.plotting.save(fig, out_dir / "heldout_error_norms")
-
-    stats = [jl.sweep_stats(norms[i]).as_dict() for i in range(2)]
-    return {
-        "initial_weights": {"W": float(W0), "E": float(E)},
-        "tuned_weights": {"W": W_tuned, "E": float(E)},
-        "train_loss": {"before": float(res.loss[0]), "after": float(np.min(res.loss)),
-                       "per_step": res.loss.tolist()},
-        "test_loss": {"before": before, "after": after,
-                      "relative_change": (after - before) / before,
-                      "per_realisation_before": test_loss[0].tolist(),
-                      "per_realisation_after": test_loss[1].tolist()},
-        "weights_history": {"W": np.asarray(res.weights_history["W"]).tolist()},
-        "grad_norm": res.grad_norm.tolist(),
-        "error_norm": {"thesis_weights": stats[0], "tuned_weights": stats[1]},
-    }

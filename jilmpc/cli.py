@@ -1,43 +1,40 @@
 """The ``jilmpc`` command: list, run and reproduce the thesis experiments.
 
     jilmpc list
-    jilmpc run NAME [--out DIR] [--batches K] [--set key=value ...] [--quick] [--svg]
+    jilmpc run NAME [--out DIR] [--batches K] [--set key=value ...] [--quick]
+                    [--figures | --no-figures] [--svg]
     jilmpc run NAME --help          # the experiment's parameters, defaults and help
-    jilmpc reproduce [--quick] [--only NAME ...] [--out results] [--svg]
+    jilmpc reproduce [--quick] [--only NAME ...] [--out results] [--figures | --no-figures]
+                     [--svg]
 
 Every run enables float64 (``jax_enable_x64``) and writes
 ``OUT/NAME/summary.json`` (schema version, configuration, package versions,
-results) and PNG figures (and SVG with ``--svg``). ``reproduce`` runs every
-registered experiment with a progress display and writes ``OUT/report.md``
-and a self-contained ``OUT/report.html``. Mistakes (unknown experiment,
-unknown or malformed ``--set``) exit with status 2 and a one-line message.
+results) and the experiment's PNG figures (and SVG with ``--svg``); with
+``--quick`` figures are written only when asked for (``--figures`` or ``--svg``).
+``reproduce`` runs every registered experiment with a progress display and
+writes ``OUT/report.md`` and a self-contained ``OUT/report.html``. Mistakes
+(unknown experiment, unknown or malformed ``--set``) exit with status 2 and a
+one-line message.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import time
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
+from tqdm.auto import tqdm
+
+from jilmpc_experiments import REGISTRY, resolve, run_experiment, thesis_rows, write_report
+
 _BATCH_KEYS = ("n_batches", "batches", "n_iterations", "iterations", "K")
 
 
 class CLIError(Exception):
     """A user mistake: printed as one line, exit status 2."""
-
-
-def _registry():
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import jilmpc_experiments
-    from jilmpc_experiments import registry
-
-    return jilmpc_experiments, registry
 
 
 def _parse_sets(name: str, pairs: Sequence[str] | None) -> dict[str, str]:
@@ -50,14 +47,14 @@ def _parse_sets(name: str, pairs: Sequence[str] | None) -> dict[str, str]:
     return out
 
 
-def _experiment(registry, name: str):
-    if name not in registry.REGISTRY:
-        raise CLIError(f"unknown experiment {name!r}; valid: {', '.join(sorted(registry.REGISTRY))}"
+def _experiment(name: str):
+    if name not in REGISTRY:
+        raise CLIError(f"unknown experiment {name!r}; valid: {', '.join(sorted(REGISTRY))}"
                        " (see `jilmpc list`)")
-    return registry.REGISTRY[name]
+    return REGISTRY[name]
 
 
-def _overrides(registry, exp, sets: dict[str, str], batches: int | None, quick: bool) -> dict:
+def _overrides(exp, sets: dict[str, str], batches: int | None, quick: bool) -> dict:
     if batches is not None:
         key = next((k for k in _BATCH_KEYS if k in exp.params), None)
         if key is None:
@@ -67,55 +64,33 @@ def _overrides(registry, exp, sets: dict[str, str], batches: int | None, quick: 
             raise CLIError(f"{exp.name}: --batches must be a positive integer, got {batches}")
         sets = {key: str(batches), **sets}
     try:
-        registry.resolve(exp.name, sets, quick=quick)  # validate before running anything
+        resolve(exp.name, sets, quick=quick)  # validate before running anything
     except (KeyError, ValueError) as exc:
         raise CLIError(str(exc.args[0] if exc.args else exc)) from None
     return sets
 
 
-@contextlib.contextmanager
-def _also_svg(enabled: bool):
-    """While active, every PNG a matplotlib figure saves is also saved as SVG beside it."""
-    if not enabled:
-        yield
-        return
-    from matplotlib.figure import Figure
-
-    orig = Figure.savefig
-
-    def savefig(self, fname, *args, **kwargs):
-        res = orig(self, fname, *args, **kwargs)
-        if isinstance(fname, (str, Path)) and str(fname).lower().endswith(".png"):
-            kw = {k: v for k, v in kwargs.items() if k not in ("dpi", "format")}
-            orig(self, Path(fname).with_suffix(".svg"), *args, **kw)
-        return res
-
-    Figure.savefig = savefig
-    try:
-        yield
-    finally:
-        Figure.savefig = orig
-
-
 def _experiment_help(exp) -> str:
     lines = [f"usage: jilmpc run {exp.name} [--out DIR] [--batches K] [--set key=value ...] "
-             "[--quick] [--svg]", "", exp.description, "", "parameters (--set key=value):"]
+             "[--quick] [--figures | --no-figures] [--svg]", "", exp.description, "",
+             "parameters (--set key=value):"]
     width = max((len(k) for k in exp.params), default=0)
     for key, default in exp.params.items():
         quick = f" [quick: {exp.quick[key]!r}]" if key in exp.quick else ""
         hint = exp.help.get(key, "")
         lines.append(f"  {key:<{width}}  default {default!r}{quick}" + (f"  — {hint}" if hint else ""))
+    if exp.figures is not None:
+        lines += ["", "figures: PNG (and SVG with --svg), not with --quick unless --figures"]
     if exp.assumptions:
         lines += ["", "assumptions:"] + [f"  - {a}" for a in exp.assumptions]
     return "\n".join(lines)
 
 
 def _cmd_list(args) -> int:
-    _, registry = _registry()
-    names = sorted(registry.REGISTRY)
+    names = sorted(REGISTRY)
     width = max((len(n) for n in names), default=0)
     for n in names:
-        print(f"{n:<{width}}  {registry.REGISTRY[n].description}")
+        print(f"{n:<{width}}  {REGISTRY[n].description}")
     return 0
 
 
@@ -125,20 +100,16 @@ def _cmd_run(args, parser_run) -> int:
             parser_run.print_help()
             return 0
         raise CLIError("run: give an experiment name (see `jilmpc list`)")
-    _, registry = _registry()
-    exp = _experiment(registry, args.name)
+    exp = _experiment(args.name)
     if args.help:
         print(_experiment_help(exp))
         return 0
-    sets = _overrides(registry, exp, _parse_sets(exp.name, args.set), args.batches, args.quick)
-    if args.svg and "svg" in exp.params:
-        sets.setdefault("svg", "true")
-    with _also_svg(args.svg):
-        summary = registry.run_experiment(exp.name, args.out, sets, quick=args.quick)
+    sets = _overrides(exp, _parse_sets(exp.name, args.set), args.batches, args.quick)
+    summary = run_experiment(exp.name, args.out, sets, quick=args.quick, figures=args.figures,
+                             svg=args.svg)
     out_dir = Path(args.out) / exp.name
-    print(f"{exp.name}: done in {summary['elapsed_s']:.1f} s -> {out_dir / 'summary.json'}")
-    from jilmpc_experiments._report import thesis_rows
-
+    print(f"{exp.name}: done in {summary['elapsed_s']:.1f} s -> {out_dir / 'summary.json'}"
+          + (f" and {len(summary['figures'])} figure files" if summary["figures"] else ""))
     rows = thesis_rows(exp, summary["results"])
     if rows:
         w = max(len(r[0]) for r in rows)
@@ -148,15 +119,10 @@ def _cmd_run(args, parser_run) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from tqdm.auto import tqdm
-
-    _, registry = _registry()
-    from jilmpc_experiments._report import write_report
-
-    names = sorted(registry.REGISTRY)
+    names = sorted(REGISTRY)
     if args.only:
         for n in args.only:
-            _experiment(registry, n)
+            _experiment(n)
         names = [n for n in names if n in set(args.only)]
     out = Path(args.out)
     entries = []
@@ -164,12 +130,12 @@ def _cmd_reproduce(args) -> int:
     bar = tqdm(names, desc="reproduce", unit="exp", file=sys.stderr, disable=not args.progress)
     for name in bar:
         bar.set_postfix_str(name)
-        exp = registry.REGISTRY[name]
+        exp = REGISTRY[name]
         t0 = time.perf_counter()
         summary, err = None, None
         try:
-            with _also_svg(args.svg):
-                summary = registry.run_experiment(name, out, quick=args.quick)
+            summary = run_experiment(name, out, quick=args.quick, figures=args.figures,
+                                     svg=args.svg)
         except Exception as exc:  # one failing experiment must not stop the report
             err = f"{type(exc).__name__}: {exc}".splitlines()[0]
             (out / name).mkdir(parents=True, exist_ok=True)
@@ -201,11 +167,15 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override a parameter (repeatable)")
     run.add_argument("--quick", action="store_true", help="the experiment's quick configuration")
+    run.add_argument("--figures", action=argparse.BooleanOptionalAction, default=None,
+                     help="write the figures (default: yes, but not with --quick)")
     run.add_argument("--svg", action="store_true", help="also write SVG figures")
     rep = sub.add_parser("reproduce", help="run every experiment and write the report")
     rep.add_argument("--quick", action="store_true", help="fewer batches (minutes, not hours)")
     rep.add_argument("--only", nargs="+", metavar="NAME", help="only these experiments")
     rep.add_argument("--out", default="results", help="output root (default: results)")
+    rep.add_argument("--figures", action=argparse.BooleanOptionalAction, default=None,
+                     help="write the figures (default: yes, but not with --quick)")
     rep.add_argument("--svg", action="store_true", help="also write SVG figures")
     rep.add_argument("--no-progress", dest="progress", action="store_false",
                      help="no progress bar")

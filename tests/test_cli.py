@@ -4,27 +4,32 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from experiments import registry
-from experiments._report import fmt_value
 from jilmpc import cli, plotting
+from jilmpc_experiments import fmt_value, registry, thesis_rows
 
 FAKE = "zz-test-fake"
 BROKEN = "zz-test-broken"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
 def fake():
-    def run(out_dir, n_batches, gain, label, seed):
+    def run(n_batches, gain, label, seed):
         norms = [float(np.exp(-gain * k)) for k in range(n_batches)]
-        fig = plotting.error_norms(np.asarray(norms))
-        plotting.save(fig, out_dir / "norms")
-        return {"error_norm": norms, "stats": {"final": norms[-1]}, "label": label, "seed": seed}
+        return {"error_norm": norms, "stats": {"final": norms[-1]}, "label": label, "seed": seed,
+                "_norms": np.asarray(norms)}
 
-    def broken(out_dir, x):
+    def figures(res, cfg):
+        assert isinstance(res["_norms"], np.ndarray) and cfg["seed"] == res["seed"]
+        return {"norms": plotting.error_norms(res["_norms"])}
+
+    def broken(x):
         raise RuntimeError("deliberate failure\nsecond line")
 
     registry.register(
@@ -33,9 +38,9 @@ def fake():
         quick={"n_batches": 3}, help={"gain": "decay rate per batch"},
         thesis=(registry.ThesisValue("final norm", "0.1353", "stats.final", "e^{-0.5·4}"),
                 registry.ThesisValue("absent", "1.0", "stats.nope", "missing key")),
-        assumptions=("a fake assumption",),
-    )(run)
-    registry.register(BROKEN, description="always fails", params={"x": 1})(broken)
+        assumptions=("a fake assumption",), run=run, figures=figures,
+    )
+    registry.register(BROKEN, description="always fails", params={"x": 1}, run=broken)
     yield
     registry.REGISTRY.pop(FAKE, None)
     registry.REGISTRY.pop(BROKEN, None)
@@ -60,6 +65,8 @@ def test_run_with_overrides_batches_and_svg(fake, tmp_path, capsys):
     assert "jax" in summary["versions"]
     np.testing.assert_allclose(summary["results"]["error_norm"], np.exp(-0.25 * np.arange(4)))
     assert (tmp_path / FAKE / "norms.png").exists() and (tmp_path / FAKE / "norms.svg").exists()
+    assert summary["figures"] == ["norms.png", "norms.svg"] and summary["seed"] == 0
+    assert "_norms" not in summary["results"]  # figure-only entries stay out of the summary
     out = capsys.readouterr().out
     assert "final norm" in out and "thesis" in out
 
@@ -68,6 +75,9 @@ def test_run_quick_and_help(fake, tmp_path, capsys):
     assert cli.main(["run", FAKE, "--quick", "--out", str(tmp_path)]) == 0
     assert json.loads((tmp_path / FAKE / "summary.json").read_text())["config"]["n_batches"] == 3
     assert not (tmp_path / FAKE / "norms.svg").exists()
+    assert not (tmp_path / FAKE / "norms.png").exists()  # quick: no figures unless asked
+    assert cli.main(["run", FAKE, "--quick", "--figures", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / FAKE / "norms.png").exists() and not (tmp_path / FAKE / "norms.svg").exists()
     capsys.readouterr()
     assert cli.main(["run", FAKE, "--help"]) == 0
     out = capsys.readouterr().out
@@ -109,8 +119,8 @@ def test_unknown_name_subprocess_has_no_traceback():
 
 
 def test_reproduce_writes_report(fake, tmp_path, capsys):
-    rc = cli.main(["reproduce", "--quick", "--only", FAKE, BROKEN, "--out", str(tmp_path),
-                   "--no-progress"])
+    rc = cli.main(["reproduce", "--quick", "--figures", "--only", FAKE, BROKEN, "--out",
+                   str(tmp_path), "--no-progress"])
     assert rc == 1  # BROKEN failed, but the report is still written
     md = (tmp_path / "report.md").read_text()
     page = (tmp_path / "report.html").read_text()
@@ -123,6 +133,9 @@ def test_reproduce_writes_report(fake, tmp_path, capsys):
     assert (tmp_path / BROKEN / "error.txt").read_text().count("Traceback") == 1
     assert cli.main(["reproduce", "--quick", "--only", FAKE, "--out", str(tmp_path / "b"),
                      "--no-progress"]) == 0
+    # a quick reproduction writes no figures, and its report embeds none (not stale ones)
+    assert not (tmp_path / "b" / FAKE / "norms.png").exists()
+    assert "data:image/png" not in (tmp_path / "b" / "report.html").read_text()
 
 
 def test_value_formatting():
@@ -136,7 +149,23 @@ def test_value_formatting():
 
 
 def test_every_registered_thesis_number_gets_a_row():
-    from experiments._report import thesis_rows
-
     for exp in registry.REGISTRY.values():
         assert len(thesis_rows(exp, {})) == len(exp.thesis)
+
+
+def test_figures_and_svg_are_switches_not_parameters(fake, tmp_path):
+    with pytest.raises(ValueError, match="run_experiment's figures=/svg= switches"):
+        registry.run_experiment(FAKE, tmp_path, {"figures": True})
+    with pytest.raises(ValueError, match="switches, not parameters"):
+        registry.register("zz-test-reserved", description="", params={"figures": True},
+                          run=lambda figures: {})
+    assert "zz-test-reserved" not in registry.REGISTRY
+
+
+def test_every_package_folder_is_installed():
+    """pyproject's explicit package list (needed for the jilmpc_experiments mapping) names
+    every folder of Python files under jilmpc/, and maps experiments/ to jilmpc_experiments."""
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert tool["package-dir"] == {"jilmpc_experiments": "experiments"}
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "jilmpc").rglob("*.py")}
+    assert set(tool["packages"]) == found | {"jilmpc_experiments"}
