@@ -174,7 +174,7 @@ def test_per_batch_remat_same_gradient_less_memory():
 def test_experiment_tune_ch2_case1_quick(tmp_path):
     from experiments import run_experiment
 
-    s = run_experiment("tune-ch2-case1", tmp_path, quick=True)
+    s = run_experiment("tune-ch2-case1", tmp_path, quick=True, figures=True)
     r = s["results"]
     assert r["initial_weights"]["W"] == 0.1 and r["tuned_weights"]["W"] > 0
     assert r["train_loss"]["after"] < r["train_loss"]["before"]
