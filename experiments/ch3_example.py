@@ -17,9 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jilmpc import analysis, plotting
-from jilmpc.controllers import ILMPC, run_open_loop
+from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
-from jilmpc.plants import BatchReactor, Disturbance, reactor_model_thesis
+from jilmpc.plants import BatchReactor, Disturbance, open_loop, reactor_model_thesis
 from jilmpc.simulate import simulate
 
 from .registry import register
@@ -36,7 +36,7 @@ def _response_and_jacobian(plant, u):
     """y(1..N) of the plant under u (N,) and its Jacobian dy/du (reverse mode through diffrax)."""
 
     def y_of(uu):
-        return run_open_loop(plant, uu.reshape(-1, 1), jax.random.key(0), jnp.int32(1))[1][1:, 0]
+        return open_loop(plant, uu.reshape(-1, 1), jax.random.key(0), jnp.int32(1))[1][1:, 0]
 
     return y_of(u), jax.jacrev(y_of)(u)
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 import time
 
 import jax
+import matplotlib.pyplot as plt
 import numpy as np
 
 import jilmpc as jl
 from jilmpc import plotting
-from jilmpc.controllers import ptp_ilc, simulate_ilc
+from jilmpc.controllers import ptp_ilc
 
 from ._ch4_common import (
     POINTS,
@@ -30,17 +31,18 @@ from .registry import ThesisValue, register
 
 
 def run_ilc(plant, model, K, *, S, P, Q, u_max, y_bounds=None, E=1e4, key):
-    """PTP ILC for K iterations; iteration 1 uses the update from batch 0 (u ≡ 0), as the
-    ILMPC's memory does, so both controllers have seen the same data before iteration 1.
-    Returns (ilc, record of iterations 1..K, seconds per iteration of a compiled run)."""
+    """PTP ILC for K iterations under jl.simulate; iteration 1 uses the update from the
+    zero-input batch 0, as the ILMPC's memory does, so both controllers have seen the same
+    data before iteration 1. Returns (ilc, record of iterations 1..K, seconds per batch of
+    a compiled run: K + 1 open-loop batches, K + 1 QP updates)."""
     ilc = ptp_ilc(model, POINTS, N=plant.N, Q=Q, S=S, P=P, u_bounds=(-u_max, u_max),
                   y_bounds=y_bounds, E=E)
-    rec = simulate_ilc(plant, ilc, K + 1, key, first_batch=0)
+    rec = jl.simulate(plant, ilc, K, key)
     jax.block_until_ready(rec.y)
     t0 = time.perf_counter()
-    jax.block_until_ready(simulate_ilc(plant, ilc, K + 1, key, first_batch=0).y)
+    jax.block_until_ready(jl.simulate(plant, ilc, K, key).y)
     dt = (time.perf_counter() - t0) / (K + 1)
-    return ilc, jax.tree.map(lambda a: a[1:], rec), dt
+    return ilc, rec, dt
 
 
 def timed_simulate(plant, ctrl, K, key):
@@ -116,8 +118,6 @@ def run(out_dir, **cfg):
         for what, arr, ylabel, tt in (("output", "y", "y", t), ("input", "u", "u", t[:-1])):
             Y = np.concatenate([np.asarray(getattr(r, arr))[:, :, 0] for r in recs])
             KK = np.asarray(getattr(recs[0], arr)).shape[0]
-            import matplotlib.pyplot as plt
-
             fig, ax = plt.subplots(figsize=(6.4, 3.6))
             for k in batches:
                 ax.plot(tt, Y[k - 1], lw=1.2, label=f"PTP ILMPC, iteration {k}")

@@ -34,7 +34,6 @@ from .controllers import (
     pid_matrix,
     ptp_ilc,
     reference_from_points,
-    simulate_ilc,
     tao_law,
     tao_matrices,
     togai_yamano_law,

@@ -173,6 +173,71 @@ def test_ptp_ilc_update_and_fixed_point():
     assert int(state.k) == 400
 
 
+def _point_rows(points, n_y):
+    """0-based lifted rows (t−1)·n_y + i of the points and their values, time-major."""
+    entries = sorted(((t - 1) * n_y + i, v) for i, p in enumerate(points) for t, v in p)
+    return np.array([r for r, _ in entries]), np.array([v for _, v in entries])
+
+
+def test_ptp_ilc_under_simulate_matches_lifted_loop():
+    """jl.simulate(LinearPlant, PTPILC) = an explicit lifted loop of the normal equations:
+    u_1 is the update from the zero-input batch 0, e_k = r̃ − Z G_p u_k; the record's e is
+    zero off the points and its status/iterations are 0 (no QP)."""
+    N, K = 10, 25
+    plant, model = _random_pair(11, 3, 2, 2)
+    pts = _points(np.random.default_rng(1), 2, N, 2)
+    S, P = 1e-2, 1e-2
+    ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
+    rec = jl.simulate(jl.LinearPlant(plant, N), ilc, K, jax.random.key(0))
+    Gp = np.asarray(lifted(plant, N)[0])
+    Gm = np.asarray(lifted(model, N)[0])
+    rows, rt = _point_rows(pts, 2)
+    H = Gm[rows].T @ Gm[rows] + (S + P) * np.eye(2 * N)
+    u = np.zeros(2 * N)
+    U, norms = [], []
+    for k in range(K + 1):  # k = 0: the zero-input batch, not recorded
+        e = rt - (Gp @ u)[rows]
+        if k:
+            U.append(u)
+            norms.append(np.linalg.norm(e))
+        u = u + np.linalg.solve(H, Gm[rows].T @ e - S * u)
+    np.testing.assert_allclose(np.asarray(rec.u).reshape(K, -1), np.array(U), atol=1e-9)
+    np.testing.assert_allclose(rec.error_norm, norms, rtol=1e-9, atol=1e-12)
+    E = np.asarray(rec.e).reshape(K, -1)
+    off = np.setdiff1d(np.arange(2 * N), rows)
+    assert np.all(E[:, off] == 0)
+    np.testing.assert_allclose(E[:, rows], rt[None] - np.array(U) @ Gp[rows].T, atol=1e-9)
+    assert int(np.max(np.asarray(rec.status))) == 0 and int(np.max(np.asarray(rec.iterations))) == 0
+    # u1 given: batch 1 applies it, batch 0 is not learned from
+    rec1 = jl.simulate(jl.LinearPlant(plant, N), ptp_ilc(model, pts, N=N, S=S, P=P, u1=0.0), 2,
+                       jax.random.key(0))
+    np.testing.assert_allclose(rec1.u[0], 0.0, atol=0)
+    np.testing.assert_allclose(rec1.u[1].reshape(-1), U[0], atol=1e-9)
+
+
+def test_ptp_ilc_constrained_under_simulate_reports_its_update():
+    """Constrained PTP ILC in the loop: every step of batch k reports the QP that made u_k
+    (status 0, iterations ≥ 0), and its slack is the soft-bound violation of that QP's
+    prediction y_{k−1} + G Δu, computed here from the lifted plant and model."""
+    N, K = 12, 4
+    plant, model = _random_pair(13, 2, 1, 1)
+    pts = [[(4, 2.0), (8, -2.0), (12, 0.0)]]
+    lo, hi = -1.2, 1.5
+    ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-3.0, 3.0), y_bounds=(lo, hi), E=1e3)
+    rec = jl.simulate(jl.LinearPlant(plant, N), ilc, K, jax.random.key(0))
+    Gp = np.asarray(lifted(plant, N)[0])
+    Gm = np.asarray(lifted(model, N)[0])
+    U = np.asarray(rec.u)[:, :, 0]
+    assert np.all(np.asarray(rec.status) == 0)
+    assert np.all(np.abs(U) <= 3.0 + 1e-7)
+    for k in range(1, K):  # the update after batch k (row k − 1) made batch k + 1's input
+        y_pred = Gp @ U[k - 1] + Gm @ (U[k] - U[k - 1])
+        viol = np.max(np.maximum(np.maximum(y_pred - hi, lo - y_pred), 0.0))
+        np.testing.assert_allclose(np.asarray(rec.slack)[k], viol, atol=1e-7)
+        assert np.all(np.asarray(rec.slack)[k] == np.asarray(rec.slack)[k, 0])
+    assert np.max(np.asarray(rec.slack)) > 1e-4  # the soft bounds bind (not vacuous)
+
+
 def test_ptp_ilc_constrained_update_matches_osqp():
     """One constrained update (hard u, δu bounds; soft y bounds, weight E) vs OSQP on the
     explicit-slack QP of (4.24)–(4.29) (t = 0, p = m = N). Tolerance 1e-5 (OSQP, polished)."""

@@ -2,7 +2,6 @@
 the open-loop PTP ILC."""
 
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
-from .ilc import PTPILC, ILCRecord, PTPILCState, ptp_ilc, run_open_loop, simulate_ilc
 from .ilmpc import ILMPC, ILMPCBatch, ILMPCMemory, ILMPCRunner, reference_from_points
 from .laws import (
     ILCController,
@@ -20,3 +19,4 @@ from .laws import (
     tao_matrices,
     togai_yamano_law,
 )
+from .ptp_ilc import PTPILC, PTPILCRunner, PTPILCState, ptp_ilc

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import as_positive_int, as_weight, concrete
+from .._misc import as_positive_int, concrete, weight
 from ..lifted import cumulative_matrix, difference_matrix
 from .base import AbstractController, AbstractRunner, no_info
 
@@ -57,10 +57,6 @@ def _f64(x):
     return jnp.asarray(x, dtype=jnp.result_type(float))
 
 
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _gain(value, shape: tuple[int, int], name: str):
     """Scalar (times I, square only), vector (diagonal) or matrix gain of ``shape``."""
     g = _f64(value)
@@ -74,17 +70,9 @@ def _gain(value, shape: tuple[int, int], name: str):
         return jnp.diag(g)
     if g.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {tuple(g.shape)}")
-    if _is_concrete(g) and not bool(np.all(np.isfinite(np.asarray(g)))):
+    if concrete(g) is not None and not bool(np.all(np.isfinite(np.asarray(g)))):
         raise ValueError(f"{name} contains NaN or inf")
     return g
-
-
-def _lifted_weight1(value, n: int, name: str, *, definite: bool = False):
-    """Lifted weight (scalar, (n,) or (n, n)); PSD (PD if ``definite``) checked when concrete."""
-    W = _gain(value, (n, n), name)
-    if _is_concrete(W):
-        as_weight(np.asarray(W), n, name, definite=definite)
-    return W
 
 
 def _plain_init(u1):
@@ -253,10 +241,10 @@ def _tao_gains(B, Q, R):
     if B.ndim == 1:
         B = B.reshape(-1, 1)
     n_y, n_u = B.shape
-    Qm = _lifted_weight1(Q, n_y, "Q")
-    Rm = _lifted_weight1(R, n_u, "R")
+    Qm = weight(Q, n_y, "Q")
+    Rm = weight(R, n_u, "R")
     H = B.T @ Qm @ B + Rm
-    if _is_concrete(H) and np.linalg.eigvalsh(np.asarray(H)).min() <= 1e-12 * max(1.0, float(jnp.abs(H).max())):
+    if concrete(H) is not None and np.linalg.eigvalsh(np.asarray(H)).min() <= 1e-12 * max(1.0, float(jnp.abs(H).max())):
         raise ValueError("BᵀQB + R must be positive definite: increase R or check B")
     return jnp.linalg.solve(H, B.T @ Qm @ B), jnp.linalg.solve(H, B.T @ Qm)
 
@@ -301,8 +289,8 @@ def amann_law(G, Q=1.0, R=1.0) -> ILCLaw:
             change weight (positive definite). Scalars, vectors (diagonals) or matrices.
     """
     G = _f64(G)
-    Qm = _lifted_weight1(Q, G.shape[0], "Q")
-    Rm = _lifted_weight1(R, G.shape[1], "R", definite=True)
+    Qm = weight(Q, G.shape[0], "Q")
+    Rm = weight(R, G.shape[1], "R", definite=True)
     return general_law(jnp.eye(G.shape[1]), jnp.linalg.solve(Rm, G.T @ Qm))
 
 
@@ -314,10 +302,10 @@ def lee_law(G, Q=1.0, R=0.0) -> ILCLaw:
         G: (N n_y, N n_u) lifted model; Q, R: lifted weights with GᵀQG + R ≻ 0.
     """
     G = _f64(G)
-    Qm = _lifted_weight1(Q, G.shape[0], "Q")
-    Rm = _lifted_weight1(R, G.shape[1], "R")
+    Qm = weight(Q, G.shape[0], "Q")
+    Rm = weight(R, G.shape[1], "R")
     H = G.T @ Qm @ G + Rm
-    if _is_concrete(H) and np.linalg.eigvalsh(np.asarray(0.5 * (H + H.T))).min() <= 1e-12 * max(1.0, float(jnp.abs(H).max())):
+    if concrete(H) is not None and np.linalg.eigvalsh(np.asarray(0.5 * (H + H.T))).min() <= 1e-12 * max(1.0, float(jnp.abs(H).max())):
         raise ValueError("GᵀQG + R must be positive definite: give R > 0 or a G of full column rank")
     return general_law(jnp.eye(G.shape[1]), jnp.linalg.solve(H, G.T @ Qm))
 
