@@ -8,6 +8,7 @@ import time
 import jax
 import numpy as np
 
+import jilmpc as jl
 from jilmpc.systems import StateSpace, observable_form, polymul, tf2ss
 
 # Example 1/3 (4.69)-(4.72) and Example 2 (4.73)-(4.76): reference points.
@@ -40,8 +41,6 @@ def first_order_step(size: float, start: int, tau: float, N: int, dt: float = 1.
 def step_disturbance(size: float, at: int, batches) -> tuple:
     """The output disturbance of (4.69): a step of ``size`` from t = ``at`` through 1/(5s+1)
     (ZOH), in the listed batches only, as a ``disturbances=`` tuple for jl.LinearPlant."""
-    import jilmpc as jl
-
     batches = [int(b) for b in batches]
     if not batches:
         return ()

@@ -82,3 +82,9 @@ def test_shapes_validated():
         analysis.ilc_input_map(np.eye(3), np.eye(3), np.eye(2))
     with pytest.raises(ValueError, match="square"):
         analysis.spectral_radius(np.ones((2, 3)))
+
+
+def test_analysis_package_reexports():
+    for name in analysis.__all__:
+        assert getattr(analysis, name).__module__.startswith("jilmpc.analysis.")
+    assert not hasattr(analysis, "ptp_points")  # one parser: jilmpc.lifted.parse_points

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import jilmpc as jl
-from jilmpc.analysis import ptp_converged_error, ptp_points
+from jilmpc.analysis import ptp_converged_error
 from jilmpc.controllers import ptp_ilc
-from jilmpc.lifted import difference_matrix, extraction_matrix, lifted
+from jilmpc.lifted import difference_matrix, extraction_matrix, lifted, parse_points
 from jilmpc.systems import StateSpace, incremental
 
 
@@ -106,7 +106,8 @@ def test_converged_error_free_response_and_u_prev():
     S, R = 0.05, 0.1
     Gp, Fp = (np.asarray(a) for a in lifted(plant, N))
     Gm = np.asarray(lifted(model, N)[0])
-    _, rows, rt = ptp_points(pts, 1, N)
+    rp = parse_points(pts, 1, N)
+    rows, rt = rp.rows, rp.r_tilde
     IL = np.asarray(difference_matrix(N, 1))
     Ia = np.zeros(N)
     Ia[0] = 1.0
@@ -157,7 +158,8 @@ def test_ptp_ilc_update_and_fixed_point():
     ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
     Gp = np.asarray(lifted(plant, N)[0])
     Gm = np.asarray(lifted(model, N)[0])
-    _, rows, rt = ptp_points(pts, 2, N)
+    rp = parse_points(pts, 2, N)
+    rows, rt = rp.rows, rp.r_tilde
     state = ilc.init()
     update = jax.jit(type(ilc).update)  # the design is a pytree argument: no recompiles
     u_ref = np.zeros(N * 2)
@@ -257,7 +259,8 @@ def test_ptp_ilc_constrained_update_matches_osqp():
     assert int(new.status) == 0
     # explicit slack QP over z = [Δu; ε]
     G = np.asarray(lifted(model, N)[0])
-    _, rows, rt = ptp_points(pts, 1, N)
+    rp = parse_points(pts, 1, N)
+    rows, rt = rp.rows, rp.r_tilde
     e = rt - y_k[rows]
     H = G[rows].T @ G[rows] + 1e-3 * np.eye(N)
     f = -G[rows].T @ e
@@ -354,12 +357,19 @@ def test_ilo_output_estimation_error_vanishes():
     mem = runner.init(y0, d0)
     step = jax.jit(lambda m, k: run_batch(pl, runner, m, jax.random.key(1), k)[0])
     A, B, C, K = (np.asarray(a) for a in (ctrl.A, ctrl.B, ctrl.C, ctrl.K))
+    assert isinstance(runner.estimator, jl.ILO)          # the loop runs estimation's ILO
     ye_ilo, ye_plain = [], []
     for k in range(1, 41):
+        v_prev = mem.v
         mem = step(mem, k)
         y, u = np.asarray(mem.y), np.asarray(mem.u)
         ye_ilo.append(np.max(np.abs(y - np.asarray(mem.xh) @ C.T)))
         du = np.diff(np.concatenate([np.zeros((1, 2)), u]), axis=0)
+        if k in (1, 40):  # the in-batch steps equal the ILO's whole-batch pass and (4.33)
+            np.testing.assert_allclose(mem.xh, runner.estimator.estimate_batch(mem.y, du, v_prev),
+                                       atol=1e-10)
+            np.testing.assert_allclose(mem.v, runner.estimator.learn(v_prev, mem.y, mem.xh),
+                                       atol=1e-12)
         x, errs = np.zeros(A.shape[0]), []
         for t in range(N + 1):  # plain filter (4.30), same K, no iteration-wise input
             pred = np.zeros_like(x) if t == 0 else A @ x + B @ du[t - 1]

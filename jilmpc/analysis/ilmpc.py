@@ -1,7 +1,8 @@
-"""Convergence analysis: batch-to-batch error maps, Φ (2.55), converged errors e*
-(1.17, 3.26, 4.68), noise floor (5.60) and error-norm metrics.
+"""ILMPC convergence: the batch map Φ (2.55), the converged error e* (3.26) / (3.29),
+and the point-to-point converged error ẽ* (4.61)–(4.68).
 
-Sections are kept in chapter order; each function gives its equation number.
+Design-time analysis of a built ``jl.ILMPC`` (NumPy) and a pure-JAX lifted form of
+(4.68) that can be differentiated.
 """
 
 from __future__ import annotations
@@ -10,138 +11,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._misc import lifted_weight
-from .controllers.ilmpc import KalmanObserver
-from .lifted import parse_points
+from .._misc import as_matrix, as_weight, lifted_weight
+from ..controllers.ilmpc import KalmanObserver
+from ..lifted import lifted, parse_points
+from ..systems import StateSpace
 
-# --- Chapter 1: lifted ILC error maps ---------------------------------------
-
-
-def spectral_radius(M, *, block: int | None = None, tri_tol: float = 1e-12) -> jax.Array:
-    """ρ(M) = max |λ_i(M)| of a square matrix (asymptotic convergence iff ρ < 1).
-
-    Lifted ILC maps are (block) lower triangular with repeated diagonal blocks, whose
-    eigenvalues ``eigvals`` computes only to about eps^(1/N). So: with ``block = b`` M is
-    taken as block lower triangular with b × b diagonal blocks (checked when concrete)
-    and ρ comes from those blocks; without it, a concrete M that is lower triangular up
-    to ``tri_tol`` · max|M| (rounding, e.g. from a pseudo-inverse) uses its diagonal;
-    anything else goes through ``jnp.linalg.eigvals``.
-    """
-    M = jnp.asarray(M)
-    if M.ndim != 2 or M.shape[0] != M.shape[1]:
-        raise ValueError(f"M must be square, got shape {tuple(M.shape)}")
-    n = M.shape[0]
-    concrete = not isinstance(M, jax.core.Tracer)
-    if block is None and concrete and n:
-        Mn = np.asarray(M)
-        if np.max(np.abs(np.triu(Mn, 1)), initial=0.0) <= tri_tol * max(1.0, np.max(np.abs(Mn))):
-            block = 1
-    if block is not None:
-        b = int(block)
-        if b < 1 or n % b:
-            raise ValueError(f"block must be a positive divisor of the size {n}, got {block!r}")
-        nb = n // b
-        if concrete:
-            Mn = np.asarray(M).reshape(nb, b, nb, b)
-            upper = np.triu(np.ones((nb, nb), dtype=bool), 1)
-            if np.any(np.abs(Mn.transpose(0, 2, 1, 3)[upper]) > tri_tol * max(1.0, np.max(np.abs(Mn)))):
-                raise ValueError("M is not block lower triangular with the given block size")
-        diag = M.reshape(nb, b, nb, b)[np.arange(nb), :, np.arange(nb), :]  # (nb, b, b)
-        if b == 1:
-            return jnp.max(jnp.abs(diag.reshape(-1)))
-        return jnp.max(jnp.abs(jnp.linalg.eigvals(diag)))
-    return jnp.max(jnp.abs(jnp.linalg.eigvals(M)))
-
-
-def induced_norm(M, ord=2) -> jax.Array:
-    """Induced (operator) norm ‖M‖_i for i ∈ {1, 2, ∞} (monotone convergence iff < 1).
-
-    1: max column abs sum; 2: largest singular value; ∞ (``jnp.inf`` or ``"inf"``): max row
-    abs sum.
-    """
-    M = jnp.asarray(M)
-    if M.ndim != 2:
-        raise ValueError(f"M must be a matrix, got shape {tuple(M.shape)}")
-    key = {1: 1, "1": 1, 2: 2, "2": 2, np.inf: np.inf, "inf": np.inf}.get(ord)
-    if key is None:
-        raise ValueError(f"ord must be 1, 2 or inf, got {ord!r}")
-    return jnp.linalg.norm(M, ord=key)
-
-
-def induced_norms(M) -> dict:
-    """{"rho": ρ(M), "1": ‖M‖₁, "2": ‖M‖₂, "inf": ‖M‖_∞} (square M)."""
-    return {"rho": spectral_radius(M), "1": induced_norm(M, 1), "2": induced_norm(M, 2),
-            "inf": induced_norm(M, np.inf)}
-
-
-def _ilc_mats(T_s, T_e, T_u):
-    T_s, T_e = jnp.asarray(T_s), jnp.asarray(T_e)
-    if T_s.ndim != 2 or T_e.ndim != 2 or T_e.shape != (T_s.shape[1], T_s.shape[0]):
-        raise ValueError(f"T_s must be (N n_y, N n_u) and T_e (N n_u, N n_y); got {T_s.shape} "
-                         f"and {T_e.shape}")
-    n = T_s.shape[1]
-    T_u = jnp.eye(n) if T_u is None else jnp.asarray(T_u)
-    if T_u.shape != (n, n):
-        raise ValueError(f"T_u must be ({n}, {n}), got {tuple(T_u.shape)}")
-    return T_s, T_e, T_u
-
-
-def ilc_input_map(T_s, T_e, T_u=None) -> jax.Array:
-    """Batch-to-batch input map T_u − T_e T_s of the law (1.16) on the plant y = T_s u.
-
-    u_{k+1} = (T_u − T_e T_s) u_k + T_e (r − d); the thesis's convergence condition is
-    ‖T_u − T_e T_s‖_i < 1 (‖I − T_e T_s‖₂ in Example 1.1, (1.24)). T_u defaults to I.
-    """
-    T_s, T_e, T_u = _ilc_mats(T_s, T_e, T_u)
-    return T_u - T_e @ T_s
-
-
-def ilc_error_map(T_s, T_e, T_u=None) -> jax.Array:
-    """Batch-to-batch error map of (1.16): e_{k+1} = M_e e_k (+ a constant if T_u ≠ I).
-
-    T_u = I (default): M_e = I − T_s T_e (any T_s). Otherwise T_s must be square and
-    invertible and M_e = T_s (T_u − T_e T_s) T_s⁻¹, similar to :func:`ilc_input_map`.
-    """
-    T_s, T_e, T_uu = _ilc_mats(T_s, T_e, T_u)
-    if T_u is None:
-        return jnp.eye(T_s.shape[0]) - T_s @ T_e
-    if T_s.shape[0] != T_s.shape[1]:
-        raise ValueError("with T_u ≠ I the error recursion needs a square, invertible T_s")
-    M = T_uu - T_e @ T_s
-    return T_s @ jnp.linalg.solve(T_s.T, M.T).T
-
-
-def ilc_converged_input(T_s, T_e, r, T_u=None, d=None) -> jax.Array:
-    """u* = (I − T_u + T_e T_s)⁻¹ T_e (r − d), the fixed point of (1.16) on y = T_s u + d."""
-    T_s, T_e, T_u = _ilc_mats(T_s, T_e, T_u)
-    c = jnp.asarray(r) - (0.0 if d is None else jnp.asarray(d))
-    return jnp.linalg.solve(jnp.eye(T_s.shape[1]) - T_u + T_e @ T_s, T_e @ c)
-
-
-def ilc_converged_error(T_s, T_e, r, T_u=None, d=None) -> jax.Array:
-    """Converged error (1.17): e* = (I − T_s (I − T_u + T_e T_s)⁻¹ T_e)(r − d).
-
-    Valid when ρ(T_u − T_e T_s) < 1; zero when T_u = I and T_e T_s is invertible.
-    """
-    T_s = jnp.asarray(T_s)
-    c = jnp.asarray(r) - (0.0 if d is None else jnp.asarray(d))
-    return c - T_s @ ilc_converged_input(T_s, T_e, r, T_u=T_u, d=d)
-
-
-def hoilc_companion(T_s, Lambdas, Gammas) -> jax.Array:
-    """Block companion matrix of higher-order ILC (1.18) on y = T_s u.
-
-    u_{k+1} = Σ_j (Λ_j − Γ_j T_s) u_{k−j} + const, so the stacked history
-    [u_k; …; u_{k−n}] evolves by this ((n+1) N n_u)² matrix; ρ < 1 ⇔ convergence.
-    """
-    T_s, L, G = jnp.asarray(T_s), jnp.asarray(Lambdas), jnp.asarray(Gammas)
-    n1, m = L.shape[0], L.shape[1]
-    top = jnp.concatenate([L[j] - G[j] @ T_s for j in range(n1)], axis=1)
-    if n1 == 1:
-        return top
-    shift = jnp.concatenate([jnp.eye((n1 - 1) * m), jnp.zeros(((n1 - 1) * m, m))], axis=1)
-    return jnp.concatenate([top, shift], axis=0)
-
+__all__ = [
+    "ilmpc_batch_map",
+    "ilmpc_converged_error",
+    "converged_error_scalar",
+    "ptp_converged_error_lifted",
+    "ptp_converged_error",
+]
 
 # --- Chapters 2 and 3: ILMPC convergence matrix and converged error ---------
 
@@ -149,16 +30,12 @@ def hoilc_companion(T_s, Lambdas, Gammas) -> jax.Array:
 def _plant_lifted_np(plant_sys, N):
     """Lifted original-input plant matrix (N n_y, N n_u): y = G_p u (zero initial state).
     ``plant_sys`` may also be that matrix itself (e.g. a linearisation of a nonlinear plant)."""
-    from .lifted import lifted as _lifted
-
     if isinstance(plant_sys, (np.ndarray, jax.Array)) and np.ndim(plant_sys) == 2:
         return np.asarray(plant_sys, dtype=float)
     if hasattr(plant_sys, "A") and hasattr(plant_sys, "B") and hasattr(plant_sys, "C"):
-        from .systems import StateSpace
-
         sys = plant_sys if isinstance(plant_sys, StateSpace) else StateSpace(
             np.asarray(plant_sys.A), np.asarray(plant_sys.B), np.asarray(plant_sys.C))
-        return np.asarray(_lifted(sys, N)[0])
+        return np.asarray(lifted(sys, N)[0])
     raise TypeError("plant must be a jl.StateSpace or a plant with A, B, C (e.g. jl.LinearPlant)")
 
 
@@ -224,14 +101,6 @@ def ilmpc_batch_map(ctrl, plant) -> np.ndarray:
     return np.eye(N * ny) - Gp @ M
 
 
-def batch_map_norms(Phi) -> dict:
-    """ρ(Φ) (Theorem 2.1) and ‖Φ‖_{1,2,∞} (Theorem 2.2) as floats: keys rho, 1, 2, inf."""
-    Phi = np.asarray(Phi)
-    return {"rho": float(np.max(np.abs(np.linalg.eigvals(Phi)))),
-            "1": float(np.linalg.norm(Phi, 1)), "2": float(np.linalg.norm(Phi, 2)),
-            "inf": float(np.linalg.norm(Phi, np.inf))}
-
-
 def ilmpc_converged_error(ctrl, plant, r=None, *, free=None) -> np.ndarray:
     """Converged error e* of (3.26) for the ILMPC with t = 0, m = p = N.
 
@@ -250,11 +119,8 @@ def ilmpc_converged_error(ctrl, plant, r=None, *, free=None) -> np.ndarray:
     Example:
         >>> e_star = ilmpc_converged_error(ctrl, plant_sys)   # → 0 when R = 0 (Theorem 3.2)
     """
-    from .lifted import lifted as _lifted
-    from .systems import StateSpace
-
     N, nu, ny = ctrl.N, ctrl.n_u, ctrl.n_y
-    G = np.asarray(_lifted(StateSpace(np.asarray(ctrl.A), np.asarray(ctrl.B), np.asarray(ctrl.C)), N)[0])
+    G = np.asarray(lifted(StateSpace(np.asarray(ctrl.A), np.asarray(ctrl.B), np.asarray(ctrl.C)), N)[0])
     GpIL = _plant_lifted_np(plant, N)
     IL = np.eye(N * nu) - np.eye(N * nu, k=-nu)
     z = np.asarray(ctrl.mask).reshape(-1)
@@ -276,18 +142,8 @@ def converged_error_scalar(G, Gp, Q, R, r):
     """(3.29): e* = (1 − G G_p Q / (G G_p Q + R)) r for N = 1, SISO (G model, G_p plant)."""
     return (1.0 - G * Gp * Q / (G * Gp * Q + R)) * r
 
+
 # --- Chapter 4: point-to-point converged error ------------------------------
-
-
-def ptp_points(points, n_y: int, N: int):
-    """``(times, rows, r_tilde)`` of :func:`jilmpc.lifted.parse_points` (4.1)–(4.5)."""
-    rp = parse_points(points, n_y, N)
-    return rp.times, rp.rows, rp.r_tilde
-
-
-def _lifted_weight(W, n_u: int, N: int, name: str) -> np.ndarray:
-    """NumPy :func:`jilmpc._misc.lifted_weight`, kept for ``controllers.ilc`` until it imports that."""
-    return np.asarray(lifted_weight(W, n_u, N, name))
 
 
 def ptp_converged_error_lifted(Gp, Gm, rows, r_tilde, Q, S, R, *, free=None, u_prev=None,
@@ -368,9 +224,6 @@ def ptp_converged_error(plant, model, points, *, N: int, Q=1.0, S=0.0, R=0.0, x0
         >>> ptp_converged_error(sys, sys, [[(5, 1.0), (10, 0.0)]], N=10)   # S = R = 0
         Array([0., 0.], dtype=float64)
     """
-    from ._misc import as_matrix, as_weight
-    from .lifted import lifted
-
     if plant.n_u != model.n_u or plant.n_y != model.n_y:
         raise ValueError(f"plant and model must have the same inputs/outputs: plant "
                          f"({plant.n_u}, {plant.n_y}), model ({model.n_u}, {model.n_y})")
@@ -390,48 +243,3 @@ def ptp_converged_error(plant, model, points, *, N: int, Q=1.0, S=0.0, R=0.0, x0
     if return_input:
         return out[0], out[1].reshape(N, n_u)
     return out
-
-# --- Chapter 5: noise floor -------------------------------------------------
-
-
-def output_covariance(A, C, Gamma, Qw, Rv, N: int) -> jax.Array:
-    """Output covariance R_y(t), t = 1..N, of (5.60) for x(0) = 0.
-
-    R_y(t) = Σ_{i=0}^{t-1} C A^i Γ Q Γᵀ (Aᵀ)^i Cᵀ + R. A (n, n), C (q, n), Γ (n, n_w),
-    Qw (n_w, n_w) state noise, Rv (q, q) measurement noise (scalars/vectors accepted).
-    Returns (N, q, q).
-    """
-    from ._misc import as_matrix, as_positive_int, as_weight
-
-    A = as_matrix(A, "A")
-    C = as_matrix(C, "C")
-    Gamma = as_matrix(Gamma, "Gamma")
-    N = as_positive_int(N, "N")
-    if A.shape[0] != A.shape[1] or C.shape[1] != A.shape[0] or Gamma.shape[0] != A.shape[0]:
-        raise ValueError("output_covariance: A must be (n, n), C (q, n), Gamma (n, n_w)")
-    Qw = jnp.asarray(as_weight(Qw, Gamma.shape[1], "Qw"))
-    Rv = jnp.asarray(as_weight(Rv, C.shape[0], "Rv"))
-    A, C, Gamma = jnp.asarray(A), jnp.asarray(C), jnp.asarray(Gamma)
-    W = Gamma @ Qw @ Gamma.T
-
-    def step(X, _):
-        X = A @ X @ A.T + W
-        return X, C @ X @ C.T + Rv
-
-    _, Ry = jax.lax.scan(step, jnp.zeros_like(A), None, length=N)
-    return Ry
-
-
-def noise_floor(A, C, Gamma, Qw, Rv, N: int) -> jax.Array:
-    """Lower bound of the error norm (5.60): √E[yᵀy] = √trace(diag{R_y(1..N)}).
-
-    The part of ‖r_k − ỹ_k‖ no controller can remove (state and measurement noise).
-    Example 1 of Ch. 5 (A, C of (5.58), Γ = [1, 1]ᵀ, Q = 0.01, R = 1.5, N = 500)
-    gives 27.41 (the thesis prints 27.49; t = 0..N gives 27.44, a stationary x(0) 27.414:
-    27.49 needs Q ≈ 0.0375, or is one sampled noise vector's norm, std ≈ 0.87).
-
-    >>> float(noise_floor([[0.5]], [[1.0]], [[0.0]], 0.0, 1.0, 4))
-    2.0
-    """
-    Ry = output_covariance(A, C, Gamma, Qw, Rv, N)
-    return jnp.sqrt(jnp.sum(jnp.trace(Ry, axis1=1, axis2=2)))
