@@ -15,11 +15,16 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jilmpc import analysis, bvrt, plotting
+import jilmpc as jl
+from jilmpc import analysis, plotting
+from jilmpc.estimation.batch_kalman import bkf_gains
+from jilmpc.identification.ili import ili_init, ili_markov, ili_update
+from jilmpc.lifted import block_toeplitz
 
 from .registry import ThesisValue, register
 
@@ -37,14 +42,37 @@ LABELS = {"deterministic": "deterministic ILC (5.26)", "batch": "approach 1: bat
           "time": "approach 2: time-domain KF (OKID)"}
 
 
-def run_monte_carlo(plant, refs, u1, key, n_real, *, approaches=APPROACHES, **kw):
-    """vmap each approach over ``n_real`` noise keys; returns {approach: outputs (n_real, K, ...)}."""
+def controllers(refs, u1, *, p, p_obs, era_order, Q_bkf, R_bkf, ident, ili_method, okid_method,
+                bkf_shared=None, ident_gain="pinv", rls_prior=0.0, R=None, approaches=APPROACHES):
+    """The three approaches as ``jl.StochasticILC`` controllers for the references ``refs``."""
+    gain = jl.RLS(rls_prior) if ident_gain == "rls" else ident_gain
+    opts = {"deterministic": {"ident": jl.ILI(p, method=ili_method, gain=gain)},
+            "batch": {"ident": jl.ILI(p, method=ili_method, gain=gain),
+                      "kalman": jl.BatchKalman(Q_bkf, R_bkf, gains=bkf_shared)},
+            "time": {"ident": jl.OKID(p_obs, order=era_order, method=okid_method, gain=gain)}}
+    return {ap: jl.StochasticILC(ap, refs, u1, source=ident, R=R, **opts[ap]) for ap in approaches}
+
+
+def batch_outputs(rec: jl.Record) -> dict:
+    """Per-batch outputs of one realisation from its Record: ``error_norm`` ‖r_k − ỹ_k‖ on the
+    measured outputs t = 1..N (what (5.60) bounds), ``true_error_norm`` without measurement
+    noise, ``y`` (K, N q) measured y(1..N), ``u`` (K, N m)."""
+    K = rec.u.shape[0]
+    return {"error_norm": jnp.linalg.norm((rec.reference - rec.y_meas[:, 1:]).reshape(K, -1), axis=1),
+            "true_error_norm": rec.error_norm, "y": rec.y_meas[:, 1:].reshape(K, -1),
+            "u": rec.u.reshape(K, -1)}
+
+
+def run_monte_carlo(plant, ctrls, n_batches, key, n_real):
+    """``jl.simulate`` each controller over ``n_real`` noise keys (vmap); returns
+    {approach: outputs (n_real, K, ...)} (see :func:`batch_outputs`) and the wall times."""
     keys = jax.random.split(key, n_real)
     out, timing = {}, {}
-    for ap in approaches:
-        f = jax.jit(jax.vmap(lambda k, ap=ap: bvrt.simulate_bvrt(plant, refs, u1, k, approach=ap, **kw)))
+    for ap, ctrl in ctrls.items():
+        f = eqx.filter_jit(jax.vmap(lambda c, k: batch_outputs(jl.simulate(plant, c, n_batches, k)),
+                                    in_axes=(None, 0)))
         t0 = time.perf_counter()
-        res = f(keys)
+        res = f(ctrl, keys)
         jax.block_until_ready(res)
         timing[ap] = time.perf_counter() - t0
         out[ap] = {k: np.asarray(v) for k, v in res.items()}
@@ -54,16 +82,12 @@ def run_monte_carlo(plant, refs, u1, key, n_real, *, approaches=APPROACHES, **kw
 def shared_gains(plant, u1, p, Q, R, K, method):
     """Batch-KF gains (5.40)-(5.41) from the model G_1 that (5.21) identifies from the
     noise-free response to the first input (the same in every realisation)."""
-    N = plant.N
-    if method == "solve":
-        U = bvrt.input_toeplitz(u1.reshape(N, 1), N)
-        g = jax.scipy.linalg.solve_triangular(U, (plant.Gp @ u1).reshape(N, 1), trans="T", lower=False).T
-        st = bvrt.ILIState(g)
-    else:
-        st = bvrt.ili_update(bvrt.ili_init(plant.n_y, plant.n_u, p), u1.reshape(N, plant.n_u),
-                             (plant.Gp @ u1).reshape(N, plant.n_y), method=method)
-    G1 = bvrt.lifted_from_markov(bvrt.ili_markov(st, plant.n_u), N)
-    return jax.jit(bvrt.bkf_gains, static_argnums=3)(G1, Q, R, K)
+    N, m, q = plant.N, plant.n_u, plant.n_y
+    u = jnp.asarray(u1).reshape(N, m)
+    _, _, d = jl.open_loop(plant, u, jax.random.key(0), 1)       # d[:, :q]: noise-free y
+    st = ili_update(ili_init(q, m, p), u, d[1:, :q], method=method)
+    G1 = block_toeplitz(ili_markov(st, m), N)
+    return jax.jit(bkf_gains, static_argnums=3)(G1, Q, R, K)
 
 
 def first_batch_within(mean_norms: np.ndarray, level: float) -> int | None:
@@ -183,7 +207,7 @@ def monte_carlo_thesis_values(fig: str) -> tuple:
         "G_{k-1}u_k of (5.34)); 'ident' switches to 'true'/'measured'. ident_measured_check runs "
         "all three laws on measured outputs, with U_k^† as printed (each batch identifies "
         "from itself alone: diverges) and with the identification accumulated over batches "
-        "(bvrt.rls_update, ridge prior 3000): converges after a large transient in batches 2-4. "
+        "(jl.RLS(3000): identification.ili.rls_update, ridge prior 3000): converges after a large transient in batches 2-4. "
         "Approach 2's Kalman gain comes from OKID on the measured outputs.",
         "(5.21) identifies p_ili = 100 Markov parameters (U_k's first 100 block rows; CA^100B/CB ≈ 4e-6).",
         "Batch KF: P⁻ → ∞ before batch 1, so Ê_1 = Ẽ_1 and P_1 = R; Q = 0.01 I, R = 1.5 I as printed. "
@@ -206,16 +230,16 @@ def monte_carlo_thesis_values(fig: str) -> tuple:
 )
 def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, qilc_R,
         qilc_real, qilc_batches, tail, measured_check) -> dict:
-    plant = bvrt.BVRTPlant.from_matrices(A1, B1, C1, GAMMA1, 0.01, 1.5, N)
+    plant = jl.stochastic_plant(A1, B1, C1, GAMMA1, 0.01, 1.5, N)
     key = jax.random.key(seed)
     kr, kn, kq, km = jax.random.split(key, 4)
-    refs = jax.vmap(lambda k: bvrt.reference_ch5(k, N))(jax.random.split(kr, n_batches + 1))
+    refs = jax.vmap(lambda k: jl.reference_ch5(k, N))(jax.random.split(kr, n_batches + 1))
     u1 = jnp.ones(N)
     floor = float(analysis.noise_floor(A1, C1, GAMMA1, 0.01, 1.5, N))
     kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=0.01, R_bkf=1.5, ident=ident,
               ili_method="chol", okid_method="chol")
     Ks = shared_gains(plant, u1, p_ili, 0.01, 1.5, n_batches, "chol")
-    out, timing = run_monte_carlo(plant, refs, u1, kn, n_real, bkf_shared=Ks, **kw)
+    out, timing = run_monte_carlo(plant, controllers(refs, u1, bkf_shared=Ks, **kw), n_batches, kn, n_real)
     res = summarise(out, floor, tail=tail)
     res["noise_floor"] = floor
     res["noise_floor_t0_to_N"] = float(np.sqrt(floor**2 + 1.5))
@@ -229,7 +253,8 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
     Rs = jnp.asarray(qilc_R, dtype=jnp.float64)
 
     def q_run(R, key):
-        return bvrt.simulate_bvrt(plant, qref, u1, key, approach="time", R_qilc=R, **kw)["error_norm"]
+        ctrl = controllers(qref, u1, R=R, approaches=("time",), **kw)["time"]
+        return batch_outputs(jl.simulate(plant, ctrl, qilc_batches, key))["error_norm"]
 
     qn = np.asarray(jax.jit(jax.vmap(jax.vmap(q_run, (None, 0)), (0, None)))(Rs, qkeys)).mean(axis=1)
     qres = {str(r): qn[i] for i, r in enumerate(qilc_R)}
@@ -243,8 +268,9 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
         # alone) and accumulated over batches (rls_update with a ridge prior), 8 realisations
         res["ident_measured_check"] = {}
         for gain, prior in (("pinv", 0.0), ("rls", MEASURED_RLS_PRIOR)):
-            chk, _ = run_monte_carlo(plant, refs, u1, km, 8, bkf_shared=Ks,
-                                     **{**kw, "ident": "measured", "ident_gain": gain, "rls_prior": prior})
+            ctrls = controllers(refs, u1, bkf_shared=Ks,
+                                **{**kw, "ident": "measured", "ident_gain": gain, "rls_prior": prior})
+            chk, _ = run_monte_carlo(plant, ctrls, n_batches, km, 8)
             entry = {"rls_prior": prior}
             for ap, o in chk.items():
                 en = o["error_norm"]

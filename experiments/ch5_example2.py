@@ -17,14 +17,15 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 
-from jilmpc import analysis, bvrt, plotting
-from jilmpc.systems import c2d
+import jilmpc as jl
+from jilmpc import analysis, plotting
+from jilmpc.systems import c2d, van_loan
 
 from .ch5_example1 import (
     LABELS,
+    controllers,
     monte_carlo_thesis_values,
     norms_figure,
     run_monte_carlo,
@@ -49,16 +50,6 @@ def reactor_continuous():
     a21 = -K0 * ER * CA0**2 / T0**2 * e
     a22 = -2.0 * K0 * CA0 * e
     return np.array([[a11, a12], [a21, a22]]), np.array([[UA], [0.0]]), np.array([[1.0, 0.0]])
-
-
-def van_loan(Ac, Qc, dt):
-    """Discrete covariance of continuous white noise: ∫₀^dt e^{Aτ} Q_c e^{Aᵀτ} dτ."""
-    n = Ac.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n], M[:n, n:], M[n:, n:] = -Ac, Qc, Ac.T
-    E = np.asarray(jsl.expm(jnp.asarray(M * dt)))
-    Qd = E[n:, n:].T @ E[:n, n:]
-    return 0.5 * (Qd + Qd.T)
 
 
 def _ramp(t, t0, t1):
@@ -116,8 +107,8 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
     Ac, Bc, Cc = reactor_continuous()
     sysd = c2d(Ac, Bc, Cc, DT)
     A, B, C = (np.asarray(M) for M in (sysd.A, sysd.B, sysd.C))
-    Qd = van_loan(Ac, QC, DT)
-    plant = bvrt.BVRTPlant.from_matrices(A, B, C, np.eye(2), Qd, RV, N)
+    Qd = np.asarray(van_loan(Ac, QC, DT))
+    plant = jl.stochastic_plant(A, B, C, np.eye(2), Qd, RV, N, dt=DT)
     types = {k: reference_type(k, N, amplitude) for k in ("normal", "shutdown", "startup")}
     kinds = ["normal"] + [CYCLE[k % len(CYCLE)] for k in range(n_batches + 1)]   # r_0..r_{K+1}
     refs = jnp.asarray(np.stack([types[k] for k in kinds]))
@@ -125,8 +116,8 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
     kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=float(np.mean(np.diag(Qd))), R_bkf=RV,
               ident=ident, ili_method="chol", okid_method="chol")
     Ks = shared_gains(plant, jnp.ones(N), p_ili, kw["Q_bkf"], RV, n_batches + 1, "chol")
-    out, timing = run_monte_carlo(plant, refs, jnp.ones(N), jax.random.key(seed), n_real,
-                                  bkf_shared=Ks, **kw)
+    out, timing = run_monte_carlo(plant, controllers(refs, jnp.ones(N), bkf_shared=Ks, **kw),
+                                  n_batches + 1, jax.random.key(seed), n_real)
     res = summarise(out, floor, tail=tail, skip=1)
     res["noise_floor"] = floor
     res["sqrt2_floor"] = float(np.sqrt(2) * floor)

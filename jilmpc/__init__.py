@@ -4,41 +4,41 @@ Public API, re-exported from the modules; nothing else lives here. Control
 numerics are float64: call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import analysis, bvrt, controllers, estimation, plants, qp, systems
-from .bvrt import (
-    BVRTPlant,
-    era,
-    filtered_output,
-    ili_update,
-    okid_kalman_gain,
-    okid_update,
-    simulate_bvrt,
-)
+from . import analysis, controllers, estimation, identification, plants, qp, systems
+from ._misc import after
 from .controllers import (
+    ILI,
     ILMPC,
+    OKID,
     PTPILC,
+    RLS,
     AbstractController,
     AbstractRunner,
+    BatchKalman,
     ILCController,
     ILCLaw,
     ILCState,
     ILMPCRunner,
     PTPILCState,
     StepInfo,
+    StochasticILC,
     amann_law,
     arimoto_law,
+    filtered_output,
     general_law,
     higher_order_law,
     lee_law,
     pid_law,
     pid_matrix,
     ptp_ilc,
+    reference_ch5,
     reference_from_points,
     tao_law,
     tao_matrices,
     togai_yamano_law,
 )
 from .estimation import ILO, KalmanFilter, Noise, dare, incremental_kalman_gain, kalman_gain
+from .identification import era, ili_update, okid_kalman_gain, okid_update
 from .lifted import (
     block_toeplitz,
     cumulative_matrix,
@@ -61,11 +61,13 @@ from .plants import (
     LinearPlant,
     LinearPlantState,
     SemiBatchReactor,
+    StochasticPlant,
     arx_second_order,
     from_batch,
     identify_second_order,
     open_loop,
     reactor_model_thesis,
+    stochastic_plant,
 )
 from .simulate import Record, run_batch, simulate
 from .sweep import SweepStats, grid, plot_sweep, sweep, sweep_stats

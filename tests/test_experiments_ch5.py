@@ -8,7 +8,7 @@ law stays above both (it sits near √2 × floor: it re-injects the last batch's
 noise); Q-ILC converges worse as R grows (Fig. 5.8). Both run by default: ~40 s
 (Example 1) and ~90 s (Example 2) wall on the shared, loaded 2-core machine, 25 s
 and 45 s of CPU. Example 2 runs in a subprocess with a timeout: it is the
-configuration that used to hang in XLA's CPU runtime (see bvrt.after), so a
+configuration that used to hang in XLA's CPU runtime (see jl.after), so a
 regression fails here instead of stalling the suite.
 """
 
@@ -22,9 +22,9 @@ import pytest
 
 from experiments import run_experiment
 from experiments.ch5_example1 import A1, C1, GAMMA1
-from experiments.ch5_example2 import DT, QC, RV, reactor_continuous, van_loan
+from experiments.ch5_example2 import DT, QC, RV, reactor_continuous
 from jilmpc import analysis
-from jilmpc.systems import c2d
+from jilmpc.systems import c2d, van_loan
 
 
 def test_noise_floors_against_thesis():

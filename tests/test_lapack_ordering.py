@@ -3,7 +3,8 @@
 jaxlib 0.10's batched CPU LAPACK kernels block a pool thread while their pieces wait in
 XLA's intra-op pool, so two independent batched LAPACK calls can deadlock a 2-thread pool
 (the Ch. 5 hang; see tests/_hlo.py). These tests compile the Monte-Carlo and weight-sweep
-shapes of the ILMPC loop and of the QP and check the compiled program for such pairs.
+shapes of the ILMPC loop, of the QP and of the three Chapter 5 approaches under jl.simulate
+and check the compiled program for such pairs (jl.after chains them).
 """
 
 import jax
@@ -65,3 +66,32 @@ def test_vmapped_qp_orders_its_lapack_calls():
     f, A = rng.standard_normal((b, n)), rng.standard_normal((b, m, n))
     lo, hi = -np.ones((b, m)), np.ones((b, m))
     _check(jax.vmap(lambda *a: jl.qp.solve(*a).x), H, f, A, lo, hi)
+
+
+def test_lapack_calls_in_the_chapter5_approaches_run_one_at_a_time():
+    """The intermittent hang of the Ch. 5 Monte-Carlo runs: jaxlib 0.10's batched LAPACK
+    kernels block a pool thread while their pieces wait in XLA's intra-op pool; two such
+    calls ready at once on a 2-thread pool deadlock (gdb: both pool threads in
+    jax::ParallelBatchMap → BlockingCounter::Wait, one in dpotrf, one in dgesdd). The
+    compiled vmapped jl.simulate of each approach must therefore order every LAPACK call
+    after the previous one."""
+    A = [[0.5145, -0.0460], [0.7359, 0.9745]]
+    N, K = 30, 3
+    plant = jl.stochastic_plant(A, [[0.7359], [0.4082]], [[0.0, 0.0938]], [[1.0], [1.0]], 0.01, 1.5, N)
+    refs = jax.vmap(lambda k: jl.reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
+    keys = jax.random.split(jax.random.key(0), 4)
+    okid = dict(p=6, L=10)
+    # defaults, the experiments' methods (chol) with Q-ILC, and the accumulated identification
+    cases = [("deterministic", dict(ident=jl.ILI(10))), ("batch", dict(ident=jl.ILI(10))),
+             ("time", dict(ident=jl.OKID(**okid))),
+             ("time", dict(ident=jl.OKID(**okid, method="chol"), R=0.1)),
+             ("batch", dict(ident=jl.ILI(10, method="chol", gain="rls"), source="measured")),
+             ("time", dict(ident=jl.OKID(**okid, gain="rls")))]
+    for ap, kw in cases:
+        ctrl = jl.StochasticILC(ap, refs, jnp.ones(N), **kw)
+        txt = jax.jit(jax.vmap(lambda k, c=ctrl: jl.simulate(plant, c, K, k).y_meas)).lower(keys).compile().as_text()
+        assert txt.count('custom_call_target="lapack') >= 2, (ap, kw)    # the check sees them
+        assert lapack_overlaps(txt) == [], (ap, kw, lapack_overlaps(txt)[:3])
+    # the detector itself: two independent batched factorisations are reported
+    g = jax.jit(jax.vmap(lambda M: (jnp.linalg.cholesky(M), jnp.linalg.eigh(M)[0])))
+    assert len(lapack_overlaps(g.lower(jnp.stack([jnp.eye(3)] * 2)).compile().as_text())) == 1

@@ -20,3 +20,18 @@ from .laws import (
     togai_yamano_law,
 )
 from .ptp_ilc import PTPILC, PTPILCRunner, PTPILCState, ptp_ilc
+from .stochastic_ilc import (
+    ILI,
+    OKID,
+    RLS,
+    BatchKalman,
+    StochasticILC,
+    StochasticILCMemory,
+    StochasticILCRunner,
+    convergence_residual,
+    filter_matrices,
+    filtered_output,
+    ilc_update,
+    learning_gain,
+    reference_ch5,
+)

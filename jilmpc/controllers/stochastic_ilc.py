@@ -34,7 +34,7 @@ from .base import AbstractController, AbstractRunner, no_info
 __all__ = [
     "learning_gain", "ilc_update", "convergence_residual", "filtered_output", "filter_matrices",
     "reference_ch5", "RLS", "ILI", "OKID", "BatchKalman", "StochasticILC", "StochasticILCMemory",
-    "StochasticILCRunner", "stochastic_ilc",
+    "StochasticILCRunner",
 ]
 
 
@@ -251,29 +251,6 @@ class StochasticILC(AbstractController):
     so the controller's n_d is 2 n_y then, 0 for "measured". Approach 2 also runs OKID on
     the measured outputs for its Kalman gain (the noise statistics live only there). ``R``:
     None for the law (5.26), or the Q-ILC input weight of (5.28) with Q = I (may be traced).
-    Build with :func:`stochastic_ilc`.
-    """
-
-    refs: jax.Array
-    u1: jax.Array
-    ident: ILI | OKID
-    kalman: BatchKalman | None
-    R: jax.Array | None
-    approach: str = eqx.field(static=True)
-    source: str = eqx.field(static=True)
-    N: int = eqx.field(static=True)
-    n_u: int = eqx.field(static=True)
-    n_y: int = eqx.field(static=True)
-    n_d: int = eqx.field(static=True)
-
-    def prepare(self) -> StochasticILCRunner:
-        return StochasticILCRunner(self)
-
-
-def stochastic_ilc(approach: str, refs, u1, *, ident: ILI | OKID | None = None,
-                   kalman: BatchKalman | None = None, source: str = "deterministic",
-                   R=None) -> StochasticILC:
-    """Design one Chapter 5 approach (see :class:`StochasticILC`).
 
     Args:
         approach: "deterministic" ((5.21) + (5.26)), "batch" (approach 1: (5.21) +
@@ -289,54 +266,73 @@ def stochastic_ilc(approach: str, refs, u1, *, ident: ILI | OKID | None = None,
 
     Example:
         >>> refs = jax.vmap(lambda k: jl.reference_ch5(k, 40))(jax.random.split(jax.random.key(1), 6))
-        >>> ctrl = jl.stochastic_ilc("batch", refs, jnp.ones(40))
+        >>> ctrl = jl.StochasticILC("batch", refs, jnp.ones(40))
         >>> rec = jl.simulate(plant, ctrl, 5, jax.random.key(2))
     """
-    if approach not in APPROACHES:
-        raise ValueError(f"approach must be 'deterministic', 'batch' or 'time', got {approach!r}")
-    if source not in SOURCES:
-        raise ValueError(f"source (ident) must be 'deterministic', 'true' or 'measured', got {source!r}")
-    u1 = jnp.asarray(u1, dtype=jnp.float64)
-    if u1.ndim == 1:
-        u1 = u1[:, None]
-    if u1.ndim != 2:
-        raise ValueError(f"u1 must be (N,) or (N, m), got shape {u1.shape}")
-    N, m = u1.shape
-    refs = jnp.asarray(refs, dtype=jnp.float64)
-    if refs.ndim == 3:
-        refs = refs.reshape(refs.shape[0], -1)
-    if refs.ndim != 2 or refs.shape[1] % N or refs.shape[0] < 2:
-        raise ValueError(f"refs must be (K+1, N q) with N = {N} (u1's length) and K ≥ 1, got {refs.shape}")
-    q = refs.shape[1] // N
-    if approach == "time":
-        ident = OKID() if ident is None else ident
-        if not isinstance(ident, OKID):
-            raise TypeError(f"approach 'time' identifies by jl.OKID(...), got {type(ident).__name__}")
-    else:
-        ident = ILI(N) if ident is None else ident
-        if not isinstance(ident, ILI):
-            raise TypeError(f"approach {approach!r} identifies by jl.ILI(p, ...), got {type(ident).__name__}")
-        if ident.method == "solve" and (m != 1 or ident.p != N):
-            raise ValueError("ILI method 'solve' needs n_u = 1 and p = N (square U_k); use 'pinv'")
-        if ident.g0 is not None and ident.g0.shape != (ident.p, q, m):
-            raise ValueError(f"ILI g0 must have shape {(ident.p, q, m)}, got {ident.g0.shape}")
-    if approach == "batch":
-        kalman = BatchKalman() if kalman is None else kalman
-        if not isinstance(kalman, BatchKalman):
-            raise TypeError(f"kalman must be a jl.BatchKalman(Q, R, gains=...), got {type(kalman).__name__}")
-        if kalman.gains is not None and (kalman.gains.ndim != 3 or kalman.gains.shape[1:] != (N * q, N * q)):
-            raise ValueError(f"BatchKalman gains must be (K, {N * q}, {N * q}), got {kalman.gains.shape}")
-    elif kalman is not None:
-        raise ValueError(f"kalman applies to approach 'batch' only, not {approach!r}")
-    if R is not None:
-        R = jnp.asarray(R, dtype=jnp.float64)
-        c = concrete(R)
-        if R.ndim not in (0, 2) or (R.ndim == 2 and R.shape != (N * m, N * m)):
-            raise ValueError(f"R must be a scalar or ({N * m}, {N * m}), got shape {R.shape}")
-        if c is not None and not np.all(np.isfinite(c[0])):
-            raise ValueError("R contains NaN or inf")
-    n_d = 0 if source == "measured" else 2 * q
-    return StochasticILC(refs, u1.reshape(-1), ident, kalman, R, approach, source, N, m, q, n_d)
+
+    refs: jax.Array
+    u1: jax.Array
+    ident: ILI | OKID
+    kalman: BatchKalman | None
+    R: jax.Array | None
+    approach: str = eqx.field(static=True)
+    source: str = eqx.field(static=True)
+    N: int = eqx.field(static=True)
+    n_u: int = eqx.field(static=True)
+    n_y: int = eqx.field(static=True)
+    n_d: int = eqx.field(static=True)
+
+    def __init__(self, approach: str, refs, u1, *, ident: ILI | OKID | None = None,
+                 kalman: BatchKalman | None = None, source: str = "deterministic", R=None):
+        if approach not in APPROACHES:
+            raise ValueError(f"approach must be 'deterministic', 'batch' or 'time', got {approach!r}")
+        if source not in SOURCES:
+            raise ValueError(f"source (ident) must be 'deterministic', 'true' or 'measured', got {source!r}")
+        u1 = jnp.asarray(u1, dtype=jnp.float64)
+        if u1.ndim == 1:
+            u1 = u1[:, None]
+        if u1.ndim != 2:
+            raise ValueError(f"u1 must be (N,) or (N, m), got shape {u1.shape}")
+        N, m = u1.shape
+        refs = jnp.asarray(refs, dtype=jnp.float64)
+        if refs.ndim == 3:
+            refs = refs.reshape(refs.shape[0], -1)
+        if refs.ndim != 2 or refs.shape[1] % N or refs.shape[0] < 2:
+            raise ValueError(f"refs must be (K+1, N q) with N = {N} (u1's length) and K ≥ 1, got {refs.shape}")
+        q = refs.shape[1] // N
+        if approach == "time":
+            ident = OKID() if ident is None else ident
+            if not isinstance(ident, OKID):
+                raise TypeError(f"approach 'time' identifies by jl.OKID(...), got {type(ident).__name__}")
+        else:
+            ident = ILI(N) if ident is None else ident
+            if not isinstance(ident, ILI):
+                raise TypeError(f"approach {approach!r} identifies by jl.ILI(p, ...), got {type(ident).__name__}")
+            if ident.method == "solve" and (m != 1 or ident.p != N):
+                raise ValueError("ILI method 'solve' needs n_u = 1 and p = N (square U_k); use 'pinv'")
+            if ident.g0 is not None and ident.g0.shape != (ident.p, q, m):
+                raise ValueError(f"ILI g0 must have shape {(ident.p, q, m)}, got {ident.g0.shape}")
+        if approach == "batch":
+            kalman = BatchKalman() if kalman is None else kalman
+            if not isinstance(kalman, BatchKalman):
+                raise TypeError(f"kalman must be a jl.BatchKalman(Q, R, gains=...), got {type(kalman).__name__}")
+            if kalman.gains is not None and (kalman.gains.ndim != 3 or kalman.gains.shape[1:] != (N * q, N * q)):
+                raise ValueError(f"BatchKalman gains must be (K, {N * q}, {N * q}), got {kalman.gains.shape}")
+        elif kalman is not None:
+            raise ValueError(f"kalman applies to approach 'batch' only, not {approach!r}")
+        if R is not None:
+            R = jnp.asarray(R, dtype=jnp.float64)
+            c = concrete(R)
+            if R.ndim not in (0, 2) or (R.ndim == 2 and R.shape != (N * m, N * m)):
+                raise ValueError(f"R must be a scalar or ({N * m}, {N * m}), got shape {R.shape}")
+            if c is not None and not np.all(np.isfinite(c[0])):
+                raise ValueError("R contains NaN or inf")
+        n_d = 0 if source == "measured" else 2 * q
+        self.refs, self.u1, self.ident, self.kalman, self.R = refs, u1.reshape(-1), ident, kalman, R
+        self.approach, self.source, self.N, self.n_u, self.n_y, self.n_d = approach, source, N, m, q, n_d
+
+    def prepare(self) -> StochasticILCRunner:
+        return StochasticILCRunner(self)
 
 
 class StochasticILCMemory(eqx.Module):

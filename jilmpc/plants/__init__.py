@@ -16,3 +16,4 @@ from ._all import (
     reactor_model_thesis,
 )
 from .base import AbstractPlant, open_loop
+from .stochastic import StochasticPlant, StochasticPlantState, stochastic_plant
