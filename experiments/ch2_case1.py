@@ -15,14 +15,15 @@ from __future__ import annotations
 
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
+import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import plotting
-from jilmpc.controllers import ILMPC, AbstractController, AbstractRunner, StepInfo
+from jilmpc.controllers import ILMPC, ILCController, lee_law
 from jilmpc.estimation import Noise
+from jilmpc.lifted import lifted
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
@@ -32,54 +33,13 @@ from .registry import register
 DT = 0.25
 
 
-class QILC(AbstractController, AbstractRunner):
-    """Open-loop Q-ILC (1.15) u_k = u_{k−1} + L e_{k−1}, L = (GᵀQG + R)⁻¹GᵀQ, as a
-    controller of :mod:`jilmpc.simulate`'s protocol (its own runner; no in-batch feedback)."""
-
-    L: jax.Array
-    reference: jax.Array
-    mask: jax.Array
-    N: int = eqx.field(static=True)
-    n_u: int = eqx.field(static=True)
-    n_y: int = eqx.field(static=True)
-    n_d: int = eqx.field(static=True, default=0)
-
-    def target(self, mem):
-        return self.reference, self.mask
-
-    @classmethod
-    def design(cls, model, reference, Q=1.0, R=0.0):
-        from jilmpc.lifted import lifted
-
-        r = np.asarray(reference, dtype=float)
-        N, ny = r.shape
-        G = np.asarray(lifted(model, N)[0])
-        nu = G.shape[1] // N
-        Qm = np.kron(np.eye(N), np.atleast_2d(Q) * np.eye(ny))
-        Rm = np.kron(np.eye(N), np.atleast_2d(R) * np.eye(nu))
-        L = np.linalg.solve(G.T @ Qm @ G + Rm, G.T @ Qm)
-        return cls(jnp.asarray(L), jnp.asarray(r), jnp.ones_like(jnp.asarray(r)), N, nu, ny)
-
-    def prepare(self):
-        return self
-
-    def init(self, y0, d0):
-        return (jnp.zeros((self.N, self.n_u)), self.reference - y0[1:])
-
-    def begin(self, mem):
-        u_prev, e_prev = mem
-        u = u_prev + (self.L @ e_prev.reshape(-1)).reshape(self.N, self.n_u)
-        return (u, jnp.zeros((self.N + 1, self.n_y)))
-
-    def step(self, mem, bs, t, y, d):
-        u, ys = bs
-        z = jnp.zeros((), jnp.int32)
-        return (u, ys.at[t].set(y)), u[t], StepInfo(jnp.zeros(()), z, z)
-
-    def end(self, mem, bs, y, d):
-        u, ys = bs
-        ys = ys.at[self.N].set(y)
-        return (u, self.reference - ys[1:])
+def qilc(model, reference, W: float) -> ILCController:
+    """The open-loop Q-ILC baseline: Lee's law (1.15) on ``model``'s lifted matrix G with
+    Q = I and R = W, u_k = u_{k−1} + (GᵀQG + W)⁻¹GᵀQ e_{k−1}; batch 1 learns from the
+    zero-input batch 0, as the ILMPC does."""
+    r = np.asarray(reference, dtype=float)
+    G = lifted(model, r.shape[0])[0]
+    return ILCController(lee_law(G, Q=1.0, R=W), reference=r, n_u=model.n_u)
 
 
 def plant_model(N: int, d1: float, d2: float, t1: float, t2: float, batch2: int, rn: float):
@@ -133,7 +93,7 @@ def run(out_dir, *, n_batches, p, m, W, E, d1, d2, t_d1, t_d2, batch_d2, Rn_plan
     unc = ILMPC(model, reference=r, p=p, m=m, Q=1.0, W=W, noise=noise)
     con = ILMPC(model, reference=r, p=p, m=m, Q=1.0, W=W, E=E, noise=noise,
                 u_bounds=(-1.5, 1.5), y_bounds=(-0.05, 1.05))
-    qilc = QILC.design(model, r, Q=1.0, R=W)
+    q_ilc = qilc(model, r, W)
     timing = {}
     t0 = time.perf_counter()
     rec_u = jax.block_until_ready(simulate(plant, unc, n_batches, key))
@@ -142,7 +102,7 @@ def run(out_dir, *, n_batches, p, m, W, E, d1, d2, t_d1, t_d2, batch_d2, Rn_plan
     rec_c = jax.block_until_ready(simulate(plant, con, n_batches, key))
     timing["constrained_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rec_q = jax.block_until_ready(simulate(plant, qilc, n_batches, key))
+    rec_q = jax.block_until_ready(simulate(plant, q_ilc, n_batches, key))
     timing["qilc_s"] = time.perf_counter() - t0
     kd = batch_d2 - 1
     res = {
@@ -166,8 +126,6 @@ def run(out_dir, *, n_batches, p, m, W, E, d1, d2, t_d1, t_d2, batch_d2, Rn_plan
     if figures:
         t = np.arange(N + 1) * DT
         tu = np.arange(N) * DT
-        import matplotlib.pyplot as plt
-
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
         s1 = np.where(np.arange(N + 1) >= round(t_d1 / DT), d1, 0.0)
         s2 = np.where(np.arange(N + 1) >= round(t_d2 / DT), d2, 0.0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import plotting
@@ -20,7 +21,7 @@ from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
 
-from .ch2_case1 import QILC
+from .ch2_case1 import qilc
 from .registry import register
 
 PLANT_NUM = [[[1.9], [1.4]], [[1.2], [2.3]]]
@@ -64,7 +65,7 @@ def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_dist, seed, fig
                  noise=Noise(Qx=0.01, Qu=0.01, Rn=1e-4), u_bounds=(-15.0, 15.0), du_bounds=(-5.0, 5.0))
     key = jax.random.key(seed)
     rec = simulate(plant, ctrl, n_batches, key)
-    rec_q = simulate(plant, QILC.design(model, r, Q=1.0, R=W), n_batches, key)
+    rec_q = simulate(plant, qilc(model, r, W), n_batches, key)
     res = {
         "error_norm": {"ilmpc": rec.error_norm, "qilc": rec_q.error_norm},
         "u_abs_max": jnp.max(jnp.abs(rec.u), axis=(1, 2)),
@@ -79,8 +80,6 @@ def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_dist, seed, fig
             "ilmpc_increase": float(rec.error_norm[kd] - rec.error_norm[kd - 1]),
             "qilc_increase": float(rec_q.error_norm[kd] - rec_q.error_norm[kd - 1])}
     if figures:
-        import matplotlib.pyplot as plt
-
         t = np.arange(N + 1, dtype=float)
         tu = np.arange(N, dtype=float)
         fig, ax = plt.subplots(figsize=(6.4, 3.6))

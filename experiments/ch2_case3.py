@@ -21,7 +21,7 @@ from jilmpc.estimation import Noise
 from jilmpc.plants import BatchReactor, Disturbance, from_batch, identify_second_order
 from jilmpc.simulate import simulate
 
-from .ch2_case1 import QILC
+from .ch2_case1 import qilc
 from .ch3_example import reference
 from .registry import ThesisValue, register
 
@@ -61,7 +61,7 @@ def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_rep, batch_nonr
     ctrl = ILMPC(model, reference=r, p=p, m=m, Q=1.0, W=W, noise=Noise(Qx=0.01, Qu=0.01, Rn=1e-4))
     key = jax.random.key(seed)
     rec = simulate(plant, ctrl, n_batches, key)
-    rec_q = simulate(plant, QILC.design(model, r, Q=1.0, R=W), n_batches, key)
+    rec_q = simulate(plant, qilc(model, r, W), n_batches, key)
     res = {"model": {"num": list(arx.num), "den": list(arx.den), "rms": float(arx.rms)},
            "error_norm": {"ilmpc": rec.error_norm, "qilc": rec_q.error_norm}}
     kn = batch_nonrep - 1
