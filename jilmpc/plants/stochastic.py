@@ -18,12 +18,11 @@ __all__ = ["StochasticPlant", "StochasticPlantState", "stochastic_plant"]
 
 
 class StochasticPlantState(eqx.Module):
-    """State of one batch: x (n_x,), its noise-free part x_det (n_x,) (the response to u
-    alone), and the batch's draws w (N, n_w), v (N+1, n_y)."""
+    """State of one batch: X (2, n_x) = [x; x_det], the state and its noise-free part (the
+    response to u alone), the batch's state noise Γw (N, n_x) and measurement noise v (N+1, n_y)."""
 
-    x: jax.Array
-    x_det: jax.Array
-    w: jax.Array
+    X: jax.Array
+    Gw: jax.Array
     v: jax.Array
 
 
@@ -51,26 +50,25 @@ class StochasticPlant(AbstractPlant):
     dt: float = eqx.field(static=True)
 
     def reset(self, key, k):
-        """x(0) = 0 and batch k's draws: w = ξ_w Lwᵀ, v = ξ_v Lvᵀ from ``split(key)``."""
+        """x(0) = 0 and batch k's draws: w = ξ_w Lwᵀ, v = ξ_v Lvᵀ from ``split(key)``; w enters as Γw."""
         del k
         kw, kv = jax.random.split(key)
         w = jax.random.normal(kw, (self.N, self.n_w)) @ self.Lw.T
         v = jax.random.normal(kv, (self.N + 1, self.n_y)) @ self.Lv.T
-        x0 = jnp.zeros(self.A.shape[0])
-        return StochasticPlantState(x0, x0, w, v)
+        return StochasticPlantState(jnp.zeros((2, self.A.shape[0])), w @ self.Gamma.T, v)
 
     def output(self, state, t):
-        y = self.C @ state.x
+        y = self.C @ state.X[0]
         return y + state.v[t], y
 
     def measured_disturbance(self, state, t):
         del t
-        return jnp.concatenate([self.C @ state.x_det, self.C @ state.x])
+        return (state.X[::-1] @ self.C.T).ravel()
 
     def step(self, state, u, t):
-        Bu = self.B @ u
-        return StochasticPlantState(self.A @ state.x + Bu + self.Gamma @ state.w[t],
-                                    self.A @ state.x_det + Bu, state.w, state.v)
+        noise = jnp.zeros_like(state.X).at[0].set(state.Gw[t])
+        X = state.X @ self.A.T + (self.B @ u)[None, :] + noise
+        return StochasticPlantState(X, state.Gw, state.v)
 
 
 def stochastic_plant(A, B, C, Gamma, Qw, Rv, N: int, *, dt: float = 1.0) -> StochasticPlant:
