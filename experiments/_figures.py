@@ -133,18 +133,35 @@ def final_batches(t, runs: Mapping[str, np.ndarray], *, ax=None, reference=None,
     return fig
 
 
+def final_outputs_inputs(t, outputs: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarray],
+                         *, reference=None, ylabel: str = "y", ulabel: str = "u",
+                         xlabel: str = "time", title: str | None = None):
+    """One figure: one batch's output (top, over t (N+1,)) and input (bottom, steps over
+    t[:-1]) of each run: outputs {label: (N+1,)}, inputs {label: (N,)}."""
+    t = np.asarray(t)
+    fig, axs = plt.subplots(2, 1, figsize=(6.4, 6.0))
+    final_batches(t, outputs, ax=axs[0], reference=reference, ylabel=ylabel, xlabel=xlabel)
+    final_batches(t[:-1], inputs, ax=axs[1], step=True, ylabel=ulabel, xlabel=xlabel)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def convergence(series: Mapping[str, np.ndarray] | np.ndarray, *, title: str,
                 ylabel: str = r"$\|e_k\|_2$", xlabel: str = "batch k", hline=None,
                 levels: Mapping[str, float] | None = None, log: bool = True):
     """Per-batch error measure (``plotting.error_norms``), optionally with a labelled
-    limit ``hline`` = (value, label) and dotted ``levels`` {label: value} (e.g. e* per run)."""
+    limit ``hline`` = (value, label) and dotted ``levels`` {label: value} (e.g. e* per run,
+    in the colour of the series at the same position)."""
     fig = plotting.error_norms(series, log=log, ylabel=ylabel, title=title, hline=hline)
     ax = fig.axes[0]
     ax.set_xlabel(xlabel)
     if levels:
-        for label, v in levels.items():
+        colors = [line.get_color() for line in ax.lines]
+        for i, (label, v) in enumerate(levels.items()):
             ax.axhline(max(float(v), 1e-16) if log else float(v), ls=":", lw=1.0,
-                       label=label)
+                       color=colors[i % len(colors)], label=label)
         ax.legend(fontsize=8)
     return fig
 
