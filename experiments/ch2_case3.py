@@ -2,7 +2,7 @@
 
 Plant (2.72)–(2.73) (``jl.BatchReactor``, deviation variables about 25 °C), model
 identified by least squares from a 1 °C step of T_j (26 °C) at 1-min sampling
-(``jl.plants.identify_second_order``, reported next to the thesis's (2.74)), p = 80,
+(``jl.plants.step_test`` with a first-order hold, reported next to the thesis's (2.74)), p = 80,
 m = 6, Q = I, Ch. 2's R = 0.1 (W here), Q_x = Q_u = 0.01 I, R_n = 1e-4 (2.75). A
 disturbance filtered by 1/(2s+1) enters at the output: repetitive from batch 8, and the
 same signal once more (non-repetitive) in batch 14. Open-loop Q-ILC (1.15) on the same
@@ -18,7 +18,7 @@ import numpy as np
 from jilmpc import plotting
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
-from jilmpc.plants import BatchReactor, Disturbance, from_batch, identify_second_order
+from jilmpc.plants import BatchReactor, Disturbance, from_batch, step_test
 from jilmpc.simulate import simulate
 
 from .ch2_case1 import qilc
@@ -46,12 +46,12 @@ from .registry import ThesisValue, register
         "Batch length not given: N = 100 min; reference as in ch3-example (T rises smoothly by 5 °C).",
         "Disturbance signal of Fig. 2.9 not given: a step of 1 °C at t = 30 min, through 1/(2s+1), "
         "added to T; present from batch 8 on, and once more (the same signal again) in batch 14.",
-        "Model: identify_second_order (least squares, 1 °C step, 40 samples) of the plant itself.",
+        "Model: step_test (least squares, 1 °C step, 40 samples, first-order hold) of the plant itself.",
         "The plant is noise-free (the covariances of (2.75) design the Kalman filter).",
     ),
 )
 def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_rep, batch_nonrep, seed, figures):
-    arx = identify_second_order(BatchReactor(u_offset=25.0, y_offset=25.0), step=1.0)
+    arx = step_test(BatchReactor(u_offset=25.0, y_offset=25.0), step=1.0, hold="foh")
     model = arx.sys
     filt = ([1.0], [2.0, 1.0])
     dist = (Disturbance(d_size, at=int(t_dist), through=filt, batches=from_batch(batch_rep)),

@@ -1,23 +1,27 @@
 """Chapter 4, Example 4 (§4.4.4): PTP ILMPC of the nonlinear semi-batch reactor (4.78).
 
-The plant is :class:`jilmpc.plants.SemiBatchReactor` (diffrax); the controller model
-is either the thesis's printed linear model (4.79) or our own linearisation of
-(4.78) (``model="linearised"``): jax.jacfwd at x_s = [298.15, 1, 0, 1, 100],
-u_s = [0, 298.15], ZOH at 1 min, minimal realisation, incremental augmentation.
+The plant is :func:`jilmpc.plants.SemiBatchReactor` (an ODEPlant, diffrax); the controller
+model is either the thesis's printed linear model (4.79) or our own linearisation of
+(4.78) (``model="linearised"``, :func:`jilmpc.plants.linear_model`): jax.jacfwd at
+x_s = [298.15, 1, 0, 1, 100], u_s = [0, 298.15], ZOH at 1 min, minimal realisation,
+incremental augmentation.
 """
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
 import numpy as np
 
-from jilmpc.systems import (
-    StateSpace,
-    c2d,
-    incremental,
-    linearize,
-    markov_parameters,
-    minimal_realization,
-)
+import jilmpc as jl
+from jilmpc import plotting
+from jilmpc.plants import SemiBatchReactor, linear_model
+from jilmpc.qp import QPSettings
+from jilmpc.systems import StateSpace, markov_parameters
+
+from .ch4_example1 import ilo_lifted_norm
+from .registry import ThesisValue, register
 
 X_S = (298.15, 1.0, 0.0, 1.0, 100.0)
 U_S = (0.0, 298.15)
@@ -46,29 +50,15 @@ def thesis_model(*, augmented: bool = False) -> StateSpace:
     return StateSpace(_A79[:3, :3], _A79[:3, 3:], _C79[:, :3], dt=1.0)
 
 
-def continuous_linearisation(plant=None, x_s=X_S, u_s=U_S):
-    """(A_c, B_c, C_c) of (4.78) at (x_s, u_s) by jax.jacfwd (feed gate not applied)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jilmpc.plants import SemiBatchReactor
-
-    plant = SemiBatchReactor() if plant is None else plant
-    x_s, u_s = jnp.asarray(x_s, dtype=float), jnp.asarray(u_s, dtype=float)
-    A_c, B_c = linearize(plant.rhs, x_s, u_s)
-    C_c = jax.jacfwd(plant.output_map)(x_s)
-    return A_c, B_c, C_c
-
-
-def linearised_model(plant=None, *, augmented: bool = True, dt: float = 1.0) -> StateSpace:
-    """Our linear model of (4.78): jacfwd → ZOH → minimal realisation (→ incremental).
+def linearised_model(plant=None, *, augmented: bool = True) -> StateSpace:
+    """Our linear model of (4.78) at (X_S, U_S): :func:`jilmpc.plants.linear_model` (jacfwd →
+    ZOH → minimal realisation → incremental).
 
     Returns the 5-state incremental model if ``augmented`` (compare (4.79)), else the
     3-state minimal model with input u.
     """
-    A_c, B_c, C_c = continuous_linearisation(plant)
-    core = minimal_realization(c2d(A_c, B_c, C_c, dt=dt))
-    return incremental(core) if augmented else core
+    plant = SemiBatchReactor() if plant is None else plant
+    return linear_model(plant, X_S, U_S, augmented=augmented)
 
 
 def compare_models(lin: StateSpace, thesis: StateSpace, n: int = 10) -> dict:
@@ -77,13 +67,11 @@ def compare_models(lin: StateSpace, thesis: StateSpace, n: int = 10) -> dict:
     The Markov parameters C Aⁱ B of an incremental model are the step-response
     coefficients of the core model; both are printed, with the minimal order of ours.
     """
-    A_c, B_c, C_c = continuous_linearisation()
-    core = minimal_realization(c2d(A_c, B_c, C_c, dt=1.0))
+    core = linearised_model(augmented=False)
     M_lin = np.asarray(markov_parameters(lin, n))
     M_th = np.asarray(markov_parameters(thesis, n))
     core_th = thesis_model()
     return {
-        "continuous": (np.asarray(A_c), np.asarray(B_c), np.asarray(C_c)),
         "minimal_order": core.n_x,
         "eig_linearised": sorted(np.linalg.eigvals(np.asarray(core.A)).real.tolist()),
         "eig_thesis": sorted(np.linalg.eigvals(np.asarray(core_th.A)).real.tolist()),
@@ -107,9 +95,6 @@ def reactor_points(T_ref=308.15, T_end=303.15, yield_ref=42.0, t_from=30, t_to=8
 def design(model, *, y_constraint=True, T_max=311.15, p0=100, m0=40, Q=1.0, S=0.0, R=0.01, P=0.02,
            E=1e5, observer="ilo", qp_max_iter=4000, points=None):
     """The PTP ILMPC of Example 4 with the constraints (4.80), in deviation variables."""
-    import jilmpc as jl
-    from jilmpc.qp import QPSettings
-
     us = np.array(U_S)
     y_bounds = (None, np.array([T_max - T_S, np.inf])) if y_constraint else None
     return jl.ILMPC(
@@ -125,11 +110,6 @@ def best_constant_feed_yield(plant=None, T_ref=308.15, t_switch=85, T_end=303.15
     """Terminal yield of the reactor under Q_feed = 1.5 L/min (its bound) from 31 min and a
     stiff proportional T_j law holding T at T_ref until t_switch, then T_end: an
     upper-bound probe of what (4.80) allows (the yield grows with Q_feed here)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jilmpc.plants import SemiBatchReactor
-
     plant = SemiBatchReactor() if plant is None else plant
     Tt = jnp.where(jnp.arange(101) <= t_switch, T_ref, T_end)
 
@@ -155,11 +135,7 @@ def max_open_loop_yield(plant=None, *, T_weight=0.0, Q0=1.5, Tj0=300.0, maxiter=
     Returns:
         dict(yield_mol, T_max, T_point_error_max (K), Q (69,), Tj (100,), iterations).
     """
-    import jax
-    import jax.numpy as jnp
-    from scipy.optimize import minimize
-
-    from jilmpc.plants import SemiBatchReactor
+    from scipy.optimize import minimize  # scipy is a test dependency, not a runtime one
 
     plant = SemiBatchReactor(rtol=1e-7, atol=1e-7) if plant is None else plant
     N, nq = 100, 69
@@ -211,10 +187,6 @@ def _summ(rec):
 
 
 def _register():
-    from jilmpc import plotting
-
-    from .registry import ThesisValue, register
-
     @register(
         "ch4-example4",
         description="PTP ILMPC of the nonlinear semi-batch reactor (4.78)-(4.80); figures 4.11-4.13; "
@@ -263,11 +235,6 @@ def _register():
         ),
     )
     def run(out_dir, **cfg):
-        import jax
-
-        import jilmpc as jl
-        from jilmpc.plants import SemiBatchReactor
-
         plant = SemiBatchReactor(u_offset=U_S, y_offset=(T_S, 0.0))
         model = thesis_model() if cfg["model"] == "thesis" else linearised_model(augmented=False)
         if cfg["model"] not in ("thesis", "linearised"):
@@ -280,15 +247,13 @@ def _register():
         rec = jl.simulate(plant, ctrl, K, key)
         res = {"constrained": _summ(rec)}
         if cfg["observer"] == "ilo":
-            from .ch4_example1 import ilo_lifted_norm
-
             res["ilo_lifted_norm"] = ilo_lifted_norm(ctrl)
         res["constrained"]["T_max_overall"] = max(res["constrained"]["T_max"])
         res["terminal_yield"] = res["constrained"]["terminal_yield"]
         res["error_max"] = res["constrained"]["error_max"]
         res["upper_bound_yield"], _ = best_constant_feed_yield()
         cmp = compare_models(linearised_model(), thesis_model(augmented=True), n=10)
-        res["linearisation"] = {k: v for k, v in cmp.items() if k != "continuous"}
+        res["linearisation"] = cmp
         t = np.arange(101)
         Y, U = np.asarray(rec.y), np.asarray(rec.u)
         show = sorted({1, min(3, K), K})
@@ -312,8 +277,6 @@ def _register():
         if Ku:
             rec_u = jl.simulate(plant, design(model, y_constraint=False, **kw), Ku, key)
             res["unconstrained"] = _summ(rec_u)
-            import matplotlib.pyplot as plt
-
             fig, ax = plt.subplots(figsize=(6.4, 3.6))
             ax.plot(t, Y[min(Ku, K) - 1, :, 0] + T_S, label=f"T ≤ 311.15 K, iteration {min(Ku, K)}")
             ax.plot(t, np.asarray(rec_u.y)[-1, :, 0] + T_S, "--", label=f"no output bound, iteration {Ku}")

@@ -38,7 +38,15 @@ from .controllers import (
     togai_yamano_law,
 )
 from .estimation import ILO, KalmanFilter, Noise, dare, incremental_kalman_gain, kalman_gain
-from .identification import era, ili_update, okid_kalman_gain, okid_update
+from .identification import (
+    ARXModel,
+    arx_second_order,
+    era,
+    identify_second_order,
+    ili_update,
+    okid_kalman_gain,
+    okid_update,
+)
 from .lifted import (
     block_toeplitz,
     cumulative_matrix,
@@ -54,19 +62,19 @@ from .lifted import (
 )
 from .plants import (
     AbstractPlant,
-    ARXModel,
     BatchReactor,
-    BatchReactorState,
     Disturbance,
     LinearPlant,
-    LinearPlantState,
+    MapPlant,
+    ODEPlant,
+    PlantState,
     SemiBatchReactor,
     StochasticPlant,
-    arx_second_order,
     from_batch,
-    identify_second_order,
+    linear_model,
     open_loop,
     reactor_model_thesis,
+    step_test,
     stochastic_plant,
 )
 from .simulate import Record, run_batch, simulate

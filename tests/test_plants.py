@@ -1,18 +1,40 @@
-"""Tests for jilmpc.plants (linear plants with disturbances and noise; batch reactor (2.72)).
+"""Tests for jilmpc.plants: linear plants with disturbances and noise, ODEPlant and
+MapPlant, the batch reactor (2.72), linear models and step tests from a plant.
 
 References: python-control's c2d + forced_response for the linear plants, explicit loops,
-sample statistics for the noise, scipy's Radau integrator for the reactor.
+sample statistics for the noise, scipy's solve_ivp (Radau, DOP853) for the ODE plants,
+central finite differences for gradients, closed forms for the linearisation.
 """
 
 import control
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 
+import jilmpc as jl
 from jilmpc.estimation import Noise
-from jilmpc.plants import Disturbance, LinearPlant, from_batch
-from jilmpc.systems import StateSpace, polymul, tf2ss
+from jilmpc.identification import arx_second_order, identify_second_order
+from jilmpc.plants import (
+    BatchReactor,
+    Disturbance,
+    LinearPlant,
+    MapPlant,
+    ODEPlant,
+    from_batch,
+    linear_model,
+    open_loop,
+    reactor_model_thesis,
+    step_test,
+)
+from jilmpc.systems import StateSpace, c2d, minimal_realization, polymul, tf2ss
+
+
+def _open_loop(plant, key, k, u):
+    ym, yt, _ = open_loop(plant, u, key, k)
+    return ym, yt
 
 
 def _dresp(num, den, dt, u):
@@ -41,7 +63,7 @@ def test_case1_plant_matches_control_forced_response():
     y1 = _dresp([0.2], [2, 1], 0.25, d1)
     d2 = (np.arange(N + 1) >= 40).astype(float)
     y2 = _dresp([0.2], [3, 1], 0.25, d2)
-    run = jax.jit(lambda key, k, u_: plant.open_loop(key, k, u_))
+    run = jax.jit(lambda key, k, u_: _open_loop(plant, key, k, u_))
     for k, expect in ((1, yu + y1), (10, yu + y1), (11, yu + y1 + y2), (12, yu + y1)):
         ym, yt = run(jax.random.key(0), k, jnp.asarray(u))
         assert yt.shape == (N + 1, 1)
@@ -63,7 +85,7 @@ def test_mimo_2_69_plant_disturbance_on_both_outputs():
     yu = np.array([[_dresp(num[i][j], den[i][j], 1.0, uu[:, j]) for j in range(2)] for i in range(2)]).sum(1)
     yd = _dresp([3], [200, 30, 1], 1.0, prof)
     for k, on in ((10, 0.0), (11, 1.0)):
-        _, yt = plant.open_loop(jax.random.key(0), k, jnp.asarray(u))
+        _, yt = _open_loop(plant, jax.random.key(0), k, jnp.asarray(u))
         np.testing.assert_allclose(yt, yu.T + on * yd[:, None], rtol=0, atol=1e-9)
 
 
@@ -81,7 +103,7 @@ def test_state_channel_through_plant_Bd_and_measured():
     for k, on in ((2, 0.0), (3, 1.0), (7, 1.0)):
         s = plant.reset(jax.random.key(0), k)
         np.testing.assert_allclose(plant.measured_disturbance(s, 6), [2.0 * on])
-        _, yt = plant.open_loop(jax.random.key(0), k, jnp.asarray(u))
+        _, yt = _open_loop(plant, jax.random.key(0), k, jnp.asarray(u))
         np.testing.assert_allclose(yt[:, 0], ref + on * refd, atol=1e-10)
 
 
@@ -152,7 +174,7 @@ def test_protocol_under_jit_vmap_traced_batch():
 
     @jax.jit
     def batch_output(key, k):
-        return plant.open_loop(key, k, jnp.zeros((20, 1)))[1][:, 0]
+        return _open_loop(plant, key, k, jnp.zeros((20, 1)))[1][:, 0]
 
     ks = jnp.array([10, 11], dtype=jnp.int32)
     ys = jax.vmap(batch_output)(jax.random.split(jax.random.key(0), 2), ks)
@@ -162,15 +184,6 @@ def test_protocol_under_jit_vmap_traced_batch():
 
 
 # --- batch reactor (2.72)-(2.73) ------------------------------------------------------------
-
-from scipy.integrate import solve_ivp  # noqa: E402
-
-from jilmpc.plants import (  # noqa: E402
-    BatchReactor,
-    arx_second_order,
-    identify_second_order,
-    reactor_model_thesis,
-)
 
 
 def _reactor_rhs(Tj, E_R=13550.0):
@@ -187,7 +200,7 @@ def test_batch_reactor_matches_scipy_radau():
     N = 30
     plant = BatchReactor(N=N)
     Tj = 25.0 + 15.0 * np.sin(np.arange(N) / 6.0)
-    run = jax.jit(lambda u: plant.open_loop(jax.random.key(0), 1, u))
+    run = jax.jit(lambda u: _open_loop(plant, jax.random.key(0), 1, u))
     ym, yt = run(jnp.asarray(Tj)[:, None])
     x = np.array([25.0, 0.9])
     ref = [x[0]]
@@ -210,7 +223,7 @@ def test_batch_reactor_deviation_variables_disturbance_and_noise_vmap():
 
     @jax.jit
     def batch(key, k):
-        return plant.open_loop(key, k, u)
+        return _open_loop(plant, key, k, u)
 
     keys = jax.random.split(jax.random.key(0), 3)
     ym, yt = jax.vmap(batch)(keys, jnp.array([7, 8, 9], dtype=jnp.int32))
@@ -220,7 +233,7 @@ def test_batch_reactor_deviation_variables_disturbance_and_noise_vmap():
     np.testing.assert_allclose(yt[2], yt[1], atol=1e-12)
     noise = np.asarray(ym - yt)
     assert 0.003 < noise.std() < 0.02 and np.all(noise[0] != noise[1])
-    np.testing.assert_allclose(yt[0, :, 0], plant.simulate(u[:, 0]), atol=1e-12)
+    np.testing.assert_allclose(yt[0, :, 0], plant.response(u[:, 0])[:, 0], atol=1e-12)
 
 
 def test_arx_second_order_recovers_exact_difference_equation():
@@ -243,7 +256,7 @@ def test_identification_without_reaction_is_the_exact_foh_model():
     # C_A(0) = 0 leaves dT/dt = −0.09 (T − T_j): with the one-sample-late FOH input the exact
     # discrete model is (b1 z + b2)/(z (z − e^{−0.09})), b1 = 1 − (1 − e^{−0.09})/0.09,
     # b2 = 1 − e^{−0.09} − b1 (tolerance 1e-7: integrator error).
-    m = identify_second_order(BatchReactor(CA0=0.0), step=1.0, n_samples=20)
+    m = step_test(BatchReactor(CA0=0.0), step=1.0, u0=25.0, n_samples=20, hold="foh")
     p = np.exp(-0.09)
     b1 = 1 - (1 - p) / 0.09
     np.testing.assert_allclose(m.num, (b1, (1 - p) - b1), atol=1e-7)
@@ -258,7 +271,7 @@ def test_identification_reproduces_thesis_model_2_74():
     # Same structure (b1 ≈ b2, one dominant pole ≈ e^{−0.09}, a second pole near 0, unit
     # gain); the thesis's exact experiment (integrator, input interpolation, fit window) is
     # not stated, so the tolerances are those differences (≤ 0.002 on b, ≤ 0.02 on a).
-    m = identify_second_order(BatchReactor(), step=1.0, n_samples=40)
+    m = step_test(BatchReactor(), step=1.0, u0=25.0, n_samples=40, hold="foh")
     thesis_num, thesis_den = (0.0436, 0.0425), (1.0, -0.9153, 0.0013)
     assert abs(m.num[0] - thesis_num[0]) < 0.0015 and abs(m.num[1] - thesis_num[1]) < 0.0025
     assert abs(m.den[1] - thesis_den[1]) < 0.02 and abs(m.den[2] - thesis_den[2]) < 0.02
@@ -273,3 +286,236 @@ def test_identification_reproduces_thesis_model_2_74():
     # numerator c1 z + c2 a21 of C (zI − A)⁻¹ B: 0.0436 z + 1.36·0.0313 = 0.0436 z + 0.04257
     num = [float(C[0, 0]), float(C[0, 1] * A[1, 0])]
     np.testing.assert_allclose(num, thesis_num, atol=1.5e-4)
+
+
+# --- ODEPlant, MapPlant ---------------------------------------------------------------------
+
+
+def _vdp(s, x, u, p):
+    """A forced, time-varying Van der Pol oscillator (not in the thesis)."""
+    return jnp.stack([x[1], p["mu"] * (1.0 - x[0] ** 2) * x[1] - x[0] + u[0] + 0.3 * jnp.sin(s)])
+
+
+def _vdp_np(mu, u0):
+    return lambda s, x: [x[1], mu * (1.0 - x[0] ** 2) * x[1] - x[0] + u0 + 0.3 * np.sin(s)]
+
+
+def _vdp_plant(mu=0.8, **kw):
+    kw = dict(N=25, dt=0.4, output=lambda x: x[:1], params=dict(mu=mu), rtol=1e-11, atol=1e-11) | kw
+    return ODEPlant(_vdp, jnp.array([1.0, 0.0]), **kw)
+
+
+def _vdp_reference(u, mu=0.8, dt=0.4, gate_until=None):
+    x, ys = np.array([1.0, 0.0]), [1.0]
+    for t, ut in enumerate(u):
+        ua = 0.0 if gate_until is not None and t * dt < gate_until else ut
+        x = solve_ivp(_vdp_np(mu, ua), (t * dt, (t + 1) * dt), x, method="DOP853", rtol=1e-12,
+                      atol=1e-13).y[:, -1]
+        ys.append(x[0])
+    return np.array(ys)
+
+
+def test_odeplant_matches_solve_ivp_each_interval():
+    # Each interval [t dt, (t+1) dt] integrated with u held and the field's own time s:
+    # DOP853 at rtol 1e-12 against diffrax at 1e-11 (Tsit5, and Kvaerno5 passed as an object).
+    u = np.cos(np.arange(25) / 3.0)
+    ref = _vdp_reference(u)
+    for kw, tol in ((dict(), 1e-8), (dict(solver=diffrax.Kvaerno5()), 1e-7)):
+        plant = _vdp_plant(**kw)
+        ym, yt, d = jax.jit(open_loop)(plant, jnp.asarray(u)[:, None], jax.random.key(0), 1)
+        np.testing.assert_allclose(yt[:, 0], ref, rtol=0, atol=tol)
+        np.testing.assert_array_equal(ym, yt)
+        assert d.shape == (26, 0)
+    # a constant step-size controller is passed through (RK4-like accuracy at dt0 = dt/40)
+    plant = _vdp_plant(rtol=None, atol=None, stepsize_controller=diffrax.ConstantStepSize(), dt0=0.01)
+    _, yt, _ = open_loop(plant, jnp.asarray(u)[:, None], jax.random.key(0), 1)
+    np.testing.assert_allclose(yt[:, 0], ref, rtol=0, atol=1e-8)
+
+
+def test_odeplant_gate_offsets_and_response():
+    # gate(u, s) closes the input on intervals starting before s = 2.0; offsets shift u and y.
+    u = 0.5 + np.sin(np.arange(25) / 4.0)
+
+    def gate(ua, s):
+        return jnp.where(s >= 2.0 - 1e-9, ua, 0.0)
+
+    plant = _vdp_plant(gate=gate, u_offset=0.25, y_offset=1.0)
+    _, yt, _ = open_loop(plant, jnp.asarray(u)[:, None] - 0.25, jax.random.key(0), 1)
+    ref = _vdp_reference(u, gate_until=2.0)
+    np.testing.assert_allclose(yt[:, 0], ref - 1.0, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(plant.response(u - 0.25)[:, 0], yt[:, 0], atol=1e-12)
+    np.testing.assert_allclose(plant.applied_input(jnp.array([0.0]), 4), [0.0])  # s = 1.6
+    np.testing.assert_allclose(plant.applied_input(jnp.array([0.0]), 5), [0.25])  # s = 2.0
+
+
+def test_odeplant_grad_of_simulate_against_finite_differences():
+    # d/dmu of a closed-loop loss through jl.simulate (diffrax inside lax.scan inside the
+    # batch scan) and of an open-loop loss, against central differences (h = 1e-5).
+    model = linear_model(_vdp_plant(), [0.0, 0.0], [0.0])
+    ctrl = jl.ILMPC(model, reference=0.3 * np.ones((25, 1)), p=10, m=3, Q=1.0, W=0.1,
+                    noise=Noise(Qx=0.01, Qu=0.01, Rn=1e-3))
+
+    def loss(mu):
+        rec = jl.simulate(_vdp_plant(mu=mu, rtol=1e-10, atol=1e-10), ctrl, 2, jax.random.key(0))
+        return jnp.sum(rec.error_norm**2)
+
+    def loss_open(mu):
+        _, yt, _ = open_loop(_vdp_plant(mu=mu), jnp.full((25, 1), 0.2), jax.random.key(0), 1)
+        return jnp.sum(yt**2)
+
+    for f, rtol in ((loss_open, 1e-6), (loss, 1e-4)):
+        g = float(jax.grad(f)(0.8))
+        h = 1e-5
+        fd = (float(f(0.8 + h)) - float(f(0.8 - h))) / (2 * h)
+        assert abs(g - fd) <= rtol * abs(fd), (g, fd)
+
+
+def _mapf(t, x, u, p):
+    return jnp.stack([p[0] * x[0] + 0.1 * jnp.tanh(x[1]) + u[0], p[1] * x[1] - 0.05 * x[0] ** 2 + 0.5 * u[0]])
+
+
+def test_mapplant_matches_explicit_loop_with_noise_and_disturbance():
+    # x(t+1) = f(t, x, u + w^u) + w^x + state disturbance, y = h(x) − y_offset + output
+    # disturbance, y_meas = y + n: an explicit Python loop over the draws of reset.
+    N = 15
+    dist = (Disturbance(0.5, at=4, batches=from_batch(2)),
+            Disturbance(0.2, at=2, channel="state", direction=[1.0, 0.0], measured=True))
+    plant = MapPlant(_mapf, jnp.array([0.2, -0.1]), N=N, output=lambda x: jnp.stack([x[0] + x[1] ** 2]),
+                     params=jnp.array([0.9, 0.7]), y_offset=0.1, disturbances=dist,
+                     noise=Noise(Qx=1e-3, Qu=1e-2, Rn=1e-4))
+    assert (plant.n_x, plant.n_u, plant.n_y, plant.n_d) == (2, 1, 1, 1)
+    u = np.sin(np.arange(N) / 2.0)
+    key = jax.random.key(7)
+    for k in (1, 2):
+        s = plant.reset(key, k)
+        ym, yt, d = open_loop(plant, jnp.asarray(u)[:, None], key, k)
+        x = np.array([0.2, -0.1])
+        p = np.array([0.9, 0.7])
+        for t in range(N + 1):
+            y = x[0] + x[1] ** 2 - 0.1 + (0.5 if (k >= 2 and t >= 4) else 0.0)
+            np.testing.assert_allclose(yt[t, 0], y, atol=1e-12)
+            np.testing.assert_allclose(ym[t, 0], y + float(s.y_noise[t, 0]), atol=1e-12)
+            np.testing.assert_allclose(d[t, 0], 0.2 if t >= 2 else 0.0, atol=1e-15)
+            if t < N:
+                ua = u[t] + float(s.u_noise[t, 0])
+                x = np.array([p[0] * x[0] + 0.1 * np.tanh(x[1]) + ua,
+                              p[1] * x[1] - 0.05 * x[0] ** 2 + 0.5 * ua])
+                x = x + np.asarray(s.x_add[t])
+        assert float(jnp.std(s.x_add[:, 1])) > 0.0   # the drawn state noise
+    # without noise, x_add is the state disturbance alone
+    quiet = MapPlant(_mapf, jnp.array([0.2, -0.1]), N=N, params=jnp.array([0.9, 0.7]), disturbances=dist)
+    xa = np.asarray(quiet.reset(key, 1).x_add)
+    np.testing.assert_array_equal(xa, np.stack([np.where(np.arange(N) >= 2, 0.2, 0.0), np.zeros(N)], 1))
+
+
+def test_plants_vmap_over_keys_and_traced_batch():
+    plant = MapPlant(_mapf, jnp.zeros(2), N=10, params=jnp.array([0.9, 0.7]), noise=Noise(Rn=0.01),
+                     disturbances=(Disturbance(1.0, batches=3),))
+    keys = jax.random.split(jax.random.key(0), 4)
+    run = jax.jit(jax.vmap(lambda key, k: open_loop(plant, jnp.ones((10, 1)), key, k)[:2]))
+    ym, yt = run(keys, jnp.array([1, 2, 3, 4], dtype=jnp.int32))
+    assert ym.shape == (4, 11, 2)
+    np.testing.assert_allclose(yt[2] - yt[1], 1.0, atol=1e-12)   # batch 3 only
+    np.testing.assert_allclose(yt[3], yt[1], atol=0)
+    assert float(jnp.std(ym - yt)) > 0.05
+
+
+def test_ode_and_map_plant_bad_input():
+    f = _vdp
+    x0 = jnp.array([1.0, 0.0])
+    with pytest.raises(ValueError, match="must return shape"):
+        ODEPlant(lambda s, x, u, p: x[:1], x0, N=5, dt=0.1)
+    with pytest.raises(TypeError, match="n_u"):
+        ODEPlant(lambda s, x, u, p: x + u @ jnp.ones((2, 2)), x0, N=5, dt=0.1)
+    with pytest.raises(TypeError, match="diffrax solver object"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), solver="tsit5")
+    with pytest.raises(ValueError, match="not both"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), rtol=1e-6,
+                 stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6))
+    with pytest.raises(ValueError, match="dt must be a positive"):
+        ODEPlant(f, x0, N=5, dt=0.0, params=dict(mu=1.0))
+    with pytest.raises(ValueError, match="N must be"):
+        ODEPlant(f, x0, N=0, dt=0.1, params=dict(mu=1.0))
+    with pytest.raises(ValueError, match="gate"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), gate=lambda u, s: jnp.zeros(3))
+    with pytest.raises(ValueError, match="output"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), output=lambda x: x[0])
+    with pytest.raises(ValueError, match="columns"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), output=np.ones((1, 3)))
+    with pytest.raises(TypeError, match="noise"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), noise=0.1)
+    with pytest.raises(ValueError, match="u_offset"):
+        ODEPlant(f, x0, N=5, dt=0.1, params=dict(mu=1.0), u_offset=[0.0, 1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        MapPlant(_mapf, [0.0, np.nan], N=5, params=jnp.ones(2))
+    with pytest.raises(TypeError, match="callable"):
+        MapPlant("f", [0.0, 0.0], N=5)
+    plant = _vdp_plant()
+    with pytest.raises(ValueError, match="hold"):
+        plant.response(np.zeros(4), hold="cubic")
+    with pytest.raises(ValueError, match="n_u = 1"):
+        plant.response(np.zeros((4, 2)))
+
+
+# --- models from a plant --------------------------------------------------------------------
+
+
+def test_linear_model_of_ode_map_and_linear_plants():
+    # Tank dh/dt = (q − a√h)/S at (h, q) = (1, a): A_c = −a/(2S√h), B_c = 1/S; ZOH closed form.
+    a, S, dt = 0.5, 2.0, 0.5
+    tank = ODEPlant(lambda s, h, q, p: (q - p["a"] * jnp.sqrt(h)) / p["S"], jnp.array([1.0]), N=10,
+                    dt=dt, params=dict(a=a, S=S))
+    m = linear_model(tank, [1.0], [a])
+    Ac, Bc = -a / (2 * S), 1.0 / S
+    np.testing.assert_allclose(m.A, [[np.exp(Ac * dt)]], rtol=1e-14)
+    np.testing.assert_allclose(m.B, [[(np.exp(Ac * dt) - 1) / Ac * Bc]], rtol=1e-12)
+    np.testing.assert_allclose(m.C, [[1.0]])
+    assert m.dt == dt
+    inc = linear_model(tank, [1.0], [a], augmented=True)
+    np.testing.assert_allclose(inc.A, jl.incremental(m).A, atol=0)
+    # linear field A x + B u with an unobservable state: c2d as python-control, then minreal
+    A = np.array([[-1.0, 0.5, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, -3.0]])
+    B = np.array([[0.0], [1.0], [1.0]])
+    C = np.array([[1.0, 0.0, 0.0]])
+    lin = ODEPlant(lambda s, x, u, p: p[0] @ x + p[1] @ u, jnp.zeros(3), N=5, dt=0.2,
+                   params=(jnp.asarray(A), jnp.asarray(B)), output=C)
+    full = linear_model(lin, np.zeros(3), [0.0], minimal=False)
+    ref = control.c2d(control.ss(A, B, C, 0), 0.2, "zoh")
+    np.testing.assert_allclose(full.A, ref.A, atol=1e-12)
+    np.testing.assert_allclose(full.B, ref.B, atol=1e-12)
+    small = linear_model(lin, np.zeros(3), [0.0])
+    assert small.n_x == 2
+    np.testing.assert_allclose(jl.markov_parameters(small, 6), jl.markov_parameters(full, 6), atol=1e-12)
+    # MapPlant: the Jacobians of the map itself, no discretisation
+    mp = MapPlant(_mapf, jnp.zeros(2), N=5, params=jnp.array([0.9, 0.7]))
+    mm = linear_model(mp, [0.5, 0.2], [0.0], minimal=False)
+    np.testing.assert_allclose(mm.A, [[0.9, 0.1 / np.cosh(0.2) ** 2], [-0.05, 0.7]], atol=1e-14)
+    np.testing.assert_allclose(mm.B, [[1.0], [0.5]], atol=0)
+    # a LinearPlant gives its own system back (minimal)
+    lp = LinearPlant(StateSpace([[0.5]], [[1.0]], [[2.0]]), N=4)
+    np.testing.assert_allclose(linear_model(lp, None, None).C, [[2.0]])
+    np.testing.assert_allclose(minimal_realization(c2d(A, B, C, dt=0.2)).A, small.A, atol=1e-12)
+    with pytest.raises(ValueError, match="x_op"):
+        linear_model(tank, [1.0, 2.0], [a])
+    with pytest.raises(TypeError, match="ODEPlant"):
+        linear_model(object(), [1.0], [a])
+
+
+def test_step_test_recovers_a_second_order_map_plant():
+    # y(t+1) = 1.2 y(t) − 0.35 y(t−1) + 0.3 u(t) + 0.1 u(t−1) as a 2-state MapPlant, step from u0:
+    # the exact coefficients (a1, a2) = (−1.2, 0.35), (b1, b2) = (0.3, 0.1); and the generic
+    # identify_second_order on the same response given as an array.
+    A = jnp.array([[1.2, -0.35], [1.0, 0.0]])
+    plant = MapPlant(lambda t, x, u, p: A @ x + jnp.array([1.0, 0.0]) * u[0], jnp.zeros(2), N=30,
+                     output=lambda x: jnp.stack([0.3 * x[0] + 0.1 * x[1]]))
+    m = step_test(plant, step=2.0, u0=0.0, n_samples=30)
+    np.testing.assert_allclose(m.den, (1.0, -1.2, 0.35), atol=1e-10)
+    np.testing.assert_allclose(m.num, (0.3, 0.1), atol=1e-10)
+    assert isinstance(m.sys, StateSpace) and m.sys.dt == 1.0
+    y = plant.response(np.full(30, 2.0))[:, 0]
+    m2 = identify_second_order(np.asarray(y), step=2.0)
+    np.testing.assert_allclose(m2.num, m.num, atol=1e-12)
+    with pytest.raises(ValueError, match="foh"):
+        step_test(plant, hold="foh")
+    with pytest.raises(TypeError, match="ODEPlant or MapPlant"):
+        step_test(LinearPlant(StateSpace([[0.5]], [[1.0]], [[2.0]]), N=4))

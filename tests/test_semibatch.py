@@ -8,7 +8,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jilmpc as jl
-from jilmpc.plants import SemiBatchReactor
+from jilmpc.plants import FeedGate, ODEPlant, SemiBatchReactor, linear_model
 
 
 def _numpy_rhs(x, u):
@@ -62,7 +62,8 @@ def test_batch_matches_scipy_and_feed_gate():
 
 
 def test_protocol_vmap_noise_and_validation():
-    plant = SemiBatchReactor(N=5, Rn=[0.01, 0.04])
+    plant = SemiBatchReactor(N=5, noise=jl.Noise(Rn=[0.01, 0.04]))
+    assert isinstance(plant, ODEPlant) and isinstance(plant.gate, FeedGate)
     keys = jax.random.split(jax.random.key(1), 400)
     states = jax.vmap(plant.reset, in_axes=(0, None))(keys, 1)
     ym, yt = jax.vmap(plant.output, in_axes=(0, None))(states, 0)
@@ -70,7 +71,7 @@ def test_protocol_vmap_noise_and_validation():
     np.testing.assert_allclose(np.asarray(yt[0]), [298.0, 0.0])
     # Sample std of 400 draws: within ~4 standard errors of sqrt(Rn).
     np.testing.assert_allclose(np.std(np.asarray(ym - yt), axis=0), [0.1, 0.2], rtol=0.15)
-    assert plant.measured_disturbance(states, 0).shape == (0,)
+    assert plant.measured_disturbance(plant.reset(keys[0], 1), 0).shape == (0,)   # one batch's state
     with pytest.raises(TypeError, match="unknown parameters"):
         SemiBatchReactor(k30=1.0)
     with pytest.raises(ValueError, match="x0"):
@@ -95,7 +96,7 @@ def test_linearisation_against_thesis_model():
     eigenvalues do not (the thesis's printed model is not reproducible from its
     stated operating point: see experiments/ch4_example4.py), so that is only reported.
     """
-    from experiments.ch4_example4 import compare_models, linearised_model, thesis_model
+    from experiments.ch4_example4 import U_S, X_S, compare_models, linearised_model, thesis_model
 
     lin = linearised_model()
     assert lin.n_x == 5 and lin.n_u == 2 and lin.n_y == 2
@@ -114,8 +115,7 @@ def test_linearisation_against_thesis_model():
     # Sign agreement of the Q_feed → T and Q_feed → yield responses.
     assert np.all(M_lin[:, 0, 0] > 0) and np.all(M_th[:, 0, 0] > 0)
     assert np.all(M_lin[1:, 1, 0] > 0) and np.all(M_th[1:, 1, 0] > 0)
-    assert jl.systems.incremental_observable(jl.systems.minimal_realization(
-        jl.systems.c2d(*cmp["continuous"], dt=1.0)))
+    assert jl.systems.incremental_observable(linear_model(SemiBatchReactor(), X_S, U_S))
 
 
 def test_deviation_offsets():
@@ -127,3 +127,23 @@ def test_deviation_offsets():
     ys_dev = _batch(off, u - jnp.array([[0.0, 298.15]]))
     np.testing.assert_allclose(np.asarray(ys_dev), np.asarray(ys - jnp.array([[298.15, 0.0]])),
                                atol=1e-9)
+
+
+def test_linear_model_is_jacfwd_zoh_minreal_incremental():
+    """jl.linear_model of the reactor equals the steps done by hand with jilmpc.systems."""
+    plant = SemiBatchReactor()
+    x_s, u_s = jnp.asarray([298.15, 1.0, 0.0, 1.0, 100.0]), jnp.asarray([0.0, 298.15])
+    A_c, B_c = jl.systems.linearize(lambda x, u: plant.function(0.0, x, u, plant.params), x_s, u_s)
+    C_c = jax.jacfwd(plant.output_map)(x_s)
+    # the Jacobian's T-row against central differences of the independent NumPy field
+    h = 1e-6
+    for j in range(5):
+        e = np.zeros(5)
+        e[j] = h
+        fd = (_numpy_rhs(np.asarray(x_s) + e, np.asarray(u_s)) - _numpy_rhs(np.asarray(x_s) - e, np.asarray(u_s))) / (2 * h)
+        np.testing.assert_allclose(np.asarray(A_c)[:, j], fd, rtol=1e-6, atol=1e-8)
+    core = jl.systems.minimal_realization(jl.systems.c2d(A_c, B_c, C_c, dt=1.0))
+    for aug, ref in ((False, core), (True, jl.systems.incremental(core))):
+        m = linear_model(plant, x_s, u_s, augmented=aug)
+        for a, b in ((m.A, ref.A), (m.B, ref.B), (m.C, ref.C)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

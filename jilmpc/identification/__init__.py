@@ -1,5 +1,5 @@
-"""Identification from data: iterative learning identification of Markov parameters
-(5.15)-(5.21) and iterative OKID + ERA (5.43)-(5.52)."""
+"""Identification from data: step tests (second-order ARX, (2.74)), iterative learning
+identification of Markov parameters and OKID/ERA (Chapter 5)."""
 
 from .ili import (
     ILIState,
@@ -12,3 +12,4 @@ from .ili import (
     solve_right,
 )
 from .okid import OKIDState, era, observer_to_system, okid_init, okid_kalman_gain, okid_update
+from .step_test import ARXModel, arx_second_order, identify_second_order

@@ -1,19 +1,17 @@
-"""Plants: the protocol (:class:`AbstractPlant`), exogenous signals, linear and ODE plants."""
+"""Plants: the protocol (:class:`AbstractPlant`), exogenous signals, linear, ODE and map
+plants, the thesis's reactors, and models from a plant (linearisation, step test)."""
 
-from ._all import (
-    ARXModel,
-    BatchReactor,
-    BatchReactorState,
-    Disturbance,
-    Exogenous,
-    LinearPlant,
-    LinearPlantState,
-    SemiBatchReactor,
-    SemiBatchState,
-    arx_second_order,
-    from_batch,
-    identify_second_order,
-    reactor_model_thesis,
-)
 from .base import AbstractPlant, open_loop
+from .exogenous import Disturbance, Exogenous, PlantState, from_batch
+from .linear import LinearPlant
+from .models import linear_model, step_test
+from .ode import MapPlant, ODEPlant
+from .reactors import (
+    BatchReactor,
+    FeedGate,
+    SemiBatchReactor,
+    batch_reactor_field,
+    reactor_model_thesis,
+    semi_batch_field,
+)
 from .stochastic import StochasticPlant, StochasticPlantState, stochastic_plant
