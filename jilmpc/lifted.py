@@ -1,11 +1,12 @@
 """Lifted (batch-wise) matrices: the block-Toeplitz builders (lower: G of Markov
 parameters; upper: the input data matrix U_k of (5.14)), G, F (1.12)/(2.19),
-horizon-clipped G, F (2.29), G_d (2.61), the two different I_L of the thesis, I_a, I_m, and the point-to-point extraction
-vector/matrix z, Z, Z^p(t+1) (4.3)–(4.8).
+horizon-clipped G, F (2.29), G_d (2.61), the two different I_L of the thesis, I_a,
+I_m; the one reference-point parser :func:`parse_points` (4.1)–(4.6) and the
+point-to-point extraction vector/matrix z, Z, Z^p(t+1) (4.3)–(4.8).
 
 Lifted vectors stack time-major: ``y = [y(1); y(2); …; y(N)]`` with each y(t) of
-length n_y, ``u = [u(0); …; u(N−1)]``. Sizes are static Python ints; every function
-returns jnp float64 arrays (with x64 enabled).
+length n_y, ``u = [u(0); …; u(N−1)]``. Sizes are static Python ints; the matrix
+builders return jnp float64 arrays (with x64 enabled), :func:`parse_points` NumPy.
 """
 
 from __future__ import annotations
