@@ -1,30 +1,76 @@
-"""examples/quickstart.ipynb executes end to end (nbclient), at a small size."""
+"""The example notebooks execute end to end (nbclient): examples/quickstart.ipynb at a
+small size, examples/own_plant.ipynb as it is, its printed number checked against a
+jl.simulate run made here."""
 
 import os
+import re
 from pathlib import Path
 
-import pytest
+import jax
+import jax.numpy as jnp
+import nbclient
+import nbformat
+import numpy as np
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
+import jilmpc as jl
 
-NOTEBOOK = Path(__file__).resolve().parent.parent / "examples" / "quickstart.ipynb"
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+NOTEBOOK = EXAMPLES / "quickstart.ipynb"
 SMALL = {"JILMPC_NB_N": "40", "JILMPC_NB_BATCHES": "3", "JILMPC_NB_REALISATIONS": "4",
          "JILMPC_NB_STEPS": "2", "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+
+
+def _execute(path: Path):
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                                     resources={"metadata": {"path": str(path.parent)}})
+    client.execute()
+    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                      for o in c.get("outputs", []))
+    errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    return outputs, errors
 
 
 def test_quickstart_notebook_runs(monkeypatch):
     for k, v in SMALL.items():
         monkeypatch.setenv(k, v)
-    nb = nbformat.read(NOTEBOOK, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                     resources={"metadata": {"path": str(NOTEBOOK.parent)}})
-    client.execute()
-    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                      for o in c.get("outputs", []))
+    outputs, errors = _execute(NOTEBOOK)
     assert "error norms per batch" in outputs
     assert "(4, 3)" in outputs  # the sweep's (realisations, batches)
     assert "W: 0.1 ->" in outputs
-    errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert not errors
     assert os.environ["JILMPC_NB_N"] == "40"
+
+
+def _tanks(s, h, q, p):
+    out1 = p["a1"] * jnp.sqrt(jnp.maximum(h[0], 0.0))
+    out2 = p["a2"] * jnp.sqrt(jnp.maximum(h[1], 0.0))
+    return jnp.stack([(q[0] - out1) / p["A1"], (out1 - out2) / p["A2"]])
+
+
+def test_own_plant_notebook_runs_and_matches_simulate(monkeypatch):
+    # The notebook prints ILMPC's error norm in the last batch of realisation 0 of its
+    # 64-realisation sweep (key 1). The same plant and ILMPC, built here, under one
+    # jl.simulate with that realisation's key must give the same number (the sweep is a
+    # vmap of simulate: equal to rounding).
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    outputs, errors = _execute(EXAMPLES / "own_plant.ipynb")
+    assert not errors
+    for name in ("ILMPC", "Q-ILC", "PTP ILMPC"):
+        assert re.search(rf"^{re.escape(name)} +mean error norm per batch", outputs, re.M)
+    m = re.search(r"ILMPC, realisation 0, batch (\d+): (\S+)", outputs)
+    assert m is not None, outputs
+    K, printed = int(m.group(1)), float(m.group(2))
+    N, dt, q_s = 40, 0.5, 0.4
+    params = dict(a1=0.5, a2=0.4, A1=1.0, A2=1.5)
+    h_s = jnp.array([(q_s / 0.5) ** 2, (q_s / 0.4) ** 2])
+    plant = jl.ODEPlant(_tanks, h_s, N=N, dt=dt, params=params, output=lambda h: h[1:],
+                        u_offset=q_s, y_offset=h_s[1], noise=jl.Noise(Qx=1e-6, Rn=1e-4),
+                        rtol=1e-6, atol=1e-6)
+    r = 0.5 * (1.0 - np.exp(-np.arange(1, N + 1) * dt / 4.0))[:, None]
+    ctrl = jl.ILMPC(jl.linear_model(plant, h_s, [q_s]), reference=r, p=20, m=5, Q=1.0, W=0.1,
+                    u_bounds=(-q_s, 1.0 - q_s), noise=jl.Noise(Qx=1e-3, Qu=1e-4, Rn=1e-4))
+    rec = jl.simulate(plant, ctrl, K, jax.random.split(jax.random.key(1), 64)[0])
+    assert K == 8
+    np.testing.assert_allclose(printed, float(rec.error_norm[-1]), rtol=1e-9)
