@@ -68,7 +68,7 @@ def test_own_plant_notebook_runs_and_matches_simulate(monkeypatch):
     plant = jl.ODEPlant(_tanks, h_s, N=N, dt=dt, params=params, output=lambda h: h[1:],
                         u_offset=q_s, y_offset=h_s[1], noise=jl.Noise(Qx=1e-6, Rn=1e-4),
                         rtol=1e-6, atol=1e-6)
-    r = 0.5 * (1.0 - np.exp(-np.arange(1, N + 1) * dt / 4.0))[:, None]
+    r = 0.5 * (1.0 - np.exp(-np.arange(1, N + 1) * dt / 4.0))[:, None] ** 2
     ctrl = jl.ILMPC(jl.linear_model(plant, h_s, [q_s]), reference=r, p=20, m=5, Q=1.0, W=0.1,
                     u_bounds=(-q_s, 1.0 - q_s), noise=jl.Noise(Qx=1e-3, Qu=1e-4, Rn=1e-4))
     rec = jl.simulate(plant, ctrl, K, jax.random.split(jax.random.key(1), 64)[0])
