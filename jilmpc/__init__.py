@@ -19,6 +19,8 @@ from .controllers import (
     ILCLaw,
     ILCState,
     ILMPCRunner,
+    KalmanObserver,
+    LearningObserver,
     PTPILCState,
     StepInfo,
     StochasticILC,
@@ -32,7 +34,6 @@ from .controllers import (
     pid_matrix,
     ptp_ilc,
     reference_ch5,
-    reference_from_points,
     tao_law,
     tao_matrices,
     togai_yamano_law,
@@ -48,6 +49,7 @@ from .identification import (
     okid_update,
 )
 from .lifted import (
+    ReferencePoints,
     block_toeplitz,
     cumulative_matrix,
     difference_matrix,
@@ -58,6 +60,7 @@ from .lifted import (
     horizon_matrices,
     input_toeplitz,
     lifted,
+    parse_points,
     stacked_identity,
 )
 from .plants import (
@@ -90,8 +93,10 @@ from .systems import (
     markov,
     markov_parameters,
     minimal_realization,
+    observable_form,
     polymul,
     tf2ss,
+    van_loan,
     velocity,
     velocity_observable,
 )

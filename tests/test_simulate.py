@@ -124,11 +124,12 @@ def test_vmap_over_keys_with_noise():
 
 
 def test_ilo_ptp_converges_to_points():
-    """observer='ilo' (4.31)-(4.33) with PTP points: error at the points → 0 (Theorem 4.2)."""
+    """The ILO (4.31)-(4.33) (jl.LearningObserver, alias "ilo") with PTP points: error at the
+    points → 0 (Theorem 4.2)."""
     pts = [[(5, 0.5), (10, 1.0), (15, 0.2)]]
     plant = jl.LinearPlant(jl.StateSpace(A * 1.05, B * 1.2, C), N=N)
     ctrl = jl.ILMPC(jl.StateSpace(A, B, C), points=pts, N=N, p=8, m=4, R=0.0, P=0.05, S=0.0,
-                    W=0.0, K=kalman(A, B, C), observer="ilo")
+                    W=0.0, K=kalman(A, B, C), observer=jl.LearningObserver())
     rec = jl.simulate(plant, ctrl, 40, jax.random.key(0))
     assert float(rec.error_max[-1]) < 1e-6 * float(rec.error_max[0])
     # e is zero off the points

@@ -2,7 +2,14 @@
 the open-loop PTP ILC."""
 
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
-from .ilmpc import ILMPC, ILMPCBatch, ILMPCMemory, ILMPCRunner, reference_from_points
+from .ilmpc import (
+    ILMPC,
+    ILMPCBatch,
+    ILMPCMemory,
+    ILMPCRunner,
+    KalmanObserver,
+    LearningObserver,
+)
 from .laws import (
     ILCController,
     ILCLaw,

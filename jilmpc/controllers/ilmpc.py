@@ -64,60 +64,17 @@ import numpy as np
 from jax import lax
 
 from .. import qp
-from .._misc import as_bounds, as_matrix, as_positive_int, as_weight
+from .._misc import as_bounds, as_matrix, as_positive_int, positive_vector, weight
 from ..estimation import ILO, KalmanFilter, incremental_kalman_gain
-from ..lifted import horizon_matrices
+from ..lifted import disturbance_matrix, horizon_matrices, parse_points
 from ..systems import StateSpace, incremental, incremental_observable
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
 
 __all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "KalmanObserver",
-           "LearningObserver", "reference_from_points"]
+           "LearningObserver"]
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def reference_from_points(points, n_y: int, N: int) -> tuple[np.ndarray, np.ndarray]:
-    """Reference (N, n_y) and 0/1 mask (N, n_y) from points (4.1)–(4.6).
-
-    points: one list per output of ``(t, value)`` pairs with integer t in 1..N
-    (ψ^i and r̃^i of (4.1)). Row t−1 of the result is time t. Unspecified entries
-    are zero with mask 0, as in (4.2)/(4.5); the mask is z of (4.6) reshaped (N, n_y).
-
-    Example:
-        >>> r, z = reference_from_points([[(2, 1.0), (4, 0.5)], [(2, 0.0), (5, 1.0)]], 2, 5)
-    """
-    if not isinstance(points, (list, tuple)) or len(points) != n_y:
-        raise ValueError(f"points must be a list with one list of (t, value) per output ({n_y})")
-    r = np.zeros((N, n_y))
-    z = np.zeros((N, n_y))
-    for i, pts in enumerate(points):
-        if not isinstance(pts, (list, tuple)):
-            raise TypeError(f"points[{i}] must be a list of (t, value) pairs")
-        for pair in pts:
-            try:
-                t, v = pair
-            except (TypeError, ValueError):
-                raise TypeError(f"points[{i}] entries must be (t, value) pairs, got {pair!r}") from None
-            if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
-                raise TypeError(f"points[{i}]: time {t!r} must be an integer in 1..{N}")
-            if not 1 <= int(t) <= N:
-                raise ValueError(f"points[{i}]: time {t} outside 1..N = 1..{N}")
-            if z[int(t) - 1, i]:
-                raise ValueError(f"points[{i}]: time {t} given twice")
-            if not np.isfinite(float(v)):
-                raise ValueError(f"points[{i}]: value at time {t} is not finite")
-            r[int(t) - 1, i] = float(v)
-            z[int(t) - 1, i] = 1.0
-    if not z.any():
-        raise ValueError("points: give at least one reference point")
-    return r, z
-
-
-def _lifted_horizon(Aa, Ba, Ca, p, m):
-    """Horizon-clipped G (p n_y, m n_w) and F (p n_y, n_x) of (2.29)/(2.61), as NumPy."""
-    G, F = horizon_matrices(StateSpace(Aa, Ba, Ca), p, m)
-    return np.asarray(G), np.asarray(F)
 
 
 def _spectral_radius(M) -> float:
@@ -238,7 +195,8 @@ class ILMPC(AbstractController):
         model: ``jl.StateSpace`` (discrete, D = 0) of the plant model (2.1); its
             incremental form (2.2) is built here (must be observable, Prop. 2.1).
         reference: (N, n_y) (or (N,) for one output) r(1..N); or
-        points: one list per output of (t, value), t in 1..N (4.1); needs ``N``.
+        points: one list per output of (t, value), t in 1..N (4.1), as read by
+            ``jl.lifted.parse_points`` (or its ``ReferencePoints``); needs ``N``.
         p, m: initial prediction and control horizons p0, m0 (2.25), 1 ≤ m ≤ p ≤ N.
         Q, S, R, P, W: weights (scalar, vector or matrix; symmetric PSD) on the
             error per output (n_y), on u, δu, Δu and Δδu per input (n_u).
@@ -305,7 +263,8 @@ class ILMPC(AbstractController):
 
     def __init__(self, model, reference=None, *, points=None, N=None, p=None, m=None,
                  Q=1.0, R=0.0, S=0.0, P=0.0, W=0.0, E=100.0, u_bounds=None, du_bounds=None,
-                 Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", Bd=None, pd=1, qp_settings=None, Gamma_bar=None):
+                 Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", Bd=None,
+                 pd=1, qp_settings=None, Gamma_bar=None):
         Ab, Bb, Cb, Bdb, dt = _model_arrays(model)
         nxb, nu, ny = Ab.shape[0], Bb.shape[1], Cb.shape[0]
         if Bd is not None:
@@ -332,7 +291,8 @@ class ILMPC(AbstractController):
             if N is None:
                 raise ValueError("points= needs N= (the number of samples)")
             N = as_positive_int(N, "N")
-            r, z = reference_from_points(points, ny, N)
+            rp = parse_points(points, ny, N)
+            r, z = rp.reference, rp.mask
         if p is None:
             raise ValueError("give the prediction horizon p (1 ≤ p ≤ N)")
         p = as_positive_int(p, "p")
@@ -353,16 +313,12 @@ class ILMPC(AbstractController):
             raise ValueError(
                 "the incremental model (2.2) is not observable (Prop. 2.1): (C̄, Ā) must be "
                 "observable and [[Ā−I, B̄], [C̄, 0]] of full column rank (n_u ≤ n_y)")
-        G0, F0 = _lifted_horizon(Aa, Ba, Ca, p, m)
-        Gd0 = _lifted_horizon(Aa, Bda, Ca, p, pd)[0] if nd else np.zeros((p * ny, 0))
+        G0, F0 = horizon_matrices(inc, p, m)        # (2.29)
+        Gd0 = disturbance_matrix(inc, p, pd)         # (2.61)
         # weights
-        Qm = as_weight(Q, ny, "Q")
-        Sm, Rm, Pm, Wm = (as_weight(v, nu, nm) for v, nm in ((S, "S"), (R, "R"), (P, "P"), (W, "W")))
-        Ev = np.asarray(E, dtype=np.float64)
-        if Ev.ndim == 0:
-            Ev = np.full(ny, float(Ev))
-        if Ev.shape != (ny,) or not np.all(np.isfinite(Ev)) or np.any(Ev <= 0):
-            raise ValueError(f"E must be a positive finite scalar or ({ny},) vector (diagonal slack weight)")
+        Qm = weight(Q, ny, "Q")
+        Sm, Rm, Pm, Wm = (weight(v, nu, nm) for v, nm in ((S, "S"), (R, "R"), (P, "P"), (W, "W")))
+        Ev = positive_vector(E, ny, "E")
         # bounds
         bnds, blocks = {}, []
         for name, b, n in (("u", u_bounds, nu), ("du", du_bounds, nu), ("Du", Du_bounds, nu),

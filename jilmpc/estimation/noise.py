@@ -13,42 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import as_weight, concrete
+from .._misc import weight
 
-__all__ = ["Noise", "covariance", "check_covariance"]
-
-
-def covariance(value, n: int, name: str, *, definite: bool = False) -> jax.Array:
-    """Scalar / (n,) / (n, n) covariance → (n, n) matrix; validated (as_weight) when concrete."""
-    conc = concrete(value)
-    if conc is not None:
-        return jnp.asarray(as_weight(conc[0], n, name, definite=definite))
-    arr = jnp.asarray(value)
-    if arr.ndim == 0:
-        return arr * jnp.eye(n, dtype=arr.dtype)
-    if arr.ndim == 1:
-        if arr.shape[0] != n:
-            raise ValueError(f"{name} as a vector must have length {n}, got {arr.shape[0]}")
-        return jnp.diag(arr)
-    if arr.shape != (n, n):
-        raise ValueError(f"{name} must be ({n}, {n}), got {arr.shape}")
-    return 0.5 * (arr + arr.T)
-
-
-def check_covariance(value, name: str) -> None:
-    """Size-independent PSD check of a scalar / vector / matrix covariance (concrete only)."""
-    conc = concrete(value)
-    if conc is None:
-        return
-    arr = conc[0]
-    if arr.ndim > 2:
-        raise ValueError(f"{name} must be a scalar, a vector (diagonal) or a matrix, got {arr.ndim}-D")
-    n = 1 if arr.ndim == 0 else arr.shape[0]
-    if arr.ndim == 2 and arr.shape[0] != arr.shape[1]:
-        raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
-    if arr.ndim == 1 and np.any(arr < 0):
-        raise ValueError(f"{name} as a vector is a diagonal of variances: entries must be ≥ 0")
-    as_weight(arr, n, name)
+__all__ = ["Noise"]
 
 
 class Noise(eqx.Module):
@@ -72,8 +39,8 @@ class Noise(eqx.Module):
     Rn: jax.Array
 
     def __init__(self, Qx=0.0, Qu=0.0, Rn=0.0):
-        for name, v in (("Qx", Qx), ("Qu", Qu), ("Rn", Rn)):
-            check_covariance(v, f"Noise.{name}")
+        for name, v in (("Qx", Qx), ("Qu", Qu), ("Rn", Rn)):  # PSD at its own size (sizes come later)
+            weight(v, np.shape(v)[0] if np.ndim(v) else 1, f"Noise.{name}")
         self.Qx = jnp.asarray(Qx, dtype=float)
         self.Qu = jnp.asarray(Qu, dtype=float)
         self.Rn = jnp.asarray(Rn, dtype=float)
@@ -84,7 +51,7 @@ class Noise(eqx.Module):
         Validated symmetric PSD (``Rn`` positive definite if ``definite_Rn``) when concrete.
         """
         return (
-            covariance(self.Qx, n_x, "Noise.Qx"),
-            covariance(self.Qu, n_u, "Noise.Qu"),
-            covariance(self.Rn, n_y, "Noise.Rn", definite=definite_Rn),
+            weight(self.Qx, n_x, "Noise.Qx"),
+            weight(self.Qu, n_u, "Noise.Qu"),
+            weight(self.Rn, n_y, "Noise.Rn", definite_Rn),
         )

@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from .._misc import as_matrix, as_weight, concrete
+from .._misc import as_matrix, as_weight, concrete, weight
 from ..systems import StateSpace, incremental
-from .noise import Noise, covariance
+from .noise import Noise
 
 __all__ = ["dare", "kalman_gain", "incremental_kalman_gain"]
 
@@ -241,8 +241,8 @@ def kalman_gain(sys: StateSpace, W, Rn, Gamma=None):
         Gamma = jnp.asarray(Gamma, dtype=float)
         if Gamma.ndim != 2 or Gamma.shape[0] != n_x:
             raise ValueError(f"Gamma must be (n_x={n_x}, n_w), got shape {Gamma.shape}")
-    Wm = covariance(W, Gamma.shape[1], "W")
-    Rm = covariance(Rn, n_y, "Rn", definite=True)
+    Wm = weight(W, Gamma.shape[1], "W")
+    Rm = weight(Rn, n_y, "Rn", definite=True)
     Qm = Gamma @ Wm @ Gamma.T
     hint = ("A Kalman filter needs (A, C) detectable and every integrating / unit-circle mode "
             "driven by the noise Γ W Γᵀ (for incremental models: a positive input-noise "
