@@ -30,9 +30,15 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from ._misc import positive_vector, weight
+from .simulate import simulate as jl_simulate  # closed_loop_loss has a simulate= argument
 
 __all__ = [
     "Transform", "LOG", "SOFTPLUS", "CHOLESKY", "IDENTITY", "TuneResult", "tune",
@@ -171,9 +177,6 @@ def tune(
         ...            optimizer=optax.adam(0.1))
         >>> float(res.weights["q"])   # ≈ 2.0
     """
-    import optax
-    from tqdm.auto import tqdm
-
     steps = int(steps)
     if steps < 0:
         raise ValueError(f"tune: steps must be >= 0, got {steps}")
@@ -240,39 +243,27 @@ _WEIGHT_SIZE = {"Q": "n_y", "S": "n_u", "R": "n_u", "P": "n_u", "W": "n_u", "E":
 
 
 def with_weights(ctrl, **weights):
-    """Copy of an ``jl.ILMPC`` with weights replaced (traceable; no validation).
+    """Copy of an ``jl.ILMPC`` with weights replaced (traceable).
 
     Each of Q, S, R, P, W may be a scalar (× I), a vector (diagonal) or a
-    matrix, as in ``jl.ILMPC``; E a scalar or an (n_y,) vector. Use inside a
-    loss: the controller's offline design runs in JAX when it is simulated,
-    so gradients reach the weights.
+    matrix, as in ``jl.ILMPC``; E a scalar or an (n_y,) vector. They are normalised
+    as ``jl.ILMPC`` does it (``weight``, ``positive_vector`` of ``jilmpc._misc``: traced
+    values are shape-checked only). Use inside a loss: the controller's offline design
+    runs in JAX when it is simulated, so gradients reach the weights.
 
     Example:
         >>> loss = lambda w: jnp.sum(jl.simulate(plant, with_weights(ctrl, W=w["W"]), 5, key).e ** 2)
     """
-    import equinox as eqx
-
     names, vals = [], []
     for name, w in weights.items():
         if name not in _WEIGHT_SIZE:
             raise ValueError(f"with_weights: unknown weight {name!r}; valid: {sorted(_WEIGHT_SIZE)}")
         n = getattr(ctrl, _WEIGHT_SIZE[name])
-        w = jnp.asarray(w, dtype=jnp.result_type(float))
         if name == "E":
-            val = jnp.broadcast_to(w, (n,)) if w.ndim == 0 else w
-            if val.shape != (n,):
-                raise ValueError(f"with_weights: E must be a scalar or ({n},), got {w.shape}")
-        elif w.ndim == 0:
-            val = w * jnp.eye(n)
-        elif w.ndim == 1:
-            val = jnp.diag(w)
+            vals.append(positive_vector(w, n, "with_weights: E"))
         else:
-            val = w
-        if name != "E" and val.shape != (n, n):
-            raise ValueError(f"with_weights: {name} must be a scalar, ({n},) or ({n}, {n}), "
-                             f"got {w.shape}")
+            vals.append(weight(w, n, f"with_weights: {name}"))
         names.append(name)
-        vals.append(val)
     if not names:
         return ctrl
     return eqx.tree_at(lambda c: tuple(getattr(c, nm) for nm in names), ctrl, tuple(vals))
@@ -309,7 +300,7 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
     if remat not in (False, "batch", "realisation"):
         raise ValueError(f"remat must be False, 'batch' or 'realisation', got {remat!r}")
     if simulate is None:
-        from .simulate import simulate
+        simulate = jl_simulate
 
     def one(weights, k):
         kw = {"remat": True} if remat == "batch" else {}
