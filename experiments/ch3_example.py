@@ -14,6 +14,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import analysis, plotting
@@ -102,8 +103,6 @@ def run(out_dir, *, N, n_batches_dist, n_batches_R, d_size, t_dist, batch_dist, 
         t = np.arange(N + 1, dtype=float)
         tu = np.arange(N, dtype=float)
         rr = np.r_[0.0, r[:, 0]]
-        import matplotlib.pyplot as plt
-
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
         sig = np.where(np.arange(N + 1) >= t_dist, d_size, 0.0)
         ax.step(t, sig, where="post", label=f"d (batch {batch_dist})")

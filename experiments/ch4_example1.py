@@ -11,10 +11,12 @@ canonical form (see ``_ch4_common.siso``).
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 import jilmpc as jl
 from jilmpc import plotting
+from jilmpc.analysis import ptp_converged_error
 
 from ._ch4_common import (
     POINTS,
@@ -108,8 +110,6 @@ def run(out_dir, **cfg):
         cfg["disturbance_size"], cfg["disturbance_time"], cfg["disturbance_batches"]))
     kw = {k: cfg[k] for k in ("observer", "p0", "m0", "Q", "S", "R", "P", "E", "u_max")}
     K = cfg["n_batches"]
-    import jax
-
     ctrl = design(model, **kw)
     rec = jl.simulate(plant, ctrl, K, jax.random.key(cfg["seed"]))
     res = summarise(rec)
@@ -123,8 +123,6 @@ def run(out_dir, **cfg):
     last = max((b for b in range(1, K + 1) if b not in dist), default=K)
     res["error_max_last_undisturbed"] = res["error_max"][last - 1]
     res["batch_last_undisturbed"] = last
-    from jilmpc.analysis import ptp_converged_error
-
     e_star = np.asarray(ptp_converged_error(plant_sys, model, POINTS, N=N, Q=cfg["Q"], S=cfg["S"],
                                             R=cfg["R"]))
     res["e_star"] = e_star.tolist()

@@ -12,6 +12,7 @@ import numpy as np
 
 import jilmpc as jl
 from jilmpc import plotting
+from jilmpc.analysis import ptp_converged_error
 
 from ._ch4_common import POINTS, TIMES, VALUES, point_errors, siso
 from .registry import ThesisValue, register
@@ -40,8 +41,6 @@ def run(out_dir, **cfg):
     plant_sys, model = siso(2.5, 4.0, 2.0), siso(1.5, 5.0, 3.0)
     plant = jl.LinearPlant(plant_sys, N)
     K = cfg["n_batches"]
-    from jilmpc.analysis import ptp_converged_error
-
     runs = {}
     t = np.arange(N + 1)
     pts = (list(TIMES), list(VALUES))
