@@ -11,12 +11,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 import jilmpc as jl
-from jilmpc.analysis import ptp_converged_error
+from experiments._ch4_common import POINTS, siso
+from jilmpc.analysis import ptp_converged_error, ptp_converged_error_lifted
 from jilmpc.controllers import ptp_ilc
 from jilmpc.lifted import difference_matrix, extraction_matrix, lifted, parse_points
-from jilmpc.systems import StateSpace, incremental
+from jilmpc.plants import open_loop
+from jilmpc.simulate import run_batch
+from jilmpc.systems import StateSpace, incremental, polymul, tf2ss
 
 
 def _random_pair(seed, n_x, n_u, n_y, mismatch=0.15):
@@ -124,7 +128,6 @@ def test_converged_error_free_response_and_u_prev():
 
 
 def test_converged_error_is_differentiable_and_validates():
-    from jilmpc.analysis import ptp_converged_error_lifted
 
     N = 6
     plant, model = _random_pair(5, 2, 1, 1)
@@ -244,7 +247,6 @@ def test_ptp_ilc_constrained_update_matches_osqp():
     """One constrained update (hard u, δu bounds; soft y bounds, weight E) vs OSQP on the
     explicit-slack QP of (4.24)–(4.29) (t = 0, p = m = N). Tolerance 1e-5 (OSQP, polished)."""
     osqp = pytest.importorskip("osqp")
-    import scipy.sparse as sp
 
     N = 12
     plant, model = _random_pair(13, 2, 1, 1)
@@ -343,9 +345,6 @@ def test_ilo_output_estimation_error_vanishes():
     """ILO (4.31)-(4.33): y^e_k(t) = y_k(t) − C x̂_k(t|t) → 0 at every t, including the
     first samples where the plain time-wise filter (4.30) leaves an error (plant–model
     mismatch, x̂(0|−1) = 0)."""
-    from jilmpc.plants import open_loop
-    from jilmpc.simulate import run_batch
-
     N = 12
     plant, model = _random_pair(1, 4, 2, 2)
     pts = _points(np.random.default_rng(11), 2, N, 3)
@@ -404,11 +403,6 @@ def test_ilo_example1_default_L():
       y^e grows before it vanishes and the loop diverges (measured 1.4 → 7e7 in 20 batches).
     Without the ±20 input bound (4.71) (the gain path, ~4× faster).
     """
-    from experiments._ch4_common import POINTS, siso
-    from jilmpc.plants import open_loop
-    from jilmpc.simulate import run_batch
-    from jilmpc.systems import polymul, tf2ss
-
     N, n_batches = 100, 12
     plant, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
     kw = dict(points=POINTS, N=N, p=100, m=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,

@@ -9,6 +9,7 @@ import optax
 import pytest
 
 import jilmpc as jl
+from experiments import run_experiment
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
 from jilmpc.simulate import simulate
@@ -172,8 +173,6 @@ def test_per_batch_remat_same_gradient_less_memory():
 
 
 def test_experiment_tune_ch2_case1_quick(tmp_path):
-    from experiments import run_experiment
-
     s = run_experiment("tune-ch2-case1", tmp_path, quick=True, figures=True)
     r = s["results"]
     assert r["initial_weights"]["W"] == 0.1 and r["tuned_weights"]["W"] > 0
