@@ -10,27 +10,7 @@ from jilmpc.identification import ili, okid
 from jilmpc.lifted import block_toeplitz, input_toeplitz
 from jilmpc.systems import markov
 
-
-def random_stable(rng, n, m, q, rho=0.8):
-    A = rng.normal(size=(n, n))
-    A *= rho / np.max(np.abs(np.linalg.eigvals(A)))
-    return A, rng.normal(size=(n, m)), rng.normal(size=(q, n))
-
-
-def simulate(A, B, C, u, Gamma=None, w=None, v=None):
-    """Explicit loop: y(0..N) for x(0) = 0."""
-    N = u.shape[0]
-    x = np.zeros(A.shape[0])
-    y = np.zeros((N + 1, C.shape[0]))
-    for t in range(N + 1):
-        y[t] = C @ x + (0 if v is None else v[t])
-        if t < N:
-            x = A @ x + B @ u[t] + (0 if w is None else Gamma @ w[t])
-    return y
-
-
-def markov_np(A, B, C, L):
-    return np.stack([C @ np.linalg.matrix_power(A, i) @ B for i in range(L)])
+from helpers import markov_np, random_stable, simulate_np
 
 
 def test_lifted_and_toeplitz_against_loops():
@@ -39,7 +19,7 @@ def test_lifted_and_toeplitz_against_loops():
     N = 7
     G = np.asarray(block_toeplitz(markov(A, B, C, N), N))
     u = rng.normal(size=(N, 2))
-    y = simulate(A, B, C, u)
+    y = simulate_np(A, B, C, u)
     np.testing.assert_allclose(G @ u.ravel(), y[1:].ravel(), atol=1e-12)   # (5.2)-(5.5)
     U = np.asarray(input_toeplitz(jnp.asarray(u), N))
     g_row = markov_np(A, B, C, N).transpose(1, 0, 2).reshape(2, 2 * N)
@@ -53,7 +33,7 @@ def test_ili_recovers_markov_noiseless_siso_one_batch():
     st = ili.ili_init(1, 1, N)
     for k in range(3):                                   # exact after one batch, stays exact (5.21)
         u = rng.normal(size=(N, 1))
-        st = ili.ili_update(st, jnp.asarray(u), jnp.asarray(simulate(A, B, C, u)[1:]))
+        st = ili.ili_update(st, jnp.asarray(u), jnp.asarray(simulate_np(A, B, C, u)[1:]))
         err = np.max(np.abs(np.asarray(ili.ili_markov(st, 1)) - markov_np(A, B, C, N)))
         assert err < 1e-8, (k, err)
 
@@ -68,7 +48,7 @@ def test_ili_recovers_markov_noiseless_mimo():
     st = ili.ili_init(3, 2, p)
     for k in range(2):
         u = rng.normal(size=(N, 2))
-        st = ili.ili_update(st, jnp.asarray(u), jnp.asarray(simulate(A, B, C, u)[1:]))
+        st = ili.ili_update(st, jnp.asarray(u), jnp.asarray(simulate_np(A, B, C, u)[1:]))
         err = np.max(np.abs(np.asarray(ili.ili_markov(st, 2)) - markov_np(A, B, C, p)))
         assert err < 1e-8, (k, err)
 
@@ -81,12 +61,12 @@ def test_ili_pinv_handles_zero_first_input():
     N = 15
     u = rng.normal(size=(N, 1))
     u[0] = 0.0
-    st = ili.ili_update(ili.ili_init(1, 1, N), jnp.asarray(u), jnp.asarray(simulate(A, B, C, u)[1:]))
+    st = ili.ili_update(ili.ili_init(1, 1, N), jnp.asarray(u), jnp.asarray(simulate_np(A, B, C, u)[1:]))
     assert np.all(np.isfinite(np.asarray(st.g)))
     U = np.asarray(input_toeplitz(jnp.asarray(u), N))
-    np.testing.assert_allclose(np.asarray(st.g) @ U, simulate(A, B, C, u)[1:].T, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(st.g) @ U, simulate_np(A, B, C, u)[1:].T, atol=1e-9)
     u2 = rng.normal(size=(N, 1))
-    st = ili.ili_update(st, jnp.asarray(u2), jnp.asarray(simulate(A, B, C, u2)[1:]))
+    st = ili.ili_update(st, jnp.asarray(u2), jnp.asarray(simulate_np(A, B, C, u2)[1:]))
     assert np.max(np.abs(np.asarray(st.g)[0] - markov_np(A, B, C, N)[:, 0, 0])) < 1e-8
 
 
@@ -96,7 +76,7 @@ def test_okid_and_era_noiseless_mimo():
     A, B, C = random_stable(rng, n, m, q, rho=0.7)
     N, p, L = 150, 6, 20
     u = rng.normal(size=(N, m))
-    y = simulate(A, B, C, u)
+    y = simulate_np(A, B, C, u)
     st = okid.okid_update(okid.okid_init(q, m, p), jnp.asarray(u), jnp.asarray(y))
     g, h = okid.observer_to_system(st.gbar, m, L)                         # (5.51)-(5.52)
     ref = markov_np(A, B, C, L)
@@ -126,7 +106,7 @@ def test_okid_kalman_gain_matches_dare():
     u = rng.normal(size=(N, 1))
     w = rng.normal(size=(N, 2)) @ np.linalg.cholesky(Qw).T
     v = rng.normal(size=(N + 1, 1)) * np.sqrt(Rv)
-    y = simulate(A, B, C, u, np.eye(2), w, v)
+    y = simulate_np(A, B, C, u, np.eye(2), w, v)
     st = okid.okid_update(okid.okid_init(1, 1, 15), jnp.asarray(u), jnp.asarray(y))
     g, h = okid.observer_to_system(st.gbar, 1, 20)
     Ae, Be, Ce = okid.era(g, 2)
@@ -147,7 +127,7 @@ def test_rls_identification_is_least_squares_over_all_batches():
     st, stl = st0, ili.rls_init(2, p, prior=5.0)
     for k in range(K):
         u = rng.normal(size=(N, 1))
-        y = simulate(A, B, C, u, v=0.3 * rng.normal(size=(N + 1, 2)))[1:]
+        y = simulate_np(A, B, C, u, v=0.3 * rng.normal(size=(N + 1, 2)))[1:]
         U = input_toeplitz(jnp.asarray(u), p)
         st, stl = ili.rls_update(st, U, jnp.asarray(y.T)), ili.rls_update(stl, U, jnp.asarray(y.T))
         Us.append(np.asarray(U))

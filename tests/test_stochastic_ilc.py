@@ -13,27 +13,7 @@ from jilmpc.estimation import batch_kalman as bk
 from jilmpc.lifted import block_toeplitz
 from jilmpc.systems import markov
 
-
-def random_stable(rng, n, m, q, rho=0.8):
-    A = rng.normal(size=(n, n))
-    A *= rho / np.max(np.abs(np.linalg.eigvals(A)))
-    return A, rng.normal(size=(n, m)), rng.normal(size=(q, n))
-
-
-def simulate(A, B, C, u, Gamma=None, w=None, v=None):
-    """Explicit loop: y(0..N) for x(0) = 0."""
-    N = u.shape[0]
-    x = np.zeros(A.shape[0])
-    y = np.zeros((N + 1, C.shape[0]))
-    for t in range(N + 1):
-        y[t] = C @ x + (0 if v is None else v[t])
-        if t < N:
-            x = A @ x + B @ u[t] + (0 if w is None else Gamma @ w[t])
-    return y
-
-
-def markov_np(A, B, C, L):
-    return np.stack([C @ np.linalg.matrix_power(A, i) @ B for i in range(L)])
+from helpers import markov_np, random_stable, simulate_np
 
 
 def test_theorem_5_1_and_qilc():
@@ -139,7 +119,7 @@ def test_stochastic_plant_against_loop():
     plant = jl.stochastic_plant(A5, B5, C5, [[1.0], [1.0]], 0.01, 1.5, N)
     u = rng.normal(size=(N, 1))
     ym, yt, d = (np.asarray(a) for a in jl.open_loop(plant, jnp.asarray(u), jax.random.key(3), 1))
-    np.testing.assert_allclose(d[:, :1], simulate(A5, B5, C5, u), atol=1e-12)   # noise-free part
+    np.testing.assert_allclose(d[:, :1], simulate_np(A5, B5, C5, u), atol=1e-12)   # noise-free part
     np.testing.assert_allclose(d[:, 1:], yt, atol=0)
     assert ym[0, 0] != 0 and yt[0, 0] == 0                                 # y(0) = v(0), x(0) = 0
     G = np.asarray(block_toeplitz(markov(A5, B5, C5, N), N))
