@@ -8,19 +8,11 @@ e* after enough batches with ρ well below 1 → 1e-8.
 import jax
 import numpy as np
 import pytest
-import scipy.linalg as sla
 
 import jilmpc as jl
 from jilmpc import analysis
 
-
-def kalman(A, B, C, q=0.1, rn=1e-2):
-    nx, nu = B.shape
-    ny = C.shape[0]
-    Aa = np.block([[A, B], [np.zeros((nu, nx)), np.eye(nu)]])
-    Ca = np.hstack([C, np.zeros((ny, nu))])
-    X = sla.solve_discrete_are(Aa.T, Ca.T, q * np.eye(nx + nu), rn * np.eye(ny))
-    return X @ Ca.T @ np.linalg.inv(Ca @ X @ Ca.T + rn * np.eye(ny))
+from helpers import kalman
 
 
 def pair(seed, nu=1, ny=1):
