@@ -14,7 +14,9 @@ import jax.numpy as jnp
 from equinox import AbstractVar
 from jax import lax
 
-__all__ = ["AbstractPlant", "open_loop"]
+from .exogenous import Exogenous, PlantState
+
+__all__ = ["AbstractPlant", "ExogenousPlant", "open_loop"]
 
 
 class AbstractPlant(eqx.Module):
@@ -54,6 +56,58 @@ class AbstractPlant(eqx.Module):
         """Measured disturbances d(t) (n_d,); plants with n_d > 0 override this."""
         del state, t
         return jnp.zeros((self.n_d,))
+
+
+class ExogenousPlant(AbstractPlant):
+    """A plant whose disturbances and noise are an :class:`~jilmpc.plants.Exogenous` drawn
+    in ``reset``: x(t+1) = advance(x, u + w^u(t), t) + w^x(t) + state disturbances,
+    y = measure(x) + output disturbances, y_meas = y + n(t), x(0) = x0 in every batch.
+
+    Subclasses give ``x0``, ``exo``, ``measure(x) -> (n_y,)`` and ``advance(x, u, t)``
+    (the state after sampling interval t under the input u held over it).
+    """
+
+    x0: AbstractVar[jax.Array]
+    exo: AbstractVar[Exogenous]
+
+    @abc.abstractmethod
+    def measure(self, x) -> jax.Array:
+        """The disturbance- and noise-free output y(x) (n_y,)."""
+
+    @abc.abstractmethod
+    def advance(self, x, u, t) -> jax.Array:
+        """x(t+1) from x(t) under u (n_u,) held over [t, t+1)·dt (no state noise)."""
+
+    @property
+    def n_x(self) -> int:
+        return self.x0.shape[0]
+
+    @property
+    def n_d(self) -> int:
+        return self.exo.n_d
+
+    @property
+    def disturbances(self) -> tuple:
+        return self.exo.disturbances
+
+    def reset(self, key, k) -> PlantState:
+        """State at t = 0 of batch k (1-based, may be traced): x0 and this batch's draws."""
+        return self.exo.reset(self.x0, key, k)
+
+    def output(self, state: PlantState, t):
+        """(y_meas, y_true) at time t (0..N), each (n_y,)."""
+        y = self.measure(state.x) + state.y_dist[t]
+        return y + state.y_noise[t], y
+
+    def measured_disturbance(self, state: PlantState, t) -> jax.Array:
+        """The measured disturbances d(t) (n_d,) (filtered signals of ``measured=True`` ones)."""
+        return state.d_meas[t]
+
+    def step(self, state: PlantState, u, t) -> PlantState:
+        """Advance t → t+1 with u(t) (n_u,) plus input noise held; state noise added after."""
+        u = jnp.reshape(jnp.asarray(u, dtype=self.x0.dtype), (self.n_u,)) + state.u_noise[t]
+        x = self.advance(state.x, u, t) + state.x_add[t]
+        return eqx.tree_at(lambda s: s.x, state, x)
 
 
 def open_loop(plant: AbstractPlant, u, key, k):

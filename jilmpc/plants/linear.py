@@ -9,8 +9,8 @@ import jax.numpy as jnp
 from .._misc import as_matrix, as_positive_int, concrete
 from ..estimation import Noise
 from ..systems import StateSpace, tf2ss
-from .base import AbstractPlant
-from .exogenous import Exogenous, PlantState
+from .base import ExogenousPlant
+from .exogenous import Exogenous
 
 __all__ = ["LinearPlant"]
 
@@ -34,7 +34,7 @@ def _as_plant_system(sys, dt) -> StateSpace:
     raise TypeError("sys must be a jilmpc.StateSpace or a continuous transfer function (num, den, dt)")
 
 
-class LinearPlant(AbstractPlant):
+class LinearPlant(ExogenousPlant):
     """Linear batch plant with repetitive / non-repetitive disturbances and noise.
 
     ``x(t+1) = A x(t) + B (u(t) + w^u(t)) + w^x(t) + Σ state disturbances``,
@@ -88,10 +88,6 @@ class LinearPlant(AbstractPlant):
         self.exo = Exogenous(disturbances, noise, self.N, self.dt, n_x, n_u, n_y, sys.Bd)
 
     @property
-    def n_x(self) -> int:
-        return self.A.shape[0]
-
-    @property
     def n_u(self) -> int:
         return self.B.shape[1]
 
@@ -100,32 +96,14 @@ class LinearPlant(AbstractPlant):
         return self.C.shape[0]
 
     @property
-    def n_d(self) -> int:
-        return self.exo.n_d
-
-    @property
-    def disturbances(self) -> tuple:
-        return self.exo.disturbances
-
-    @property
     def system(self) -> StateSpace:
         """The plant's (A, B, C, Bd) as a StateSpace."""
         return StateSpace(self.A, self.B, self.C, dt=self.dt, Bd=self.Bd if self.Bd.shape[1] else None)
 
-    def reset(self, key, k) -> PlantState:
-        """State at t = 0 of batch k (1-based, may be traced): draws this batch's noise."""
-        return self.exo.reset(self.x0, key, k)
+    def measure(self, x) -> jax.Array:
+        """y = C x (n_y,)."""
+        return self.C @ x
 
-    def output(self, state: PlantState, t):
-        """(y_meas, y_true) at time t (0..N), each (n_y,)."""
-        y = self.C @ state.x + state.y_dist[t]
-        return y + state.y_noise[t], y
-
-    def measured_disturbance(self, state: PlantState, t) -> jax.Array:
-        """The measured disturbances d(t) (n_d,) (filtered signals of ``measured=True`` ones)."""
-        return state.d_meas[t]
-
-    def step(self, state: PlantState, u, t) -> PlantState:
-        """Advance t → t+1 with u(t) (n_u,) held."""
-        x = self.A @ state.x + self.B @ (u + state.u_noise[t]) + state.x_add[t]
-        return eqx.tree_at(lambda s: s.x, state, x)
+    def advance(self, x, u, t) -> jax.Array:
+        """x(t+1) = A x + B u."""
+        return self.A @ x + self.B @ u

@@ -21,8 +21,8 @@ import numpy as np
 
 from .._misc import as_matrix, as_positive_int, concrete
 from ..estimation import Noise
-from .base import AbstractPlant
-from .exogenous import Exogenous, PlantState
+from .base import ExogenousPlant
+from .exogenous import Exogenous
 
 __all__ = ["MapPlant", "ODEPlant"]
 
@@ -69,7 +69,7 @@ class _Linear(eqx.Module):
         return jnp.asarray(self.C, dtype=x.dtype) @ x
 
 
-class _NonlinearPlant(AbstractPlant):
+class _NonlinearPlant(ExogenousPlant):
     """What :class:`ODEPlant` and :class:`MapPlant` share: the user's functions, offsets,
     exogenous signals, the protocol's reset/output and the applied input."""
 
@@ -135,30 +135,9 @@ class _NonlinearPlant(AbstractPlant):
         self.exo = Exogenous(disturbances, noise, self.N, self.dt, n_x, self.n_u, self.n_y,
                              jnp.zeros((n_x, 0)))
 
-    @property
-    def n_x(self) -> int:
-        return self.x0.shape[0]
-
-    @property
-    def n_d(self) -> int:
-        return self.exo.n_d
-
-    @property
-    def disturbances(self) -> tuple:
-        return self.exo.disturbances
-
-    def reset(self, key, k) -> PlantState:
-        """State at t = 0 of batch k (1-based, may be traced): x0 and this batch's draws."""
-        return self.exo.reset(self.x0, key, k)
-
-    def output(self, state: PlantState, t):
-        """(y_meas, y_true) at time t (0..N), each (n_y,): h(x) − y_offset plus disturbances."""
-        y = self.output_map(state.x) - self.y_offset + state.y_dist[t]
-        return y + state.y_noise[t], y
-
-    def measured_disturbance(self, state: PlantState, t) -> jax.Array:
-        """The measured disturbances d(t) (n_d,)."""
-        return state.d_meas[t]
+    def measure(self, x) -> jax.Array:
+        """h(x) − y_offset (n_y,)."""
+        return self.output_map(x) - self.y_offset
 
     def applied_input(self, u, t) -> jax.Array:
         """The input the plant receives on sample interval t: gate(u + u_offset, t·dt)."""
@@ -168,15 +147,12 @@ class _NonlinearPlant(AbstractPlant):
         return self.gate(u, jnp.asarray(t, dtype=self.x0.dtype) * self.dt)
 
     @abc.abstractmethod
-    def advance(self, x, u, t):
+    def transition(self, x, u, t):
         """x(t+1) from x(t) under the applied input u (n_u,) on interval t (no noise)."""
 
-    def step(self, state: PlantState, u, t) -> PlantState:
-        """Advance t → t+1 with u(t) (n_u,) (plus input noise) held; state noise added after."""
-        ua = self.applied_input(jnp.asarray(u, dtype=self.x0.dtype).reshape(self.n_u)
-                                + state.u_noise[t], t)
-        x = self.advance(state.x, ua, t) + state.x_add[t]
-        return eqx.tree_at(lambda s: s.x, state, x)
+    def advance(self, x, u, t) -> jax.Array:
+        """x(t+1) under the protocol's input u: the applied input is gate(u + u_offset, t·dt)."""
+        return self.transition(x, self.applied_input(u, t), t)
 
     def _inputs(self, u) -> jax.Array:
         u = jnp.asarray(u, dtype=self.x0.dtype)
@@ -277,7 +253,7 @@ class ODEPlant(_NonlinearPlant):
             saveat=diffrax.SaveAt(t1=True), max_steps=self.max_steps)
         return sol.ys[-1]
 
-    def advance(self, x, u, t):
+    def transition(self, x, u, t):
         """Integrate over [t·dt, (t+1)·dt] with the applied input u (n_u,) held."""
         return self._integrate(x, t, lambda s, x_, u_: self.function(s, x_, u_, self.params), u)
 
@@ -300,7 +276,7 @@ class ODEPlant(_NonlinearPlant):
         """
         u = self._inputs(u)
         if hold == "zoh":
-            return self._response(lambda x, t, ut: self.advance(x, self.applied_input(ut, t), t),
+            return self._response(lambda x, t, ut: self.advance(x, ut, t),
                                   (u,), x0)
         if hold != "foh":
             raise ValueError(f"hold must be 'zoh' or 'foh', got {hold!r}")
@@ -330,11 +306,11 @@ class MapPlant(_NonlinearPlant):
                     gate=gate, u_offset=u_offset, y_offset=y_offset, disturbances=disturbances,
                     noise=noise, t_probe=jax.ShapeDtypeStruct((), jnp.int32))
 
-    def advance(self, x, u, t):
+    def transition(self, x, u, t):
         """f(t, x, u, params) with the applied input u (n_u,)."""
         return self.function(jnp.asarray(t, dtype=jnp.int32), x, u, self.params)
 
     def response(self, u, *, x0=None) -> jax.Array:
         """Noise- and disturbance-free response y(t) − y_offset, t = 0..n, to u (n, n_u)."""
-        return self._response(lambda x, t, ut: self.advance(x, self.applied_input(ut, t), t),
+        return self._response(lambda x, t, ut: self.advance(x, ut, t),
                               (self._inputs(u),), x0)
