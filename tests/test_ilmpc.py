@@ -15,7 +15,6 @@ import jax.numpy as jnp
 import numpy as np
 import osqp
 import pytest
-import scipy.linalg as sla
 import scipy.sparse as sp
 
 import jilmpc as jl
@@ -23,6 +22,8 @@ import jilmpc.estimation
 from jilmpc.controllers import ILMPC, ILMPCBatch, ILMPCMemory
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
+
+from helpers import augment, kalman, random_model
 
 
 class TPlant(jl.AbstractPlant):
@@ -51,21 +52,6 @@ class TPlant(jl.AbstractPlant):
         return self.A @ x + self.B @ u
 
 
-def aug(A, B, C):
-    nx, nu = B.shape
-    ny = C.shape[0]
-    Aa = np.block([[A, B], [np.zeros((nu, nx)), np.eye(nu)]])
-    Ba = np.vstack([B, np.eye(nu)])
-    Ca = np.hstack([C, np.zeros((ny, nu))])
-    return Aa, Ba, Ca
-
-
-def kalman(A, B, C, q=0.1, rn=1e-2):
-    Aa, Ba, Ca = aug(A, B, C)
-    X = sla.solve_discrete_are(Aa.T, Ca.T, q * np.eye(Aa.shape[0]), rn * np.eye(Ca.shape[0]))
-    return X @ Ca.T @ np.linalg.inv(Ca @ X @ Ca.T + rn * np.eye(Ca.shape[0]))
-
-
 def loops_GF(Aa, Ba, Ca, p, m):
     """(2.29) with explicit loops and matrix powers."""
     ny, nu = Ca.shape[0], Ba.shape[1]
@@ -76,13 +62,6 @@ def loops_GF(Aa, Ba, Ca, p, m):
                 G[i * ny:(i + 1) * ny, j * nu:(j + 1) * nu] = Ca @ np.linalg.matrix_power(Aa, i - j) @ Ba
     F = np.vstack([Ca @ np.linalg.matrix_power(Aa, i + 1) for i in range(p)])
     return G, F
-
-
-def random_model(rng, nx=2, nu=1, ny=1):
-    A = np.diag(rng.uniform(0.3, 0.85, nx)) + 0.05 * rng.standard_normal((nx, nx))
-    B = rng.standard_normal((nx, nu))
-    C = rng.standard_normal((ny, nx))
-    return A, B, C
 
 
 def random_state(ctrl, t, rng, su=1.0, sy=1.0):
@@ -127,7 +106,7 @@ def test_unconstrained_equals_closed_form(nu, ny):
     r = rng.standard_normal((N, ny))
     ctrl = ILMPC(StateSpace(A, B, C), reference=r, p=p0, m=m0, Q=Qw, W=Wc, K=kalman(A, B, C))
     runner = ctrl.prepare()
-    Aa, Ba, Ca = aug(A, B, C)
+    Aa, Ba, Ca = augment(A, B, C)
     for t in (0, 3, 7, 10, 11):
         mem, bs, y = random_state(ctrl, t, rng)
         _, u, _ = jstep(runner, mem, bs, jnp.int32(t), jnp.asarray(y))
@@ -155,7 +134,7 @@ def test_masked_horizon_equals_explicit_shrunk_ptp():
     ctrl = ILMPC(StateSpace(A, B, C), points=pts, N=N, p=p0, m=m0, Q=Qw, S=Sw, R=Rw, P=Pw, W=Ww,
                  K=kalman(A, B, C))
     runner = ctrl.prepare()
-    Aa, Ba, Ca = aug(A, B, C)
+    Aa, Ba, Ca = augment(A, B, C)
     r = np.zeros((N, ny))
     z = np.zeros((N, ny))
     for i, pl in enumerate(pts):
@@ -230,7 +209,7 @@ def test_constrained_equals_explicit_slack_qp():
     ctrl = ILMPC(StateSpace(A, B, C), reference=r, p=p0, m=m0, W=Wc, E=Es, u_bounds=ub,
                  du_bounds=dub, Du_bounds=Dub, y_bounds=yb, K=kalman(A, B, C))
     runner = ctrl.prepare()
-    Aa, Ba, Ca = aug(A, B, C)
+    Aa, Ba, Ca = augment(A, B, C)
     n_active = 0
     for t in (0, 4, 8, 10, 11):
         mem, bs, y = random_state(ctrl, t, rng, su=0.2, sy=0.3)
@@ -269,9 +248,9 @@ def test_constrained_equals_explicit_slack_qp():
 
 def estar(A, B, C, Ap, Bp, Cp, N, Q, R, r):
     """(3.26) with t = 0, m = p = N (numpy)."""
-    Aa, Ba, Ca = aug(A, B, C)
+    Aa, Ba, Ca = augment(A, B, C)
     G, _ = loops_GF(Aa, Ba, Ca, N, N)
-    Apa, Bpa, Cpa = aug(Ap, Bp, Cp)
+    Apa, Bpa, Cpa = augment(Ap, Bp, Cp)
     Gp, _ = loops_GF(Apa, Bpa, Cpa, N, N)
     IL = np.eye(N) - np.eye(N, k=-1)
     Hc = IL.T @ G.T @ (Q * np.eye(N)) @ G @ IL + IL.T @ (R * np.eye(N)) @ IL
@@ -383,7 +362,7 @@ def test_box_path_equals_osqp():
                  u_bounds=ub, Du_bounds=Dub)
     assert ctrl.box
     runner = ctrl.prepare()
-    Aa, Ba, Ca = aug(A, B, C)
+    Aa, Ba, Ca = augment(A, B, C)
     for t in (0, 5, 9):
         mem, bs, y = random_state(ctrl, t, rng, su=0.2)
         u = jstep(runner, mem, bs, jnp.int32(t), jnp.asarray(y))[1]

@@ -5,9 +5,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg as sla
 
 import jilmpc as jl
+
+from helpers import kalman
 
 TRACES = {"n": 0}
 
@@ -38,15 +39,6 @@ class CountingPlant(jl.AbstractPlant):
 
     def step(self, x, u, t):
         return self.A @ x + self.B @ u + self.w[t]
-
-
-def kalman(A, B, C, q=0.1, rn=1e-2):
-    nx, nu = B.shape
-    ny = C.shape[0]
-    Aa = np.block([[A, B], [np.zeros((nu, nx)), np.eye(nu)]])
-    Ca = np.hstack([C, np.zeros((ny, nu))])
-    X = sla.solve_discrete_are(Aa.T, Ca.T, q * np.eye(nx + nu), rn * np.eye(ny))
-    return X @ Ca.T @ np.linalg.inv(Ca @ X @ Ca.T + rn * np.eye(ny))
 
 
 A = np.array([[0.8, 0.1], [0.0, 0.6]])
