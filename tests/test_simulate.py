@@ -8,37 +8,18 @@ import numpy as np
 
 import jilmpc as jl
 
-from helpers import kalman
+from helpers import LinearTestPlant, kalman
 
 TRACES = {"n": 0}
 
 
-class CountingPlant(jl.AbstractPlant):
-    """Noise-free x(t+1) = A x + B u + w(t), y = C x; counts how often reset is traced."""
-
-    A: jax.Array
-    B: jax.Array
-    C: jax.Array
-    w: jax.Array
-    N: int = eqx.field(static=True)
-    n_u: int = eqx.field(static=True)
-    n_y: int = eqx.field(static=True)
-    n_d: int = eqx.field(static=True, default=0)
-    dt: float = eqx.field(static=True, default=1.0)
+class CountingPlant(LinearTestPlant):
+    """The noise-free test plant x(t+1) = A x + B u + w(t), y = C x; counts how often reset
+    is traced."""
 
     def reset(self, key, k):
         TRACES["n"] += 1  # Python side effect: runs only while tracing
-        return jnp.zeros(self.A.shape[0])
-
-    def output(self, x, t):
-        y = self.C @ x
-        return y, y
-
-    def measured_disturbance(self, x, t):
-        return jnp.zeros((0,))
-
-    def step(self, x, u, t):
-        return self.A @ x + self.B @ u + self.w[t]
+        return super().reset(key, k)
 
 
 A = np.array([[0.8, 0.1], [0.0, 0.6]])
@@ -49,8 +30,7 @@ R_REF = np.sin(np.linspace(0.0, 3.0, N))[:, None]
 
 
 def test_no_recompile_and_record():
-    plant = CountingPlant(jnp.asarray(A * 1.05), jnp.asarray(B * 1.2), jnp.asarray(C),
-                          jnp.zeros((N, 2)), N=N, n_u=1, n_y=1)
+    plant = CountingPlant(A * 1.05, B * 1.2, C, N)
     ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=R_REF, p=8, m=3, W=0.1, K=kalman(A, B, C))
     TRACES["n"] = 0
     rec = jl.simulate(plant, ctrl, 6, jax.random.key(0))
@@ -76,8 +56,7 @@ def test_matches_explicit_python_loop_and_batch0():
     the zero-input batch of the plant (here with a repetitive state disturbance)."""
     w = np.zeros((N, 2))
     w[3:, 0] = 0.05
-    plant = CountingPlant(jnp.asarray(A * 1.05), jnp.asarray(B * 1.2), jnp.asarray(C),
-                          jnp.asarray(w), N=N, n_u=1, n_y=1)
+    plant = CountingPlant(A * 1.05, B * 1.2, C, N, w=w)
     ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=R_REF, p=8, m=3, W=0.1, K=kalman(A, B, C))
     rec = jl.simulate(plant, ctrl, 3, jax.random.key(0))
     runner = ctrl.prepare()
@@ -149,8 +128,7 @@ def test_shifted_warm_start_is_exact_on_a_perfect_model():
     optimality: every cost term and constraint of (2.31)/(2.41)/(2.43) is per time step), so
     its shifted (x, y) is a fixed point of ADMM and every step t ≥ 1 stops at the first
     convergence check, with active input-rate and output bounds (3 blocks shifted)."""
-    plant = CountingPlant(jnp.asarray(A), jnp.asarray(B), jnp.asarray(C), jnp.zeros((N, 2)),
-                          N=N, n_u=1, n_y=1)
+    plant = CountingPlant(jnp.asarray(A), jnp.asarray(B), jnp.asarray(C), N)
     ref = np.ones((N, 1))
     ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=ref, p=N, m=N, W=0.01, S=1e-4,
                     u_bounds=(-3.0, 0.9), du_bounds=(-0.3, 0.3), y_bounds=(-1.0, 0.95), E=100.0,

@@ -1,7 +1,6 @@
 """jl.tune: positivity transforms, convergence on a closed-form problem, and the
 closed-loop tuning gradient against central finite differences (float64)."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +8,6 @@ import optax
 import pytest
 
 import jilmpc as jl
-from experiments import run_experiment
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
 from jilmpc.simulate import simulate
@@ -24,6 +22,9 @@ from jilmpc.tune import (
     tune,
     with_weights,
 )
+from jilmpc_experiments import run_experiment
+
+from helpers import LinearTestPlant
 
 
 def test_transforms_round_trip_and_positive():
@@ -72,42 +73,12 @@ def test_tune_rejects_nonpositive_init_and_uses_keys():
 # --- closed loop: small constrained ILMPC on a mismatched plant with noise ------------------
 
 
-class _TinyPlant(jl.AbstractPlant):
-    """Linear plant x+ = A x + B u, y = C x + d + v (v ~ N(0, σ²) per sample and batch)."""
-
-    A: jax.Array
-    B: jax.Array
-    C: jax.Array
-    d: jax.Array
-    sigma: float
-    N: int = eqx.field(static=True)
-    n_u: int = eqx.field(static=True)
-    n_y: int = eqx.field(static=True)
-    n_d: int = eqx.field(static=True)
-    dt: float = eqx.field(static=True)
-
-    def reset(self, key, k):
-        return (jnp.zeros(self.A.shape[0]),
-                self.sigma * jax.random.normal(key, (self.N + 1, self.n_y)))
-
-    def output(self, s, t):
-        y = self.C @ s[0] + self.d
-        return y + s[1][t], y
-
-    def measured_disturbance(self, s, t):
-        return jnp.zeros((0,))
-
-    def step(self, s, u, t):
-        return (self.A @ s[0] + self.B @ u, s[1])
-
-
 def _case():
     A = np.array([[0.9, 0.1], [0.0, 0.8]])
     B = np.array([[0.0], [1.0]])
     C = np.array([[1.0, 0.0]])
     N = 10
-    plant = _TinyPlant(jnp.asarray(1.05 * A), jnp.asarray(B), jnp.asarray(C), jnp.array([0.1]),
-                       0.01, N, 1, 1, 0, 1.0)
+    plant = LinearTestPlant(1.05 * A, B, C, N, d=[0.1], sigma=0.01)
     r = np.sin(np.linspace(0.0, 3.0, N))[:, None]
     ctrl = ILMPC(jl.StateSpace(A, B, C, dt=1.0), reference=r, p=4, m=2, W=0.1, S=0.01,
                     E=100.0, u_bounds=(-0.6, 0.6), noise=Noise(Qx=0.1, Qu=1e-4, Rn=1e-3))
