@@ -23,33 +23,7 @@ from jilmpc.controllers import ILMPC, ILMPCBatch, ILMPCMemory
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
-from helpers import augment, kalman, random_model
-
-
-class TPlant(jl.AbstractPlant):
-    """Noise-free linear test plant x(t+1) = A x + B u, y = C x, x(0) = 0."""
-
-    A: jax.Array
-    B: jax.Array
-    C: jax.Array
-    N: int = eqx.field(static=True)
-    n_u: int = eqx.field(static=True)
-    n_y: int = eqx.field(static=True)
-    n_d: int = eqx.field(static=True, default=0)
-    dt: float = eqx.field(static=True, default=1.0)
-
-    def reset(self, key, k):
-        return jnp.zeros(self.A.shape[0])
-
-    def output(self, x, t):
-        y = self.C @ x
-        return y, y
-
-    def measured_disturbance(self, x, t):
-        return jnp.zeros((0,))
-
-    def step(self, x, u, t):
-        return self.A @ x + self.B @ u
+from helpers import LinearTestPlant, augment, kalman, random_model
 
 
 def loops_GF(Aa, Ba, Ca, p, m):
@@ -270,7 +244,7 @@ def test_converged_error_equals_estar(seed):
     Bp = B * (1 + 0.15 * rng.standard_normal(B.shape))
     Cp = C * (1 + 0.1 * rng.standard_normal(C.shape))
     r = np.sin(np.linspace(0.3, 2.5, N))[:, None]
-    plant = TPlant(jnp.asarray(Ap), jnp.asarray(Bp), jnp.asarray(Cp), N=N, n_u=1, n_y=1)
+    plant = LinearTestPlant(Ap, Bp, Cp, N)
     for R in (0.05, 0.0):
         ctrl = ILMPC(StateSpace(A, B, C), reference=r, p=N, m=N, Q=1.0, R=R, P=0.02,
                      K=kalman(A, B, C))
@@ -336,7 +310,7 @@ def test_grad_through_design_wrt_weights():
     rng = np.random.default_rng(5)
     N = 10
     A, B, C = random_model(rng, 2, 1, 1)
-    plant = TPlant(jnp.asarray(A * 1.05), jnp.asarray(B * 1.2), jnp.asarray(C), N=N, n_u=1, n_y=1)
+    plant = LinearTestPlant(A * 1.05, B * 1.2, C, N)
     ctrl = ILMPC(StateSpace(A, B, C), reference=np.ones((N, 1)), p=6, m=3, W=0.1, K=kalman(A, B, C))
 
     def loss(w):

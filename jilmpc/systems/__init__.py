@@ -26,22 +26,3 @@ from .linearize import linearize
 from .markov import markov, markov_parameters
 from .statespace import StateSpace, c2d, van_loan
 from .transfer import polymul, tf2ss
-
-__all__ = [
-    "StateSpace",
-    "c2d",
-    "van_loan",
-    "tf2ss",
-    "polymul",
-    "incremental",
-    "velocity",
-    "is_observable",
-    "is_controllable",
-    "incremental_observable",
-    "velocity_observable",
-    "minimal_realization",
-    "observable_form",
-    "linearize",
-    "markov",
-    "markov_parameters",
-]
