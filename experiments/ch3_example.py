@@ -20,10 +20,21 @@ import numpy as np
 from jilmpc import analysis, plotting
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
-from jilmpc.plants import BatchReactor, Disturbance, open_loop, reactor_model_thesis
+from jilmpc.plants import BatchReactor, Disturbance, open_loop
 from jilmpc.simulate import simulate
+from jilmpc.systems import StateSpace
 
 from .registry import register
+
+
+def reactor_model_thesis() -> StateSpace:
+    """The thesis's identified reactor model (2.74) in the realisation (3.32) (dt = 1 min).
+
+    ``A = [[0.9153, −0.0416], [0.0313, 0]]``, ``B = [1, 0]ᵀ``, ``C = [0.0436, 1.3600]``:
+    (0.0436 z + 0.0426)/(z² − 0.9153 z + 0.0013), deviation variables u = T_j − 25 °C,
+    y = T − 25 °C.
+    """
+    return StateSpace([[0.9153, -0.0416], [0.0313, 0.0]], [[1.0], [0.0]], [[0.0436, 1.3600]], dt=1.0)
 
 
 def reference(N: int, size: float = 5.0, tau: float = 10.0) -> np.ndarray:

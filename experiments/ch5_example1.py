@@ -42,6 +42,18 @@ LABELS = {"deterministic": "deterministic ILC (5.26)", "batch": "approach 1: bat
           "time": "approach 2: time-domain KF (OKID)"}
 
 
+def reference_ch5(key: jax.Array, N: int, *, low: int = 20, high: int = 90, amplitude: float = 10.0):
+    """Random BVRT of (5.59): r(t) = 10[sin(t/d₁) + sin²(t/d₂) + sin³(t/d₃)], d_i ∈ U{low..high}.
+
+    Returns r(1..N) as (N,).
+
+    >>> refs = jax.vmap(lambda k: reference_ch5(k, 200))(jax.random.split(jax.random.key(0), 13))
+    """
+    d = jax.random.randint(key, (3,), low, high + 1).astype(jnp.float64)
+    t = jnp.arange(1, N + 1, dtype=jnp.float64)
+    return amplitude * (jnp.sin(t / d[0]) + jnp.sin(t / d[1]) ** 2 + jnp.sin(t / d[2]) ** 3)
+
+
 def controllers(refs, u1, *, p, p_obs, era_order, Q_bkf, R_bkf, ident, ili_method, okid_method,
                 bkf_shared=None, ident_gain="pinv", rls_prior=0.0, R=None, approaches=APPROACHES):
     """The three approaches as ``jl.StochasticILC`` controllers for the references ``refs``."""
@@ -233,7 +245,7 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
     plant = jl.stochastic_plant(A1, B1, C1, GAMMA1, 0.01, 1.5, N)
     key = jax.random.key(seed)
     kr, kn, kq, km = jax.random.split(key, 4)
-    refs = jax.vmap(lambda k: jl.reference_ch5(k, N))(jax.random.split(kr, n_batches + 1))
+    refs = jax.vmap(lambda k: reference_ch5(k, N))(jax.random.split(kr, n_batches + 1))
     u1 = jnp.ones(N)
     floor = float(analysis.noise_floor(A1, C1, GAMMA1, 0.01, 1.5, N))
     kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=0.01, R_bkf=1.5, ident=ident,

@@ -33,7 +33,6 @@ from .controllers import (
     pid_law,
     pid_matrix,
     ptp_ilc,
-    reference_ch5,
     tao_law,
     tao_matrices,
     togai_yamano_law,
@@ -76,7 +75,6 @@ from .plants import (
     from_batch,
     linear_model,
     open_loop,
-    reactor_model_thesis,
     step_test,
     stochastic_plant,
 )

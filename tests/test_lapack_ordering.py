@@ -10,9 +10,11 @@ and check the compiled program for such pairs (jl.after chains them).
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _hlo import lapack_overlaps
 
 import jilmpc as jl
+from jilmpc_experiments.ch5_example1 import reference_ch5
+
+from _hlo import lapack_overlaps
 
 DT = 0.25
 
@@ -78,7 +80,7 @@ def test_lapack_calls_in_the_chapter5_approaches_run_one_at_a_time():
     A = [[0.5145, -0.0460], [0.7359, 0.9745]]
     N, K = 30, 3
     plant = jl.stochastic_plant(A, [[0.7359], [0.4082]], [[0.0, 0.0938]], [[1.0], [1.0]], 0.01, 1.5, N)
-    refs = jax.vmap(lambda k: jl.reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
+    refs = jax.vmap(lambda k: reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
     keys = jax.random.split(jax.random.key(0), 4)
     okid = dict(p=6, L=10)
     # defaults, the experiments' methods (chol) with Q-ILC, and the accumulated identification

@@ -26,10 +26,10 @@ from jilmpc.plants import (
     from_batch,
     linear_model,
     open_loop,
-    reactor_model_thesis,
     step_test,
 )
 from jilmpc.systems import StateSpace, c2d, minimal_realization, polymul, tf2ss
+from jilmpc_experiments import ch3_example
 
 
 def _open_loop(plant, key, k, u):
@@ -280,7 +280,7 @@ def test_identification_reproduces_thesis_model_2_74():
     # (2.74)'s poles are 0.9139 and 0.0014; ours 0.9120 and −0.0142
     assert abs(max(abs(poles)) - 0.9139) < 0.005 and min(abs(poles)) < 0.02
     # the thesis model's realisation (3.32) has transfer function (2.74)
-    sys = reactor_model_thesis()
+    sys = ch3_example.reactor_model_thesis()
     A, B, C = (np.asarray(v) for v in (sys.A, sys.B, sys.C))
     np.testing.assert_allclose(np.poly(A), thesis_den, atol=2e-5)
     # numerator c1 z + c2 a21 of C (zI − A)⁻¹ B: 0.0436 z + 1.36·0.0313 = 0.0436 z + 0.04257

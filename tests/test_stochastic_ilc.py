@@ -12,6 +12,7 @@ from jilmpc.controllers import stochastic_ilc as silc
 from jilmpc.estimation import batch_kalman as bk
 from jilmpc.lifted import block_toeplitz
 from jilmpc.systems import markov
+from jilmpc_experiments.ch5_example1 import reference_ch5
 
 from helpers import markov_np, random_stable, simulate_np
 
@@ -101,7 +102,7 @@ C5 = np.array([[0.0, 0.0938]])
 
 def _example(N, K):
     plant = jl.stochastic_plant(A5, B5, C5, [[1.0], [1.0]], 0.01, 1.5, N)
-    refs = jax.vmap(lambda k: jl.reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
+    refs = jax.vmap(lambda k: reference_ch5(k, N))(jax.random.split(jax.random.key(1), K + 1))
     return plant, refs
 
 

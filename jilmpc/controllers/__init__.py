@@ -40,5 +40,4 @@ from .stochastic_ilc import (
     filtered_output,
     ilc_update,
     learning_gain,
-    reference_ch5,
 )

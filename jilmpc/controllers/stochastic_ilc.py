@@ -33,7 +33,7 @@ from .base import AbstractController, AbstractRunner, no_info
 
 __all__ = [
     "learning_gain", "ilc_update", "convergence_residual", "filtered_output", "filter_matrices",
-    "reference_ch5", "RLS", "ILI", "OKID", "BatchKalman", "StochasticILC", "StochasticILCMemory",
+    "RLS", "ILI", "OKID", "BatchKalman", "StochasticILC", "StochasticILCMemory",
     "StochasticILCRunner",
 ]
 
@@ -109,21 +109,6 @@ def filter_matrices(A, B, C, K, N: int):
     AK = A - K @ C @ A
     BK = B - K @ C @ B
     return block_toeplitz(markov(AK, BK, C, N), N), block_toeplitz(markov(AK, K, C, N), N)
-
-
-# --------------------------------------------------------------------------- references (5.59)
-
-
-def reference_ch5(key: jax.Array, N: int, *, low: int = 20, high: int = 90, amplitude: float = 10.0):
-    """Random BVRT of (5.59): r(t) = 10[sin(t/d₁) + sin²(t/d₂) + sin³(t/d₃)], d_i ∈ U{low..high}.
-
-    Returns r(1..N) as (N,).
-
-    >>> refs = jax.vmap(lambda k: reference_ch5(k, 200))(jax.random.split(jax.random.key(0), 13))
-    """
-    d = jax.random.randint(key, (3,), low, high + 1).astype(jnp.float64)
-    t = jnp.arange(1, N + 1, dtype=jnp.float64)
-    return amplitude * (jnp.sin(t / d[0]) + jnp.sin(t / d[1]) ** 2 + jnp.sin(t / d[2]) ** 3)
 
 
 # --------------------------------------------------------------------------- options
@@ -265,7 +250,7 @@ class StochasticILC(AbstractController):
         R: None or the Q-ILC weight (5.28) (scalar or (N m, N m)).
 
     Example:
-        >>> refs = jax.vmap(lambda k: jl.reference_ch5(k, 40))(jax.random.split(jax.random.key(1), 6))
+        >>> refs = jax.random.normal(jax.random.key(1), (6, 40))           # r_1..r_6 (K + 1, N q)
         >>> ctrl = jl.StochasticILC("batch", refs, jnp.ones(40))
         >>> rec = jl.simulate(plant, ctrl, 5, jax.random.key(2))
     """

@@ -11,7 +11,6 @@ from .reactors import (
     FeedGate,
     SemiBatchReactor,
     batch_reactor_field,
-    reactor_model_thesis,
     semi_batch_field,
 )
 from .stochastic import StochasticPlant, StochasticPlantState, stochastic_plant

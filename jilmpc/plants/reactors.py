@@ -12,10 +12,9 @@ import numpy as np
 
 from .._misc import as_matrix, concrete
 from ..estimation import Noise
-from ..systems import StateSpace
 from .ode import ODEPlant
 
-__all__ = ["BatchReactor", "FeedGate", "SemiBatchReactor", "reactor_model_thesis"]
+__all__ = ["BatchReactor", "FeedGate", "SemiBatchReactor"]
 
 KELVIN = 273.15
 
@@ -186,14 +185,3 @@ def SemiBatchReactor(*, N: int = 100, dt: float = 1.0, feed_start: float = 31.0,
                     params=p, gate=FeedGate(float(feed_start)), u_offset=u_offset, y_offset=y_offset,
                     disturbances=disturbances, noise=noise, solver=solver, rtol=rtol, atol=atol,
                     max_steps=max_steps)
-
-
-def reactor_model_thesis() -> StateSpace:
-    """The thesis's identified reactor model (2.74) in the realisation (3.32) (dt = 1 min).
-
-    ``A = [[0.9153, −0.0416], [0.0313, 0]]``, ``B = [1, 0]ᵀ``, ``C = [0.0436, 1.3600]``:
-    (0.0436 z + 0.0426)/(z² − 0.9153 z + 0.0013), deviation variables u = T_j − 25 °C,
-    y = T − 25 °C.
-    """
-    return StateSpace([[0.9153, -0.0416], [0.0313, 0.0]], [[1.0], [0.0]], [[0.0436, 1.3600]], dt=1.0)
-
