@@ -79,7 +79,7 @@ from .plants import (
     stochastic_plant,
 )
 from .simulate import Record, run_batch, simulate
-from .sweep import SweepStats, grid, plot_sweep, sweep, sweep_stats
+from .sweep import SweepStats, grid, sweep, sweep_stats
 from .systems import (
     StateSpace,
     c2d,

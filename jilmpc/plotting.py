@@ -114,3 +114,9 @@ def save(fig, path: str | Path, *, svg: bool = False) -> list[str]:
         out.append(str(path.with_suffix(".svg")))
     plt.close(fig)
     return out
+
+
+def plot_sweep(values, *, q: tuple[float, float] = (0.1, 0.9), ax=None, label: str = "median",
+               log: bool = True, ylabel: str = r"$\|e_k\|_2$"):
+    """Median per batch of a sweep's (n, K) values with a quantile band (:func:`quantile_band`)."""
+    return quantile_band(np.asarray(values), q=q, ax=ax, label=label, log=log, ylabel=ylabel)

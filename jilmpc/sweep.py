@@ -46,13 +46,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as PS
 
-__all__ = ["grid", "sweep", "sweep_stats", "SweepStats", "plot_sweep", "config_hash"]
+__all__ = ["grid", "sweep", "sweep_stats", "SweepStats", "config_hash"]
 
 DEFAULT_MEMORY_BUDGET = 2 * 2**30  # bytes per chunk when chunk_size is not given (an upper bound)
 _MAX_AUTO_CHUNK = 4096
 # Most items per device in an automatic chunk, by platform: on CPU the vmapped closed loop
-# is fastest at 64-256 lanes and slower beyond (cache; ch2-case2 measured 490 batch sims
-# per CPU-second at 256 lanes, 340 at 1024 in one chunk, 460 at 1024 in chunks of 256).
+# is fastest at 64-256 lanes and slower beyond, where the lanes' working set leaves the
+# cache (benchmarks/results_sweep.txt).
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
 # fn -> {(key impl, has params, devices): {(chunk items, params structure, shapes): bytes}}:
 # the compiled chunk's memory (arguments + outputs + temporaries) per chunk size
@@ -407,12 +407,3 @@ def sweep_stats(values, *, q: Sequence[float] = (0.05, 0.25, 0.5, 0.75, 0.95),
     n = v.shape[axis]
     std = v.std(axis=axis, ddof=1) if n > 1 else np.zeros_like(v.mean(axis=axis))
     return SweepStats(v.mean(axis=axis), std, np.quantile(v, list(q), axis=axis), tuple(q), n)
-
-
-def plot_sweep(values, *, q: tuple[float, float] = (0.1, 0.9), ax=None, label: str = "median",
-               log: bool = True, ylabel: str = r"$\|e_k\|_2$"):
-    """Median per batch with a quantile band (``jilmpc.plotting.quantile_band``)."""
-    from . import plotting
-
-    return plotting.quantile_band(np.asarray(values), q=q, ax=ax, label=label, log=log,
-                                  ylabel=ylabel)

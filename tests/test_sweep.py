@@ -16,8 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jilmpc as jl
-from jilmpc.sweep import grid, plot_sweep, sweep, sweep_stats
+from jilmpc import plotting
+from jilmpc.plotting import plot_sweep
+from jilmpc.sweep import grid, sweep, sweep_stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -138,7 +139,7 @@ def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
     assert json.loads((tmp_path / "b" / "manifest.json").read_text())["chunk_size"] == 256
 
 
-def test_stats_and_plot():
+def test_stats_and_plot(tmp_path):
     v = np.random.default_rng(0).lognormal(size=(50, 6))
     s = sweep_stats(v, q=(0.1, 0.5, 0.9))
     np.testing.assert_allclose(s.mean, v.mean(0), rtol=1e-14)
@@ -148,7 +149,8 @@ def test_stats_and_plot():
     assert set(s.as_dict()) == {"mean", "std", "quantiles", "n"}
     fig = plot_sweep(v)
     assert len(fig.axes[0].lines) == 1
-    jl.plotting.save(fig, "/tmp/_jilmpc_test_plot_sweep.png")
+    np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), np.median(v, 0), rtol=1e-14)
+    assert plotting.save(fig, tmp_path / "sweep.png") == [str(tmp_path / "sweep.png")]
 
 
 def test_checkpoint_reuse_and_stale_configuration(tmp_path):
