@@ -8,6 +8,7 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
+import jilmpc.systems
 from jilmpc.systems import (
     StateSpace,
     c2d,
@@ -26,6 +27,11 @@ from jilmpc.systems import (
     velocity,
     velocity_observable,
 )
+from jilmpc.systems import forms as sys_forms
+from jilmpc.systems import impulse as sys_markov
+from jilmpc.systems import linearization as sys_linearize
+from jilmpc.systems import statespace as sys_statespace
+from jilmpc.systems import transfer as sys_transfer
 
 
 def _ref_markov_siso(num, den, dt, n):
@@ -431,11 +437,13 @@ def test_observable_form_same_markov_parameters():
 
 
 def test_systems_package_reexports():
-    import jilmpc.systems as systems
-
-    for name in systems.__all__:
-        assert getattr(systems, name).__module__.startswith("jilmpc.systems.")
+    """Every public name of the systems modules is re-exported by the package, from its module."""
+    names = set()
+    for mod in (sys_forms, sys_linearize, sys_markov, sys_statespace, sys_transfer):
+        names |= set(mod.__all__)
+        for name in mod.__all__:
+            assert getattr(jilmpc.systems, name) is getattr(mod, name)
     assert {"StateSpace", "c2d", "tf2ss", "polymul", "incremental", "velocity", "is_observable",
             "is_controllable", "incremental_observable", "velocity_observable",
             "minimal_realization", "linearize", "markov_parameters", "markov", "van_loan",
-            "observable_form"} <= set(systems.__all__)
+            "observable_form"} <= names

@@ -22,7 +22,7 @@ from .forms import (
     velocity,
     velocity_observable,
 )
-from .linearize import linearize
-from .markov import markov, markov_parameters
+from .impulse import markov, markov_parameters
+from .linearization import linearize
 from .statespace import StateSpace, c2d, van_loan
 from .transfer import polymul, tf2ss
