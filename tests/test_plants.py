@@ -364,9 +364,10 @@ def test_odeplant_grad_of_simulate_against_finite_differences():
         return jnp.sum(yt**2)
 
     for f, rtol in ((loss_open, 1e-6), (loss, 1e-4)):
-        g = float(jax.grad(f)(0.8))
+        f_jit, g_jit = jax.jit(f), jax.jit(jax.grad(f))   # one compile each; mu is traced
+        g = float(g_jit(jnp.asarray(0.8)))
         h = 1e-5
-        fd = (float(f(0.8 + h)) - float(f(0.8 - h))) / (2 * h)
+        fd = (float(f_jit(jnp.asarray(0.8 + h))) - float(f_jit(jnp.asarray(0.8 - h)))) / (2 * h)
         assert abs(g - fd) <= rtol * abs(fd), (g, fd)
 
 
