@@ -23,11 +23,8 @@ magnitude; model 2 slowly, ‖·‖₂ = 0.9977 just below 1), model 3 diverges.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import analysis, plotting
@@ -37,6 +34,7 @@ from jilmpc.plants import LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
+from . import _figures
 from .registry import ThesisValue, register
 
 
@@ -60,36 +58,8 @@ def reference(N: int) -> np.ndarray:
     return np.sin(2 * np.pi * t / N)
 
 
-@register(
-    "ch1-example-1-1",
-    description="Example 1.1: model-inversion ILC (1.23) with three models; norms (1.24), Figs 1.2-1.7",
-    params={"N": 100, "n_batches": 30, "figures": True},
-    quick={"n_batches": 12, "figures": False},
-    help={
-        "N": "terminal time (batch length); the thesis uses 100",
-        "n_batches": "number of batches K",
-        "figures": "write the PNG figures",
-    },
-    thesis=(
-        ThesisValue("‖I − T_e^1 T_s‖₂ (1.24)", "0.5745", "norms.model1", "2-norm of the input map"),
-        ThesisValue("‖I − T_e^2 T_s‖₂ (1.24)", "0.9977", "norms.model2", "2-norm of the input map"),
-        ThesisValue("‖I − T_e^3 T_s‖₂ (1.24)", "2.7664", "norms.model3",
-                    "pinv drops model 3's one numerically zero singular value"),
-    ),
-    assumptions=(
-        "Reference of Fig. 1.2 not in the text: r(t) = sin(2πt/N), t = 0..N.",
-        "T_s and the matrices inverted for T_e^i are the lifted impulse-response (Markov) "
-        "matrices G of (1.12); lifted step-response matrices would give 2.5090, not 2.7664, "
-        "for model 3.",
-        "T_e^i = pinv(G_i) with the default relative tolerance; model 3's G is singular to "
-        "working precision (nonminimum-phase zero at 12.15) and any tolerance in 1e-15..1e-6 "
-        "gives the same result.",
-        "u_1 = 0 (zero input in the first batch).",
-    ),
-)
-def run(out_dir: Path, *, N: int = 100, n_batches: int = 30, figures: bool = True) -> dict:
+def run(*, N: int, n_batches: int) -> dict:
     """Run Example 1.1 for all three models; return norms (1.24) and per-batch error norms."""
-    out_dir = Path(out_dir)
     Ts = lifted(plant(), N)[0]
     r_full = reference(N)
     r = jnp.asarray(r_full[1:, None])
@@ -122,33 +92,6 @@ def run(out_dir: Path, *, N: int = 100, n_batches: int = 30, figures: bool = Tru
     converges = {name: bool(ratio[name] < 1e-1 and np.all(np.diff(err[name]) < 0)) for name in names}
     diverges = {name: bool(ratio[name] > 10.0) for name in names}
 
-    files: list[str] = []
-    if figures:
-        t = np.arange(N + 1)
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        ax.plot(t, r_full, "k-", lw=1.4)
-        ax.set_xlabel("time")
-        ax.set_ylabel("r(t)")
-        ax.set_title("Fig. 1.2: reference trajectory (assumed)")
-        ax.grid(True, alpha=0.3)
-        fig.tight_layout()
-        files += plotting.save(fig, out_dir / "fig1_2_reference.png")
-        Yfull = np.asarray(rec.y)[..., 0]  # (3, K, N+1): y(0..N)
-        K = n_batches
-        for i, (name, fig_no) in enumerate(zip(names, ("1_3", "1_4", "1_5"), strict=True)):
-            batches = sorted({1, 2, 3, 5, K} if name != "model3" else {1, 2, 3, 4})
-            batches = [k for k in batches if k <= K]
-            fig = plotting.batch_lines(t, Yfull[i], batches, reference=r_full, ylabel="y",
-                                       title=f"Fig. {fig_no.replace('_', '.')}: result with the "
-                                             f"{('1st', '2nd', '3rd')[i]} model")
-            files += plotting.save(fig, out_dir / f"fig{fig_no}_{name}.png")
-        fig = plotting.error_norms({"1st model": err["model1"], "2nd model": err["model2"]},
-                                   title="Fig. 1.6: convergence with the 1st and 2nd models")
-        files += plotting.save(fig, out_dir / "fig1_6_convergence_models12.png")
-        fig = plotting.error_norms({"3rd model": err["model3"]},
-                                   title="Fig. 1.7: convergence with the 3rd model (diverges)")
-        files += plotting.save(fig, out_dir / "fig1_7_convergence_model3.png")
-
     return {
         "norms": norms,
         "norms_printed": {k: f"{v:.4f}" for k, v in norms.items()},
@@ -162,5 +105,59 @@ def run(out_dir: Path, *, N: int = 100, n_batches: int = 30, figures: bool = Tru
         "converges": converges,
         "diverges": diverges,
         "reference": "r(t) = sin(2*pi*t/N), t = 0..N (assumed; Fig. 1.2 not in the text)",
-        "figures": files,
+        "_y": np.asarray(rec.y)[..., 0],  # (3, K, N+1): y(0..N) per model
+        "_reference": r_full,
     }
+
+
+def figures(res, cfg) -> dict:
+    """Figs 1.2-1.7: the reference, each model's outputs per batch, the error norms."""
+    N, K = cfg["N"], cfg["n_batches"]
+    t = np.arange(N + 1)
+    r_full = res["_reference"]
+    err = {k: np.asarray(v) for k, v in res["error_norms"].items()}
+    figs = {"fig1_2_reference": _figures.final_batches(
+        t, {"r(t) = sin(2πt/N)": r_full}, ylabel="r(t)",
+        title="Fig. 1.2: reference trajectory (assumed)")}
+    for i, (name, fig_no) in enumerate(zip(err, ("1_3", "1_4", "1_5"), strict=True)):
+        batches = _figures.batches_within((1, 2, 3, 5, K) if name != "model3" else (1, 2, 3, 4), K)
+        figs[f"fig{fig_no}_{name}"] = plotting.batch_lines(
+            t, res["_y"][i], batches, reference=r_full, ylabel="y",
+            title=f"Fig. {fig_no.replace('_', '.')}: result with the "
+                  f"{('1st', '2nd', '3rd')[i]} model")
+    figs["fig1_6_convergence_models12"] = _figures.convergence(
+        {"1st model": err["model1"], "2nd model": err["model2"]},
+        title="Fig. 1.6: convergence with the 1st and 2nd models")
+    figs["fig1_7_convergence_model3"] = _figures.convergence(
+        {"3rd model": err["model3"]}, title="Fig. 1.7: convergence with the 3rd model (diverges)")
+    return figs
+
+
+EXPERIMENT = register(
+    "ch1-example-1-1",
+    description="Example 1.1: model-inversion ILC (1.23) with three models; norms (1.24), Figs 1.2-1.7",
+    params={"N": 100, "n_batches": 30},
+    quick={"n_batches": 12},
+    help={
+        "N": "terminal time (batch length); the thesis uses 100",
+        "n_batches": "number of batches K",
+    },
+    thesis=(
+        ThesisValue("‖I − T_e^1 T_s‖₂ (1.24)", "0.5745", "norms.model1", "2-norm of the input map"),
+        ThesisValue("‖I − T_e^2 T_s‖₂ (1.24)", "0.9977", "norms.model2", "2-norm of the input map"),
+        ThesisValue("‖I − T_e^3 T_s‖₂ (1.24)", "2.7664", "norms.model3",
+                    "pinv drops model 3's one numerically zero singular value"),
+    ),
+    assumptions=(
+        "Reference of Fig. 1.2 not in the text: r(t) = sin(2πt/N), t = 0..N.",
+        "T_s and the matrices inverted for T_e^i are the lifted impulse-response (Markov) "
+        "matrices G of (1.12); lifted step-response matrices would give 2.5090, not 2.7664, "
+        "for model 3.",
+        "T_e^i = pinv(G_i) with the default relative tolerance; model 3's G is singular to "
+        "working precision (nonminimum-phase zero at 12.15) and any tolerance in 1e-15..1e-6 "
+        "gives the same result.",
+        "u_1 = 0 (zero input in the first batch).",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -17,7 +17,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import plotting
@@ -28,6 +27,7 @@ from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
 
+from . import _figures
 from .registry import register
 
 DT = 0.25
@@ -59,32 +59,8 @@ def reference(N: int, tau: float = 3.0) -> np.ndarray:
     return (1.0 - (1.0 + tt / tau) * np.exp(-tt / tau))[:, None]
 
 
-@register(
-    "ch2-case1",
-    description="Ch. 2 Case 1: SISO ILMPC under mismatch, repetitive d¹ and non-repetitive d² "
-                "(batch 11); unconstrained and constrained (2.67); Figs 2.1-2.5",
-    params={"n_batches": 20, "p": 80, "m": 10, "W": 0.1, "E": 100.0, "d1": 1.0, "d2": 1.0,
-            "t_d1": 10.0, "t_d2": 20.0, "batch_d2": 11, "Rn_plant": 0.0, "seed": 0,
-            "figures": True},
-    quick={"n_batches": 12, "figures": False},
-    help={"n_batches": "number of batches K", "p": "prediction horizon p0", "m": "control horizon m0",
-          "W": "weight on Δδu (Ch. 2's R)", "E": "slack weight (Ch. 2's S) of the constrained run",
-          "d1": "size of the repetitive step d¹", "d2": "size of the non-repetitive step d²",
-          "t_d1": "time d¹ steps (time units)", "t_d2": "time d² steps (time units)",
-          "batch_d2": "the batch with d²", "Rn_plant": "plant measurement-noise variance (0: none)",
-          "seed": "PRNG seed", "figures": "write PNG figures"},
-    assumptions=(
-        "Reference not given in the text: a set-point change from 0 to 1 (which the constraint "
-        "y ≤ 1.05 of (2.67) suggests), smoothed as r(t) = 1 − (1 + t/3)e^{−t/3} so that it "
-        "starts with zero value and slope like the second-order plant.",
-        "Disturbance shapes of Fig. 2.1 not given: d¹ a unit step at time 10 in every batch, "
-        "d² a unit step at time 20 in batch 11, each through its filter of (2.64) at the output.",
-        "The plant is noise-free (the noise covariances of (2.66) design the Kalman filter only).",
-        "Batch 0 (before batch 1) is the plant under u ≡ 0, as in every jilmpc ILMPC run.",
-        "Plain open-loop Q-ILC baseline: Lee's law (1.15) with the same model, Q and weight W.",
-    ),
-)
-def run(out_dir, *, n_batches, p, m, W, E, d1, d2, t_d1, t_d2, batch_d2, Rn_plant, seed, figures):
+def run(*, n_batches, p, m, W, E, d1, d2, t_d1, t_d2, batch_d2, Rn_plant, seed):
+    """Unconstrained and constrained ILMPC and open-loop Q-ILC on plant (2.64); per-batch norms."""
     N = int(round(40 / DT))
     plant, model = plant_model(N, d1, d2, t_d1, t_d2, batch_d2, Rn_plant)
     r = reference(N)
@@ -123,35 +99,60 @@ def run(out_dir, *, n_batches, p, m, W, E, d1, d2, t_d1, t_d2, batch_d2, Rn_plan
             "qilc_increase": float(rec_q.error_norm[kd] - rec_q.error_norm[kd - 1]),
             "ilmpc_norm": float(rec_u.error_norm[kd]), "qilc_norm": float(rec_q.error_norm[kd]),
         }
-    if figures:
-        t = np.arange(N + 1) * DT
-        tu = np.arange(N) * DT
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        s1 = np.where(np.arange(N + 1) >= round(t_d1 / DT), d1, 0.0)
-        s2 = np.where(np.arange(N + 1) >= round(t_d2 / DT), d2, 0.0)
-        ax.step(t, s1, where="post", label="d¹ (all batches)")
-        ax.step(t, s2, where="post", ls="--", label=f"d² (batch {batch_d2})")
-        ax.set_xlabel("time")
-        ax.set_ylabel("d")
-        ax.legend()
-        ax.grid(alpha=0.3)
-        plotting.save(fig, out_dir / "fig2_1_disturbances")
-        ks = [k for k in (1, 2, 5, 10) if k <= n_batches]
-        plotting.save(plotting.batch_lines(t, rec_u.y[..., 0], ks, reference=np.r_[0.0, r[:, 0]],
-                                           ylabel="y", title="Fig. 2.2 ILMPC outputs"),
-                      out_dir / "fig2_2_outputs")
-        plotting.save(plotting.batch_lines(tu, rec_u.u[..., 0], ks, ylabel="u", step=True,
-                                           title="Fig. 2.2 ILMPC inputs"), out_dir / "fig2_2_inputs")
-        kk = [k for k in (batch_d2 - 1, batch_d2, batch_d2 + 1) if 1 <= k <= n_batches]
-        plotting.save(plotting.batch_lines(t, rec_u.y[..., 0], kk, reference=np.r_[0.0, r[:, 0]],
-                                           ylabel="y", title="Fig. 2.3 non-repetitive d²"),
-                      out_dir / "fig2_3_nonrepetitive")
-        plotting.save(plotting.error_norms({"ILMPC": rec_u.error_norm, "ILMPC constrained": rec_c.error_norm,
-                                            "open-loop Q-ILC": rec_q.error_norm},
-                                           title="Fig. 2.4 convergence"), out_dir / "fig2_4_error_norms")
-        plotting.save(plotting.batch_lines(t, rec_c.y[..., 0], ks, reference=np.r_[0.0, r[:, 0]],
-                                           ylabel="y", bounds=(-0.05, 1.05),
-                                           title="Fig. 2.5 constrained outputs"), out_dir / "fig2_5_constrained")
-        plotting.save(plotting.batch_lines(tu, rec_c.u[..., 0], ks, ylabel="u", step=True, bounds=(-1.5, 1.5),
-                                           title="Fig. 2.5 constrained inputs"), out_dir / "fig2_5_inputs")
+    res["_records"] = {"unconstrained": rec_u, "constrained": rec_c}
+    res["_reference"] = np.r_[0.0, r[:, 0]]
     return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 2.1-2.5: disturbances, outputs/inputs per batch, convergence, constrained run."""
+    N, K, b2 = res["N"], cfg["n_batches"], cfg["batch_d2"]
+    t = np.arange(N + 1) * DT
+    rr = res["_reference"]
+    (Yu, Uu), (Yc, Uc) = ((np.asarray(rec.y)[..., 0], np.asarray(rec.u)[..., 0])
+                          for rec in res["_records"].values())
+    ks = _figures.batches_within((1, 2, 5, 10), K)
+    figs = {"fig2_1_disturbances": _figures.disturbance_profile(t, {
+        "d¹ (all batches)": _figures.step_signal(N + 1, round(cfg["t_d1"] / DT), cfg["d1"]),
+        f"d² (batch {b2})": _figures.step_signal(N + 1, round(cfg["t_d2"] / DT), cfg["d2"])})}
+    figs["fig2_2_outputs"], figs["fig2_2_inputs"] = _figures.output_input_figures(
+        t, Yu, Uu, ks, reference=rr, title="Fig. 2.2 ILMPC")
+    figs["fig2_3_nonrepetitive"] = plotting.batch_lines(
+        t, Yu, _figures.batches_within((b2 - 1, b2, b2 + 1), K), reference=rr, ylabel="y",
+        title="Fig. 2.3 non-repetitive d²")
+    err = res["error_norm"]
+    figs["fig2_4_error_norms"] = _figures.convergence(
+        {"ILMPC": err["unconstrained"], "ILMPC constrained": err["constrained"],
+         "open-loop Q-ILC": err["qilc"]}, title="Fig. 2.4 convergence")
+    figs["fig2_5_constrained"], figs["fig2_5_inputs"] = _figures.output_input_figures(
+        t, Yc, Uc, ks, reference=rr, y_bounds=(-0.05, 1.05), u_bounds=(-1.5, 1.5),
+        title="Fig. 2.5 constrained")
+    return figs
+
+
+EXPERIMENT = register(
+    "ch2-case1",
+    description="Ch. 2 Case 1: SISO ILMPC under mismatch, repetitive d¹ and non-repetitive d² "
+                "(batch 11); unconstrained and constrained (2.67); Figs 2.1-2.5",
+    params={"n_batches": 20, "p": 80, "m": 10, "W": 0.1, "E": 100.0, "d1": 1.0, "d2": 1.0,
+            "t_d1": 10.0, "t_d2": 20.0, "batch_d2": 11, "Rn_plant": 0.0, "seed": 0},
+    quick={"n_batches": 12},
+    help={"n_batches": "number of batches K", "p": "prediction horizon p0", "m": "control horizon m0",
+          "W": "weight on Δδu (Ch. 2's R)", "E": "slack weight (Ch. 2's S) of the constrained run",
+          "d1": "size of the repetitive step d¹", "d2": "size of the non-repetitive step d²",
+          "t_d1": "time d¹ steps (time units)", "t_d2": "time d² steps (time units)",
+          "batch_d2": "the batch with d²", "Rn_plant": "plant measurement-noise variance (0: none)",
+          "seed": "PRNG seed"},
+    assumptions=(
+        "Reference not given in the text: a set-point change from 0 to 1 (which the constraint "
+        "y ≤ 1.05 of (2.67) suggests), smoothed as r(t) = 1 − (1 + t/3)e^{−t/3} so that it "
+        "starts with zero value and slope like the second-order plant.",
+        "Disturbance shapes of Fig. 2.1 not given: d¹ a unit step at time 10 in every batch, "
+        "d² a unit step at time 20 in batch 11, each through its filter of (2.64) at the output.",
+        "The plant is noise-free (the noise covariances of (2.66) design the Kalman filter only).",
+        "Batch 0 (before batch 1) is the plant under u ≡ 0, as in every jilmpc ILMPC run.",
+        "Plain open-loop Q-ILC baseline: Lee's law (1.15) with the same model, Q and weight W.",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -11,16 +11,15 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 
-from jilmpc import plotting
 from jilmpc.controllers import ILMPC
 from jilmpc.estimation import Noise
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
 
+from . import _figures
 from .ch2_case1 import qilc
 from .registry import register
 
@@ -36,27 +35,8 @@ def reference(N: int, tau: float = 3.0) -> np.ndarray:
     return np.array([[1.0, 0.5]]) * (1.0 - np.exp(-t / tau))
 
 
-@register(
-    "ch2-case2",
-    description="Ch. 2 Case 2: constrained 2x2 MIMO ILMPC (2.68)-(2.71), disturbance in batch 11; "
-                "Figs 2.6-2.8",
-    params={"n_batches": 20, "N": 100, "p": 60, "m": 8, "W": 0.005, "d_size": 1.0, "t_dist": 30,
-            "batch_dist": 11, "seed": 0, "figures": True},
-    quick={"n_batches": 13, "figures": False},
-    help={"n_batches": "number of batches", "N": "batch length (samples, dt = 1)",
-          "p": "prediction horizon", "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)",
-          "d_size": "disturbance step size", "t_dist": "disturbance start sample",
-          "batch_dist": "batch with the disturbance", "seed": "PRNG seed", "figures": "write PNGs"},
-    assumptions=(
-        "Reference not given: set-points y1 = 1, y2 = 0.5 approached fast, r(t) = sp·(1 − e^{−t/3}) "
-        "(the input-movement bounds then bind early in the batch, as Fig. 2.7 describes).",
-        "Disturbance of Fig. 2.6 not given: a unit step at t = 30 in batch 11, through "
-        "3/(200s²+30s+1), added to both outputs.",
-        "The plant is noise-free (the covariances of (2.71) design the Kalman filter).",
-        "Open-loop Q-ILC baseline: Lee's law (1.15) on model (2.70) with Q = I and W.",
-    ),
-)
-def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_dist, seed, figures):
+def run(*, n_batches, N, p, m, W, d_size, t_dist, batch_dist, seed):
+    """Constrained 2×2 ILMPC (2.68)-(2.71) and open-loop Q-ILC; norms and bound checks."""
     dist = Disturbance(d_size, at=int(t_dist), through=([3.0], [200.0, 30.0, 1.0]), batches=batch_dist)
     plant = LinearPlant((PLANT_NUM, PLANT_DEN, 1.0), N=N, disturbances=(dist,))
     model = tf2ss(MODEL_NUM, MODEL_DEN, 1.0)
@@ -79,26 +59,48 @@ def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_dist, seed, fig
             "batch": batch_dist,
             "ilmpc_increase": float(rec.error_norm[kd] - rec.error_norm[kd - 1]),
             "qilc_increase": float(rec_q.error_norm[kd] - rec_q.error_norm[kd - 1])}
-    if figures:
-        t = np.arange(N + 1, dtype=float)
-        tu = np.arange(N, dtype=float)
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        ax.step(t, np.where(np.arange(N + 1) >= t_dist, d_size, 0.0), where="post",
-                label=f"d (batch {batch_dist})")
-        ax.set_xlabel("time")
-        ax.set_ylabel("d")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        plotting.save(fig, out_dir / "fig2_6_disturbance")
-        kk = [k for k in (1, batch_dist - 1, batch_dist, batch_dist + 1) if 1 <= k <= n_batches]
-        fig, axs = plt.subplots(2, 2, figsize=(9.6, 6.0))
-        for i in range(2):
-            plotting.batch_lines(t, rec.y[..., i], kk, reference=np.r_[r[0, i], r[:, i]], ax=axs[0, i],
-                                 ylabel=f"y{i + 1}")
-            plotting.batch_lines(tu, rec.u[..., i], kk, ax=axs[1, i], ylabel=f"u{i + 1}", step=True,
-                                 bounds=(-15.0, 15.0))
-        fig.suptitle("Fig. 2.7 constrained MIMO ILMPC")
-        plotting.save(fig, out_dir / "fig2_7_outputs_inputs")
-        plotting.save(plotting.error_norms({"ILMPC": rec.error_norm, "open-loop Q-ILC": rec_q.error_norm},
-                                           title="Fig. 2.8 convergence"), out_dir / "fig2_8_error_norms")
+    res["_record"] = rec
+    res["_reference"] = np.concatenate([r[:1], r])  # (N+1, 2): r(0) drawn as r(1)
     return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 2.6-2.8: the disturbance, outputs and inputs around batch 11, convergence."""
+    N, K, bd = cfg["N"], cfg["n_batches"], cfg["batch_dist"]
+    t = np.arange(N + 1, dtype=float)
+    rec = res["_record"]
+    kk = _figures.batches_within((1, bd - 1, bd, bd + 1), K)
+    return {
+        "fig2_6_disturbance": _figures.disturbance_profile(
+            t, {f"d (batch {bd})": _figures.step_signal(N + 1, cfg["t_dist"], cfg["d_size"])}),
+        "fig2_7_outputs_inputs": _figures.outputs_inputs(
+            t, rec.y, rec.u, kk, reference=res["_reference"], u_bounds=(-15.0, 15.0),
+            title="Fig. 2.7 constrained MIMO ILMPC"),
+        "fig2_8_error_norms": _figures.convergence(
+            {"ILMPC": res["error_norm"]["ilmpc"], "open-loop Q-ILC": res["error_norm"]["qilc"]},
+            title="Fig. 2.8 convergence"),
+    }
+
+
+EXPERIMENT = register(
+    "ch2-case2",
+    description="Ch. 2 Case 2: constrained 2x2 MIMO ILMPC (2.68)-(2.71), disturbance in batch 11; "
+                "Figs 2.6-2.8",
+    params={"n_batches": 20, "N": 100, "p": 60, "m": 8, "W": 0.005, "d_size": 1.0, "t_dist": 30,
+            "batch_dist": 11, "seed": 0},
+    quick={"n_batches": 13},
+    help={"n_batches": "number of batches", "N": "batch length (samples, dt = 1)",
+          "p": "prediction horizon", "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)",
+          "d_size": "disturbance step size", "t_dist": "disturbance start sample",
+          "batch_dist": "batch with the disturbance", "seed": "PRNG seed"},
+    assumptions=(
+        "Reference not given: set-points y1 = 1, y2 = 0.5 approached fast, r(t) = sp·(1 − e^{−t/3}) "
+        "(the input-movement bounds then bind early in the batch, as Fig. 2.7 describes).",
+        "Disturbance of Fig. 2.6 not given: a unit step at t = 30 in batch 11, through "
+        "3/(200s²+30s+1), added to both outputs.",
+        "The plant is noise-free (the covariances of (2.71) design the Kalman filter).",
+        "Open-loop Q-ILC baseline: Lee's law (1.15) on model (2.70) with Q = I and W.",
+    ),
+    run=run,
+    figures=figures,
+)

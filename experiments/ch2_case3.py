@@ -21,36 +21,14 @@ from jilmpc.estimation import Noise
 from jilmpc.plants import BatchReactor, Disturbance, from_batch, step_test
 from jilmpc.simulate import simulate
 
+from . import _figures
 from .ch2_case1 import qilc
 from .ch3_example import reference
 from .registry import ThesisValue, register
 
 
-@register(
-    "ch2-case3",
-    description="Ch. 2 Case 3: ILMPC on the nonlinear batch reactor (2.72)-(2.75) with an identified "
-                "model; repetitive disturbance from batch 8, non-repetitive at 14; Figs 2.9-2.12",
-    params={"n_batches": 20, "N": 100, "p": 80, "m": 6, "W": 0.1, "d_size": 1.0, "t_dist": 30,
-            "batch_rep": 8, "batch_nonrep": 14, "seed": 0, "figures": True},
-    quick={"n_batches": 16, "figures": False},
-    help={"n_batches": "number of batches", "N": "batch length (min)", "p": "prediction horizon",
-          "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)", "d_size": "disturbance step size (°C)",
-          "t_dist": "disturbance start (min)", "batch_rep": "first batch of the repetitive disturbance",
-          "batch_nonrep": "batch of the extra non-repetitive disturbance", "seed": "PRNG seed",
-          "figures": "write PNGs"},
-    thesis=(ThesisValue("identified b1 (2.74)", "0.0436", "model.num.0", "least squares, 1 °C step"),
-            ThesisValue("identified b2 (2.74)", "0.0425", "model.num.1", ""),
-            ThesisValue("identified a1 (2.74)", "-0.9153", "model.den.1", ""),
-            ThesisValue("identified a2 (2.74)", "0.0013", "model.den.2", "")),
-    assumptions=(
-        "Batch length not given: N = 100 min; reference as in ch3-example (T rises smoothly by 5 °C).",
-        "Disturbance signal of Fig. 2.9 not given: a step of 1 °C at t = 30 min, through 1/(2s+1), "
-        "added to T; present from batch 8 on, and once more (the same signal again) in batch 14.",
-        "Model: step_test (least squares, 1 °C step, 40 samples, first-order hold) of the plant itself.",
-        "The plant is noise-free (the covariances of (2.75) design the Kalman filter).",
-    ),
-)
-def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_rep, batch_nonrep, seed, figures):
+def run(*, n_batches, N, p, m, W, d_size, t_dist, batch_rep, batch_nonrep, seed):
+    """Identify (2.74), then ILMPC and open-loop Q-ILC on the reactor (2.72)-(2.73)."""
     arx = step_test(BatchReactor(u_offset=25.0, y_offset=25.0), step=1.0, hold="foh")
     model = arx.sys
     filt = ([1.0], [2.0, 1.0])
@@ -70,32 +48,59 @@ def run(out_dir, *, n_batches, N, p, m, W, d_size, t_dist, batch_rep, batch_nonr
             "batch": batch_nonrep,
             "ilmpc_increase": float(rec.error_norm[kn] - rec.error_norm[kn - 1]),
             "qilc_increase": float(rec_q.error_norm[kn] - rec_q.error_norm[kn - 1])}
-    if figures:
-        import matplotlib.pyplot as plt
-
-        t = np.arange(N + 1, dtype=float)
-        tu = np.arange(N, dtype=float)
-        rr = np.r_[0.0, r[:, 0]]
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        ax.step(t, np.where(np.arange(N + 1) >= t_dist, d_size, 0.0), where="post",
-                label=f"repetitive (k ≥ {batch_rep}) and non-repetitive (k = {batch_nonrep})")
-        ax.set_xlabel("time (min)")
-        ax.set_ylabel("d (°C)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        plotting.save(fig, out_dir / "fig2_9_disturbance")
-        k8 = [k for k in (batch_rep - 1, batch_rep, batch_rep + 2) if 1 <= k <= n_batches]
-        fig, axs = plt.subplots(2, 1, figsize=(6.4, 6.0))
-        plotting.batch_lines(t, rec.y[..., 0], k8, reference=rr, ax=axs[0], ylabel="T − 25 (°C)")
-        plotting.batch_lines(tu, rec.u[..., 0], k8, ax=axs[1], ylabel="T_j − 25 (°C)", step=True,
-                             xlabel="time (min)")
-        fig.suptitle("Fig. 2.10 repetitive disturbance from batch 8")
-        plotting.save(fig, out_dir / "fig2_10_repetitive")
-        k14 = [k for k in (batch_nonrep - 1, batch_nonrep, batch_nonrep + 1) if 1 <= k <= n_batches]
-        plotting.save(plotting.batch_lines(t, rec.y[..., 0], k14, reference=rr, ylabel="T − 25 (°C)",
-                                           xlabel="time (min)", title="Fig. 2.11 non-repetitive disturbance"),
-                      out_dir / "fig2_11_nonrepetitive")
-        plotting.save(plotting.error_norms({"ILMPC": rec.error_norm, "open-loop Q-ILC": rec_q.error_norm},
-                                           title="Fig. 2.12 convergence"), out_dir / "fig2_12_error_norms")
     res["u_range"] = [float(jnp.min(rec.u)), float(jnp.max(rec.u))]
+    res["_record"] = rec
+    res["_reference"] = np.r_[0.0, r[:, 0]]
     return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 2.9-2.12: the disturbance, batches around 8 and 14, convergence."""
+    N, K, b8, b14 = cfg["N"], cfg["n_batches"], cfg["batch_rep"], cfg["batch_nonrep"]
+    t = np.arange(N + 1, dtype=float)
+    rec, rr = res["_record"], res["_reference"]
+    y_label, u_label, t_label = "T − 25 (°C)", "T_j − 25 (°C)", "time (min)"
+    label = f"repetitive (k ≥ {b8}) and non-repetitive (k = {b14})"
+    return {
+        "fig2_9_disturbance": _figures.disturbance_profile(
+            t, {label: _figures.step_signal(N + 1, cfg["t_dist"], cfg["d_size"])},
+            xlabel=t_label, ylabel="d (°C)"),
+        "fig2_10_repetitive": _figures.outputs_inputs(
+            t, rec.y, rec.u, _figures.batches_within((b8 - 1, b8, b8 + 2), K), reference=rr[:, None],
+            ylabels=[y_label], ulabels=[u_label], xlabel=t_label,
+            title=f"Fig. 2.10 repetitive disturbance from batch {b8}"),
+        "fig2_11_nonrepetitive": plotting.batch_lines(
+            t, np.asarray(rec.y)[..., 0], _figures.batches_within((b14 - 1, b14, b14 + 1), K),
+            reference=rr, ylabel=y_label, xlabel=t_label,
+            title="Fig. 2.11 non-repetitive disturbance"),
+        "fig2_12_error_norms": _figures.convergence(
+            {"ILMPC": res["error_norm"]["ilmpc"], "open-loop Q-ILC": res["error_norm"]["qilc"]},
+            title="Fig. 2.12 convergence"),
+    }
+
+
+EXPERIMENT = register(
+    "ch2-case3",
+    description="Ch. 2 Case 3: ILMPC on the nonlinear batch reactor (2.72)-(2.75) with an identified "
+                "model; repetitive disturbance from batch 8, non-repetitive at 14; Figs 2.9-2.12",
+    params={"n_batches": 20, "N": 100, "p": 80, "m": 6, "W": 0.1, "d_size": 1.0, "t_dist": 30,
+            "batch_rep": 8, "batch_nonrep": 14, "seed": 0},
+    quick={"n_batches": 16},
+    help={"n_batches": "number of batches", "N": "batch length (min)", "p": "prediction horizon",
+          "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)", "d_size": "disturbance step size (°C)",
+          "t_dist": "disturbance start (min)", "batch_rep": "first batch of the repetitive disturbance",
+          "batch_nonrep": "batch of the extra non-repetitive disturbance", "seed": "PRNG seed"},
+    thesis=(ThesisValue("identified b1 (2.74)", "0.0436", "model.num.0", "least squares, 1 °C step"),
+            ThesisValue("identified b2 (2.74)", "0.0425", "model.num.1", ""),
+            ThesisValue("identified a1 (2.74)", "-0.9153", "model.den.1", ""),
+            ThesisValue("identified a2 (2.74)", "0.0013", "model.den.2", "")),
+    assumptions=(
+        "Batch length not given: N = 100 min; reference as in ch3-example (T rises smoothly by 5 °C).",
+        "Disturbance signal of Fig. 2.9 not given: a step of 1 °C at t = 30 min, through 1/(2s+1), "
+        "added to T; present from batch 8 on, and once more (the same signal again) in batch 14.",
+        "Model: step_test (least squares, 1 °C step, 40 samples, first-order hold) of the plant itself.",
+        "The plant is noise-free (the covariances of (2.75) design the Kalman filter).",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 
 from jilmpc import analysis, plotting
@@ -24,6 +23,7 @@ from jilmpc.plants import BatchReactor, Disturbance, open_loop
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
+from . import _figures
 from .registry import register
 
 
@@ -61,29 +61,8 @@ def linearised_estar(ctrl, plant, u):
     return analysis.ilmpc_converged_error(ctrl, J, free=free[:, None])
 
 
-@register(
-    "ch3-example",
-    description="Ch. 3 example: ILMPC with δu weight R on the batch reactor (3.30)-(3.32); "
-                "disturbance rejection (batch 7) and converged error e* (3.26) vs R; Figs 3.1-3.6",
-    params={"N": 100, "n_batches_dist": 10, "n_batches_R": 300, "d_size": 2.0, "t_dist": 40,
-            "batch_dist": 7, "seed": 0, "figures": True},
-    quick={"n_batches_dist": 8, "n_batches_R": 12, "figures": False},
-    help={"N": "batch length (min)", "n_batches_dist": "batches of the disturbance run",
-          "n_batches_R": "batches of each R run", "d_size": "step size of the disturbance",
-          "t_dist": "disturbance start (min)", "batch_dist": "batch with the disturbance",
-          "seed": "PRNG seed", "figures": "write PNG figures"},
-    assumptions=(
-        "Batch length not given: N = 100 min (sampling 1 min).",
-        "Reference not given: T rises smoothly by 5 °C above 25 °C, "
-        "r(t) = 5(1 − (1 + t/10)e^{−t/10}).",
-        "Disturbance: a step of size 2 at t = 40 min in batch 7, through 1/(3s+1), added to T.",
-        "Kalman design not given in Ch. 3: Q_x = Q_u = 0.01 I, R_n = 1e-4 (as Case 3 (2.75)); "
-        "the plant is noise-free.",
-        "Ch. 3's S (on Δu) is P here; Q = I throughout.",
-        "e* uses the plant linearised about the last batch's input (the plant is nonlinear).",
-    ),
-)
-def run(out_dir, *, N, n_batches_dist, n_batches_R, d_size, t_dist, batch_dist, seed, figures):
+def run(*, N, n_batches_dist, n_batches_R, d_size, t_dist, batch_dist, seed):
+    """The batch-7 disturbance run, then R ∈ {0.1, 0.01, 0} against e* (3.26)."""
     model = reactor_model_thesis()
     r = reference(N)
     noise = Noise(Qx=0.01, Qu=0.01, Rn=1e-4)
@@ -110,44 +89,62 @@ def run(out_dir, *, N, n_batches_dist, n_batches_R, d_size, t_dist, batch_dist, 
                "final_error_norm": float(rec.error_norm[-1]),
                "final_vs_estar_max": float(np.max(np.abs(np.asarray(rec.e[-1]) - estars[name])))}
         for name, rec in runs.items()}
-    if figures:
-        t = np.arange(N + 1, dtype=float)
-        tu = np.arange(N, dtype=float)
-        rr = np.r_[0.0, r[:, 0]]
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        sig = np.where(np.arange(N + 1) >= t_dist, d_size, 0.0)
-        ax.step(t, sig, where="post", label=f"d (batch {batch_dist})")
-        ax.set_xlabel("time (min)")
-        ax.set_ylabel("d")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        plotting.save(fig, out_dir / "fig3_1_disturbance")
-        plotting.save(plotting.batch_lines(t, rec1.y[..., 0], [1, 2], reference=rr, ylabel="T − 25 (°C)",
-                                           xlabel="time (min)", title="Fig. 3.2 R = 0.01, S = 0.05"),
-                      out_dir / "fig3_2_outputs")
-        kk = [k for k in (batch_dist - 1, batch_dist, batch_dist + 1) if 1 <= k <= n_batches_dist]
-        plotting.save(plotting.batch_lines(t, rec1.y[..., 0], kk, reference=rr, ylabel="T − 25 (°C)",
-                                           xlabel="time (min)", title="Fig. 3.3 disturbance rejection"),
-                      out_dir / "fig3_3_disturbance")
-        plotting.save(plotting.error_norms(rec1.error_norm, title="Fig. 3.4 convergence"),
-                      out_dir / "fig3_4_error_norms")
-        fig, axs = plt.subplots(2, 1, figsize=(6.4, 6.0))
-        for name, rec in runs.items():
-            axs[0].plot(t, rec.y[-1, :, 0], label=name)
-            axs[1].step(tu, rec.u[-1, :, 0], where="post", label=name)
-        axs[0].plot(t, rr, "k--", label="reference")
-        axs[0].set_ylabel("T − 25 (°C)")
-        axs[1].set_ylabel("T_j − 25 (°C)")
-        axs[1].set_xlabel("time (min)")
-        for a in axs:
-            a.grid(alpha=0.3)
-            a.legend(fontsize=8)
-        fig.tight_layout()
-        plotting.save(fig, out_dir / "fig3_5_outputs_inputs")
-        fig = plotting.error_norms({n: rec.error_norm for n, rec in runs.items()},
-                                   title="Fig. 3.6 convergence (S = 0.01)")
-        ax = fig.axes[0]
-        for name in runs:
-            ax.axhline(max(np.linalg.norm(estars[name]), 1e-16), ls=":", lw=1.0)
-        plotting.save(fig, out_dir / "fig3_6_error_norms")
+    res["_records"] = {"disturbance": rec1, **runs}
+    res["_reference"] = np.r_[0.0, r[:, 0]]
     return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 3.1-3.6: the disturbance, its rejection, convergence, and the R runs."""
+    N, bd, K1 = cfg["N"], cfg["batch_dist"], cfg["n_batches_dist"]
+    t = np.arange(N + 1, dtype=float)
+    recs, rr = dict(res["_records"]), res["_reference"]
+    rec1 = recs.pop("disturbance")
+    y1 = np.asarray(rec1.y)[..., 0]
+    y_label, u_label, t_label = "T − 25 (°C)", "T_j − 25 (°C)", "time (min)"
+    figs = {
+        "fig3_1_disturbance": _figures.disturbance_profile(
+            t, {f"d (batch {bd})": _figures.step_signal(N + 1, cfg["t_dist"], cfg["d_size"])},
+            xlabel=t_label),
+        "fig3_2_outputs": plotting.batch_lines(t, y1, [1, 2], reference=rr, ylabel=y_label,
+                                               xlabel=t_label, title="Fig. 3.2 R = 0.01, S = 0.05"),
+        "fig3_3_disturbance": plotting.batch_lines(
+            t, y1, _figures.batches_within((bd - 1, bd, bd + 1), K1), reference=rr,
+            ylabel=y_label, xlabel=t_label, title="Fig. 3.3 disturbance rejection"),
+        "fig3_4_error_norms": _figures.convergence(rec1.error_norm, title="Fig. 3.4 convergence"),
+    }
+    figs["fig3_5_outputs_inputs"] = _figures.final_outputs_inputs(
+        t, {n: np.asarray(rec.y)[-1, :, 0] for n, rec in recs.items()},
+        {n: np.asarray(rec.u)[-1, :, 0] for n, rec in recs.items()}, reference=rr,
+        ylabel=y_label, ulabel=u_label, xlabel=t_label, title="Fig. 3.5 last batch per R")
+    figs["fig3_6_error_norms"] = _figures.convergence(
+        {n: rec.error_norm for n, rec in recs.items()},
+        levels={f"‖e*‖ {n}": v["estar_norm"] for n, v in res["R_runs"].items()},
+        title="Fig. 3.6 convergence (S = 0.01)")
+    return figs
+
+
+EXPERIMENT = register(
+    "ch3-example",
+    description="Ch. 3 example: ILMPC with δu weight R on the batch reactor (3.30)-(3.32); "
+                "disturbance rejection (batch 7) and converged error e* (3.26) vs R; Figs 3.1-3.6",
+    params={"N": 100, "n_batches_dist": 10, "n_batches_R": 300, "d_size": 2.0, "t_dist": 40,
+            "batch_dist": 7, "seed": 0},
+    quick={"n_batches_dist": 8, "n_batches_R": 12},
+    help={"N": "batch length (min)", "n_batches_dist": "batches of the disturbance run",
+          "n_batches_R": "batches of each R run", "d_size": "step size of the disturbance",
+          "t_dist": "disturbance start (min)", "batch_dist": "batch with the disturbance",
+          "seed": "PRNG seed"},
+    assumptions=(
+        "Batch length not given: N = 100 min (sampling 1 min).",
+        "Reference not given: T rises smoothly by 5 °C above 25 °C, "
+        "r(t) = 5(1 − (1 + t/10)e^{−t/10}).",
+        "Disturbance: a step of size 2 at t = 40 min in batch 7, through 1/(3s+1), added to T.",
+        "Kalman design not given in Ch. 3: Q_x = Q_u = 0.01 I, R_n = 1e-4 (as Case 3 (2.75)); "
+        "the plant is noise-free.",
+        "Ch. 3's S (on Δu) is P here; Q = I throughout.",
+        "e* uses the plant linearised about the last batch's input (the plant is nonlinear).",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -15,9 +15,9 @@ import jax
 import numpy as np
 
 import jilmpc as jl
-from jilmpc import plotting
 from jilmpc.analysis import ptp_converged_error
 
+from . import _figures
 from ._ch4_common import (
     POINTS,
     TIMES,
@@ -68,41 +68,8 @@ def summarise(rec, prefix=""):
     }
 
 
-@register(
-    "ch4-example1",
-    description="PTP ILMPC, linear SISO plant with mismatch and a step disturbance (4.69)-(4.72); "
-                "figures 4.1-4.4",
-    params=PARAMS,
-    quick=dict(n_batches=16, constrained_run=False),
-    help=dict(n_batches="iterations", disturbance_batches="iterations with the step disturbance",
-              observer="'kalman' (batch-difference filter 2.34) or 'ilo' (4.31)-(4.33)",
-              constrained_run="also run with the soft output bounds (4.72) (Fig. 4.4)"),
-    thesis=(
-        ThesisValue("max |e| at points converges (Fig. 4.3, log scale)", "figure only",
-                    "error_max_last_undisturbed", "limit e* (4.68) in e_star_max; 1e-3 of the "
-                    "range is 0.008"),
-        ThesisValue("iteration 14: disturbance rejected within the iteration (Fig. 4.2)",
-                    "qualitative", "disturbed_max_error_late_points", "max |e| at t ≥ 60"),
-    ),
-    assumptions=(
-        "The disturbance d is a step of size 5 from t = 35 through 1/(5s+1) (ZOH), added "
-        "to the output in iterations 14 and 15 only; no measurement noise in the plant.",
-        "The Kalman covariances diag(0.1, 0.1, 0.001) are the state (0.1, 0.1) and input "
-        "(0.001) blocks of the augmented model (2.58); measurement variance 0.001.",
-        "Observer: the thesis's ILO (4.31)-(4.33), L = Cᵀ(CCᵀ)⁻¹, and (4.17) with "
-        "Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t) of two ILO estimates.",
-        "Realization (not printed in the thesis): the model is in observable canonical form "
-        "of its ZOH transfer function (y = x_1), so diag(0.1, 0.1) is in output units. In "
-        "jl.tf2ss's scaled realization (C ≈ [0.0056, 0]) the same covariances give a slow "
-        "filter (max |e| 0.038 at iteration 13, 0.027 at 30 with the Kalman loop) and an ILO "
-        "whose y^e grows ‖I − GᵉL‖₂ = 2.6× per batch (the ILO loop diverges); here "
-        "‖I − GᵉL‖₂ = 0.013 and max |e| < 1e-3 of the range (0.008) from iteration 5 "
-        "(0.0044 at 13).",
-        "The output-constrained run (4.72) has no disturbance; batch 0 (the plant under u ≡ 0) "
-        "seeds the controller's memory.",
-    ),
-)
-def run(out_dir, **cfg):
+def run(**cfg):
+    """PTP ILMPC (4.69)-(4.72): errors at the points, e* (4.68), the disturbed iterations."""
     N = 100
     plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
     w = first_order_step(cfg["disturbance_size"], cfg["disturbance_time"], 5.0, N)
@@ -135,36 +102,77 @@ def run(out_dir, **cfg):
         res["disturbed_error_at_points"] = e[b - 1].tolist()
         res["disturbed_max_error_late_points"] = float(np.max(np.abs(e[b - 1, late])))
         res["disturbance_peak"] = float(np.max(np.abs(w)))
-    t = np.arange(N + 1)
-    Y, U = np.asarray(rec.y)[:, :, 0], np.asarray(rec.u)[:, :, 0]
-    pts = (list(TIMES), list(VALUES))
-    early = [k for k in (1, 2, 3) if k <= K]
-    plotting.save(plotting.batch_lines(t, Y, early, points=pts, title="Fig. 4.1: output, early iterations"),
-                  out_dir / "fig4_1_output")
-    plotting.save(plotting.batch_lines(t[:-1], U, early, ylabel="u", step=True,
-                                       title="Fig. 4.1: input, early iterations"), out_dir / "fig4_1_input")
-    around = [k for k in range(13, 18) if k <= K]
-    if around:
-        plotting.save(plotting.batch_lines(t, Y, around, points=pts,
-                                           title="Fig. 4.2: disturbance in iterations 14-15"),
-                      out_dir / "fig4_2_output")
-        plotting.save(plotting.batch_lines(t[:-1], U, around, ylabel="u", step=True,
-                                           title="Fig. 4.2: input"), out_dir / "fig4_2_input")
-    plotting.save(plotting.error_norms({"max |e| at points": np.array(res["error_max"])},
-                                       ylabel="max |e_k| at points", title="Fig. 4.3",
-                                       hline=(res["e_star_max"], "max |e*| (4.68)")),
-                  out_dir / "fig4_3_convergence")
+    res["_records"] = {"main": rec}
     if cfg["constrained_run"]:
         plant0 = jl.LinearPlant(plant_sys, N)
         rec_c = jl.simulate(plant0, design(model, y_bounds=(cfg["y_lo"], cfg["y_hi"]), **kw), K,
                             jax.random.key(cfg["seed"]))
         res["constrained"] = summarise(rec_c)
         res["constrained"]["slack_max"] = np.asarray(rec_c.slack).max(axis=1).tolist()
-        Yc = np.asarray(rec_c.y)[:, :, 0]
-        fig = plotting.batch_lines(t, Yc, early, points=pts, bounds=(cfg["y_lo"], cfg["y_hi"]),
-                                   title="Fig. 4.4: with -3.5 <= y <= 5.5")
-        plotting.save(fig, out_dir / "fig4_4_output_constrained")
-        plotting.save(plotting.batch_lines(t[:-1], np.asarray(rec_c.u)[:, :, 0], early, ylabel="u",
-                                           step=True, title="Fig. 4.4: input"),
-                      out_dir / "fig4_4_input_constrained")
+        res["_records"]["constrained"] = rec_c
     return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 4.1-4.4: early iterations, the disturbed iterations, convergence, output bounds."""
+    K, N = cfg["n_batches"], 100
+    t = np.arange(N + 1)
+    pts = (list(TIMES), list(VALUES))
+    recs = res["_records"]
+    Y, U = np.asarray(recs["main"].y)[:, :, 0], np.asarray(recs["main"].u)[:, :, 0]
+    early = _figures.batches_within((1, 2, 3), K)
+    figs = {}
+    figs["fig4_1_output"], figs["fig4_1_input"] = _figures.output_input_figures(
+        t, Y, U, early, points=pts, title="Fig. 4.1: early iterations")
+    around = _figures.batches_within(range(13, 18), K)
+    if around:
+        figs["fig4_2_output"], figs["fig4_2_input"] = _figures.output_input_figures(
+            t, Y, U, around, points=pts, title="Fig. 4.2: disturbance in iterations 14-15")
+    figs["fig4_3_convergence"] = _figures.convergence(
+        {"max |e| at points": np.array(res["error_max"])}, ylabel="max |e_k| at points",
+        title="Fig. 4.3", hline=(res["e_star_max"], "max |e*| (4.68)"))
+    if "constrained" in recs:
+        rec_c = recs["constrained"]
+        figs["fig4_4_output_constrained"], figs["fig4_4_input_constrained"] = (
+            _figures.output_input_figures(
+                t, np.asarray(rec_c.y)[:, :, 0], np.asarray(rec_c.u)[:, :, 0], early, points=pts,
+                y_bounds=(cfg["y_lo"], cfg["y_hi"]), title="Fig. 4.4: with -3.5 <= y <= 5.5"))
+    return figs
+
+
+EXPERIMENT = register(
+    "ch4-example1",
+    description="PTP ILMPC, linear SISO plant with mismatch and a step disturbance (4.69)-(4.72); "
+                "figures 4.1-4.4",
+    params=PARAMS,
+    quick=dict(n_batches=16, constrained_run=False),
+    help=dict(n_batches="iterations", disturbance_batches="iterations with the step disturbance",
+              observer="'kalman' (batch-difference filter 2.34) or 'ilo' (4.31)-(4.33)",
+              constrained_run="also run with the soft output bounds (4.72) (Fig. 4.4)"),
+    thesis=(
+        ThesisValue("max |e| at points converges (Fig. 4.3, log scale)", "figure only",
+                    "error_max_last_undisturbed", "limit e* (4.68) in e_star_max; 1e-3 of the "
+                    "range is 0.008"),
+        ThesisValue("iteration 14: disturbance rejected within the iteration (Fig. 4.2)",
+                    "qualitative", "disturbed_max_error_late_points", "max |e| at t ≥ 60"),
+    ),
+    assumptions=(
+        "The disturbance d is a step of size 5 from t = 35 through 1/(5s+1) (ZOH), added "
+        "to the output in iterations 14 and 15 only; no measurement noise in the plant.",
+        "The Kalman covariances diag(0.1, 0.1, 0.001) are the state (0.1, 0.1) and input "
+        "(0.001) blocks of the augmented model (2.58); measurement variance 0.001.",
+        "Observer: the thesis's ILO (4.31)-(4.33), L = Cᵀ(CCᵀ)⁻¹, and (4.17) with "
+        "Δx̂_k(t|t) = x̂_k(t|t) − x̂_{k−1}(t|t) of two ILO estimates.",
+        "Realization (not printed in the thesis): the model is in observable canonical form "
+        "of its ZOH transfer function (y = x_1), so diag(0.1, 0.1) is in output units. In "
+        "jl.tf2ss's scaled realization (C ≈ [0.0056, 0]) the same covariances give a slow "
+        "filter (max |e| 0.038 at iteration 13, 0.027 at 30 with the Kalman loop) and an ILO "
+        "whose y^e grows ‖I − GᵉL‖₂ = 2.6× per batch (the ILO loop diverges); here "
+        "‖I − GᵉL‖₂ = 0.013 and max |e| < 1e-3 of the range (0.008) from iteration 5 "
+        "(0.0044 at 13).",
+        "The output-constrained run (4.72) has no disturbance; batch 0 (the plant under u ≡ 0) "
+        "seeds the controller's memory.",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -11,13 +11,12 @@ from __future__ import annotations
 import time
 
 import jax
-import matplotlib.pyplot as plt
 import numpy as np
 
 import jilmpc as jl
-from jilmpc import plotting
 from jilmpc.controllers import ptp_ilc
 
+from . import _figures
 from ._ch4_common import (
     POINTS,
     TIMES,
@@ -54,7 +53,88 @@ def timed_simulate(plant, ctrl, K, key):
     return rec, (time.perf_counter() - t0) / (K * plant.N)
 
 
-@register(
+def run(**cfg):
+    """PTP ILMPC against PTP ILC: errors at the points, compute time, soft output bounds."""
+    N = 100
+    plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
+    plant = jl.LinearPlant(plant_sys, N, disturbances=step_disturbance(
+        cfg["disturbance_size"], cfg["disturbance_time"], [cfg["disturbance_batch"]]))
+    K = cfg["n_batches"]
+    key = jax.random.key(cfg["seed"])
+    mpc_kw = dict(observer=cfg["observer"], p0=cfg["p0"], m0=cfg["m0"], Q=cfg["Q"], S=cfg["S"],
+                  R=0.0, P=cfg["P"], E=cfg["E"], u_max=cfg["u_max"])
+    ilc_kw = dict(S=cfg["S"], P=cfg["P"], Q=cfg["Q"], u_max=cfg["u_max"], E=cfg["E"])
+    ctrl = design(model, **mpc_kw)
+    rec, t_mpc = timed_simulate(plant, ctrl, K, key)
+    ilc, rec_ilc, t_ilc = run_ilc(plant, model, K, key=key, **ilc_kw)
+    e_mpc, e_ilc = point_errors(rec.y, POINTS, 1), point_errors(rec_ilc.y, POINTS, 1)
+    res = {
+        "ilmpc": {"error_max": np.max(np.abs(e_mpc), axis=1).tolist(),
+                  "error_norm": np.linalg.norm(e_mpc, axis=1).tolist()},
+        "ilc": {"error_max": np.max(np.abs(e_ilc), axis=1).tolist(),
+                "error_norm": np.linalg.norm(e_ilc, axis=1).tolist()},
+        "points": {"t": list(TIMES), "value": list(VALUES)},
+    }
+    b = cfg["disturbance_batch"]
+    if b <= K:
+        res["error_max_ratio_ilc_over_ilmpc_disturbed"] = (
+            res["ilc"]["error_max"][b - 1] / res["ilmpc"]["error_max"][b - 1])
+    res["time_per_step_s"] = {"ilmpc_per_time_step": t_mpc, "ilc_per_iteration": t_ilc,
+                              "ilc_per_time_step": t_ilc / N}
+    res["_records"] = {"main": (rec, rec_ilc)}
+    if cfg["constrained_run"]:
+        Kc = cfg["constrained_batches"]
+        yb = (cfg["y_lo"], cfg["y_hi"])
+        plant0 = jl.LinearPlant(plant_sys, N)
+        rec_c = jl.simulate(plant0, design(model, y_bounds=yb, **mpc_kw), Kc, key)
+        _, rec_ci, _ = run_ilc(plant0, model, Kc, key=key, y_bounds=yb, **ilc_kw)
+        res["constrained"] = {}
+        for name, r in (("ilmpc", rec_c), ("ilc", rec_ci)):
+            Y = np.asarray(r.y)[:, :, 0]
+            e = point_errors(r.y, POINTS, 1)
+            res["constrained"][name] = {
+                "error_max": np.max(np.abs(e), axis=1).tolist(),
+                "y_max": Y.max(axis=1).tolist(), "y_min": Y.min(axis=1).tolist(),
+                "violation_max": np.maximum(Y - yb[1], yb[0] - Y).clip(0).max(axis=1).tolist(),
+            }
+        res["_records"]["constrained"] = (rec_c, rec_ci)
+    return res
+
+
+def _both(recs, batches, title, pts) -> tuple:
+    """(output, input) figures of the PTP ILMPC (solid) against the PTP ILC (dashed)."""
+    t = np.arange(recs[0].y.shape[1])
+    runs = [{name: np.asarray(getattr(r, arr))[:, :, 0] for name, r in zip(
+        ("PTP ILMPC", "PTP ILC"), recs, strict=True)} for arr in ("y", "u")]
+    return (_figures.compare_batches(t, runs[0], batches, points=pts, title=f"{title} (output)"),
+            _figures.compare_batches(t[:-1], runs[1], batches, ylabel="u",
+                                     title=f"{title} (input)"))
+
+
+def figures(res, cfg) -> dict:
+    """Figs 4.7-4.10: iterations 1-2, the disturbed iteration, convergence, output bounds."""
+    K, b = cfg["n_batches"], cfg["disturbance_batch"]
+    pts = (list(TIMES), list(VALUES))
+    recs = res["_records"]
+    figs = {}
+    figs["fig4_7_output"], figs["fig4_7_input"] = _both(
+        recs["main"], _figures.batches_within((1, 2), K), "Fig. 4.7: iterations 1 and 2", pts)
+    figs["fig4_8_output"], figs["fig4_8_input"] = _both(
+        recs["main"], _figures.batches_within(range(b - 1, b + 3), K), "Fig. 4.8: disturbance",
+        pts)
+    figs["fig4_9_convergence"] = _figures.convergence(
+        {"PTP ILMPC": np.array(res["ilmpc"]["error_max"]),
+         "PTP ILC": np.array(res["ilc"]["error_max"])},
+        ylabel="max |e_k| at points", title="Fig. 4.9")
+    if "constrained" in recs:
+        Kc = cfg["constrained_batches"]
+        figs["fig4_10_output"], figs["fig4_10_input"] = _both(
+            recs["constrained"], _figures.batches_within((1, 2, Kc), Kc),
+            "Fig. 4.10: soft output bounds", pts)
+    return figs
+
+
+EXPERIMENT = register(
     "ch4-example3",
     description="PTP ILMPC vs open-loop PTP ILC [16], R = 0; disturbance in iteration 5; output "
                 "bounds; figures 4.7-4.10 and per-step compute time",
@@ -83,76 +163,6 @@ def timed_simulate(plant, ctrl, K, key):
         "PTP ILMPC (plant included, negligible), and by iterations for the PTP ILC (one "
         "open-loop batch + one QP update each); this machine's CPU.",
     ),
+    run=run,
+    figures=figures,
 )
-def run(out_dir, **cfg):
-    N = 100
-    plant_sys, model = siso(2.5, 20.0, 15.0), siso(1.5, 18.0, 15.0)
-    plant = jl.LinearPlant(plant_sys, N, disturbances=step_disturbance(
-        cfg["disturbance_size"], cfg["disturbance_time"], [cfg["disturbance_batch"]]))
-    K = cfg["n_batches"]
-    key = jax.random.key(cfg["seed"])
-    mpc_kw = dict(observer=cfg["observer"], p0=cfg["p0"], m0=cfg["m0"], Q=cfg["Q"], S=cfg["S"],
-                  R=0.0, P=cfg["P"], E=cfg["E"], u_max=cfg["u_max"])
-    ilc_kw = dict(S=cfg["S"], P=cfg["P"], Q=cfg["Q"], u_max=cfg["u_max"], E=cfg["E"])
-    ctrl = design(model, **mpc_kw)
-    rec, t_mpc = timed_simulate(plant, ctrl, K, key)
-    ilc, rec_ilc, t_ilc = run_ilc(plant, model, K, key=key, **ilc_kw)
-    e_mpc, e_ilc = point_errors(rec.y, POINTS, 1), point_errors(rec_ilc.y, POINTS, 1)
-    res = {
-        "ilmpc": {"error_max": np.max(np.abs(e_mpc), axis=1).tolist(),
-                  "error_norm": np.linalg.norm(e_mpc, axis=1).tolist()},
-        "ilc": {"error_max": np.max(np.abs(e_ilc), axis=1).tolist(),
-                "error_norm": np.linalg.norm(e_ilc, axis=1).tolist()},
-        "points": {"t": list(TIMES), "value": list(VALUES)},
-    }
-    b = cfg["disturbance_batch"]
-    if b <= K:
-        res["error_max_ratio_ilc_over_ilmpc_disturbed"] = (
-            res["ilc"]["error_max"][b - 1] / res["ilmpc"]["error_max"][b - 1])
-    res["time_per_step_s"] = {"ilmpc_per_time_step": t_mpc, "ilc_per_iteration": t_ilc,
-                              "ilc_per_time_step": t_ilc / N}
-    t = np.arange(N + 1)
-    pts = (list(TIMES), list(VALUES))
-
-    def both(batches, name, title, recs=(rec, rec_ilc)):
-        for what, arr, ylabel, tt in (("output", "y", "y", t), ("input", "u", "u", t[:-1])):
-            Y = np.concatenate([np.asarray(getattr(r, arr))[:, :, 0] for r in recs])
-            KK = np.asarray(getattr(recs[0], arr)).shape[0]
-            fig, ax = plt.subplots(figsize=(6.4, 3.6))
-            for k in batches:
-                ax.plot(tt, Y[k - 1], lw=1.2, label=f"PTP ILMPC, iteration {k}")
-                ax.plot(tt, Y[KK + k - 1], "--", lw=1.2, label=f"PTP ILC, iteration {k}")
-            if what == "output":
-                ax.plot(*pts, "ko", mfc="none", ms=7, label="reference points")
-            ax.set_xlabel("time")
-            ax.set_ylabel(ylabel)
-            ax.set_title(f"{title} ({what})")
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=7)
-            fig.tight_layout()
-            plotting.save(fig, out_dir / f"{name}_{what}")
-
-    both([k for k in (1, 2) if k <= K], "fig4_7", "Fig. 4.7: iterations 1 and 2")
-    both([k for k in range(max(1, b - 1), b + 3) if k <= K], "fig4_8", "Fig. 4.8: disturbance")
-    plotting.save(plotting.error_norms({"PTP ILMPC": np.array(res["ilmpc"]["error_max"]),
-                                        "PTP ILC": np.array(res["ilc"]["error_max"])},
-                                       ylabel="max |e_k| at points", title="Fig. 4.9"),
-                  out_dir / "fig4_9_convergence")
-    if cfg["constrained_run"]:
-        Kc = cfg["constrained_batches"]
-        yb = (cfg["y_lo"], cfg["y_hi"])
-        plant0 = jl.LinearPlant(plant_sys, N)
-        rec_c = jl.simulate(plant0, design(model, y_bounds=yb, **mpc_kw), Kc, key)
-        _, rec_ci, _ = run_ilc(plant0, model, Kc, key=key, y_bounds=yb, **ilc_kw)
-        res["constrained"] = {}
-        for name, r in (("ilmpc", rec_c), ("ilc", rec_ci)):
-            Y = np.asarray(r.y)[:, :, 0]
-            e = point_errors(r.y, POINTS, 1)
-            res["constrained"][name] = {
-                "error_max": np.max(np.abs(e), axis=1).tolist(),
-                "y_max": Y.max(axis=1).tolist(), "y_min": Y.min(axis=1).tolist(),
-                "violation_max": np.maximum(Y - yb[1], yb[0] - Y).clip(0).max(axis=1).tolist(),
-            }
-        both([k for k in (1, 2, Kc) if k <= Kc], "fig4_10", "Fig. 4.10: soft output bounds",
-             recs=(rec_c, rec_ci))
-    return res

@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 
 import jilmpc as jl
-from jilmpc import plotting
 from jilmpc.plants import SemiBatchReactor, linear_model
 from jilmpc.qp import QPSettings
 from jilmpc.systems import StateSpace, markov_parameters
 
+from . import _figures
 from .ch4_example1 import ilo_lifted_norm
 from .registry import ThesisValue, register
 
@@ -186,111 +185,112 @@ def _summ(rec):
     }
 
 
-def _register():
-    @register(
-        "ch4-example4",
-        description="PTP ILMPC of the nonlinear semi-batch reactor (4.78)-(4.80); figures 4.11-4.13; "
-                    "thesis model (4.79) or our linearisation",
-        params=dict(n_batches=50, n_batches_unconstrained=5, model="thesis", observer="ilo",
-                    p0=100, m0=40, R=0.01, P=0.02, E=1e5, qp_max_iter=4000, seed=0),
-        quick=dict(n_batches=3, n_batches_unconstrained=0, qp_max_iter=300),
-        help=dict(model="'thesis' (4.79) or 'linearised' (ours: jacfwd, ZOH, minreal, incremental)",
-                  n_batches_unconstrained="iterations without T ≤ 311.15 K (Fig. 4.11; 0 skips)"),
-        thesis=(
-            ThesisValue("terminal yield, iteration 1 (mol)", "38.366", "constrained.terminal_yield.0",
-                        "ours ≈ 38.00 (model (4.79), ILO; the Kalman loop the same)"),
-            ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2",
-                        "ours ≈ 38.15: Q_feed already at its 1.5 L/min bound"),
-            ThesisValue("terminal yield, iteration 50 (mol)", "42.000", "constrained.terminal_yield.49",
-                        "unreachable in (4.78) as printed: an open-loop L-BFGS-B optimisation of "
-                        "the input within (4.80) gives at most 38.30 mol with T free (two starts) "
-                        "and 38.01 mol with T on the points (max_open_loop_yield, "
-                        "tests/test_experiments_ch4.py)"),
-            ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall",
-                        "ours ≈ 308.4 K: heating does not raise the yield of our reactor, so the "
-                        "controller never approaches the bound"),
-            ThesisValue("eigenvalues of the core of (4.79)", "0.846, 0.973, 1.000",
-                        "linearisation.eig_linearised", "ours at the printed x_s: 0.936 = "
-                        "e^{−(k1 C_A + k2 C_C)} (C_B, 298.15 K), 0.963 = e^{−UA/(ρCp V)} (V = 100 L), "
-                        "1 (V). Not a sampling-time change (rate ratio 6.0 vs 1.8). The T ← T_j "
-                        "column agrees (step response within 1 % over 10 min), the feed column "
-                        "not (10-40 %). Eigenvalues alone fit T ≈ 305 K, V ≈ 136 L, but there the "
-                        "T ← T_j column breaks (0.24 vs 0.32 K/K at 10 min): the thesis's "
-                        "linearisation point is not identifiable from the text"),
-        ),
-        assumptions=(
-            "Deviation variables: the controller's u is [Q_feed, T_j] − u_s, u_s = [0, 298.15], and "
-            "its y is [T − 298.15, V·C_C]; so batch 0 (u ≡ 0) is Q = 0, T_j = 298.15 K and u(−1) = u_s "
-            "for the δu bounds (4.80).",
-            "Reference points: T = 308.15 K at every minute t = 30..80 and 303.15 K at t = 100; "
-            "V·C_C = 42 mol at t = 100. Q̃ = I on all of them.",
-            "Kalman covariances diag(0.1, 0.1, 0.1, 0.01, 0.01): state block (0.1 × 3) and input "
-            "block (0.01 × 2) of the augmented model; measurement diag(0.001, 0.001). "
-            "Observer: the ILO (4.31)-(4.33) with L = Cᵀ(CCᵀ)⁻¹ of (4.79) as printed "
-            "(‖I − GᵉL‖₂ = 0.0088, ilo_lifted_norm); observer='kalman' gives the same yields "
-            "to 0.01 mol (38.00 / 38.15 / 38.16 at iterations 1 / 3 / 50).",
-            "The plant has no noise; the feed is closed on every interval that starts before 31 min.",
-            "(4.79) as printed is used as the incremental model (its core Ā, B̄, C̄ augmented by "
-            "jl.ILMPC reproduces it exactly).",
-        ),
-    )
-    def run(out_dir, **cfg):
-        plant = SemiBatchReactor(u_offset=U_S, y_offset=(T_S, 0.0))
-        model = thesis_model() if cfg["model"] == "thesis" else linearised_model(augmented=False)
-        if cfg["model"] not in ("thesis", "linearised"):
-            raise ValueError("model must be 'thesis' or 'linearised'")
-        kw = dict(p0=cfg["p0"], m0=cfg["m0"], R=cfg["R"], P=cfg["P"], E=cfg["E"],
-                  observer=cfg["observer"], qp_max_iter=cfg["qp_max_iter"])
-        key = jax.random.key(cfg["seed"])
-        K = cfg["n_batches"]
-        ctrl = design(model, **kw)
-        rec = jl.simulate(plant, ctrl, K, key)
-        res = {"constrained": _summ(rec)}
-        if cfg["observer"] == "ilo":
-            res["ilo_lifted_norm"] = ilo_lifted_norm(ctrl)
-        res["constrained"]["T_max_overall"] = max(res["constrained"]["T_max"])
-        res["terminal_yield"] = res["constrained"]["terminal_yield"]
-        res["error_max"] = res["constrained"]["error_max"]
-        res["upper_bound_yield"], _ = best_constant_feed_yield()
-        cmp = compare_models(linearised_model(), thesis_model(augmented=True), n=10)
-        res["linearisation"] = cmp
-        t = np.arange(101)
-        Y, U = np.asarray(rec.y), np.asarray(rec.u)
-        show = sorted({1, min(3, K), K})
-        fig_T = plotting.batch_lines(t, Y[:, :, 0] + T_S, show, ylabel="T (K)", bounds=(None, 311.15),
-                                     points=([p for p, _ in reactor_points()[0]],
-                                             [v + T_S for _, v in reactor_points()[0]]),
-                                     title="Fig. 4.12: reactor temperature")
-        plotting.save(fig_T, out_dir / "fig4_12_temperature")
-        plotting.save(plotting.batch_lines(t, Y[:, :, 1], show, ylabel="V·C_C (mol)",
-                                           points=([100], [42.0]), title="Fig. 4.12: yield"),
-                      out_dir / "fig4_12_yield")
-        plotting.save(plotting.batch_lines(t[:-1], U[:, :, 0] + U_S[0], show, ylabel="Q_feed (L/min)",
-                                           step=True, title="Fig. 4.12: feed"), out_dir / "fig4_12_feed")
-        plotting.save(plotting.batch_lines(t[:-1], U[:, :, 1] + U_S[1], show, ylabel="T_j (K)",
-                                           step=True, title="Fig. 4.12: jacket temperature"),
-                      out_dir / "fig4_12_jacket")
-        plotting.save(plotting.error_norms({"max |e| at points": np.array(res["error_max"])},
-                                           ylabel="max |e_k| at points", title="Fig. 4.13"),
-                      out_dir / "fig4_13_convergence")
-        Ku = cfg["n_batches_unconstrained"]
-        if Ku:
-            rec_u = jl.simulate(plant, design(model, y_constraint=False, **kw), Ku, key)
-            res["unconstrained"] = _summ(rec_u)
-            fig, ax = plt.subplots(figsize=(6.4, 3.6))
-            ax.plot(t, Y[min(Ku, K) - 1, :, 0] + T_S, label=f"T ≤ 311.15 K, iteration {min(Ku, K)}")
-            ax.plot(t, np.asarray(rec_u.y)[-1, :, 0] + T_S, "--", label=f"no output bound, iteration {Ku}")
-            ax.axhline(311.15, color="r", ls=":")
-            ax.set_xlabel("time (min)")
-            ax.set_ylabel("T (K)")
-            ax.set_title("Fig. 4.11: with and without the output constraint")
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=8)
-            fig.tight_layout()
-            plotting.save(fig, out_dir / "fig4_11_output_constraint")
-        return res
-
-    return run
+def run(**cfg):
+    """PTP ILMPC of the reactor (4.78)-(4.80): yields, temperatures, the linearisation."""
+    plant = SemiBatchReactor(u_offset=U_S, y_offset=(T_S, 0.0))
+    model = thesis_model() if cfg["model"] == "thesis" else linearised_model(augmented=False)
+    if cfg["model"] not in ("thesis", "linearised"):
+        raise ValueError("model must be 'thesis' or 'linearised'")
+    kw = dict(p0=cfg["p0"], m0=cfg["m0"], R=cfg["R"], P=cfg["P"], E=cfg["E"],
+              observer=cfg["observer"], qp_max_iter=cfg["qp_max_iter"])
+    key = jax.random.key(cfg["seed"])
+    K = cfg["n_batches"]
+    ctrl = design(model, **kw)
+    rec = jl.simulate(plant, ctrl, K, key)
+    res = {"constrained": _summ(rec)}
+    if cfg["observer"] == "ilo":
+        res["ilo_lifted_norm"] = ilo_lifted_norm(ctrl)
+    res["constrained"]["T_max_overall"] = max(res["constrained"]["T_max"])
+    res["terminal_yield"] = res["constrained"]["terminal_yield"]
+    res["error_max"] = res["constrained"]["error_max"]
+    res["upper_bound_yield"], _ = best_constant_feed_yield()
+    cmp = compare_models(linearised_model(), thesis_model(augmented=True), n=10)
+    res["linearisation"] = cmp
+    res["_records"] = {"constrained": rec}
+    Ku = cfg["n_batches_unconstrained"]
+    if Ku:
+        rec_u = jl.simulate(plant, design(model, y_constraint=False, **kw), Ku, key)
+        res["unconstrained"] = _summ(rec_u)
+        res["_records"]["unconstrained"] = rec_u
+    return res
 
 
-run = _register()
+def figures(res, cfg) -> dict:
+    """Figs 4.11-4.13: temperature, yield and inputs per iteration, convergence, and the
+    run without the output bound."""
+    K, Ku = cfg["n_batches"], cfg["n_batches_unconstrained"]
+    t = np.arange(101)
+    recs = res["_records"]
+    Y, U = np.asarray(recs["constrained"].y), np.asarray(recs["constrained"].u)
+    show = _figures.batches_within((1, min(3, K), K), K)
+    T_pts = reactor_points()[0]
+    figs = {}
+    figs["fig4_12_temperature"], figs["fig4_12_feed"] = _figures.output_input_figures(
+        t, Y[:, :, 0] + T_S, U[:, :, 0] + U_S[0], show, ylabel="T (K)", ulabel="Q_feed (L/min)",
+        y_bounds=(None, 311.15), points=([p for p, _ in T_pts], [v + T_S for _, v in T_pts]),
+        title="Fig. 4.12: reactor temperature and feed")
+    figs["fig4_12_yield"], figs["fig4_12_jacket"] = _figures.output_input_figures(
+        t, Y[:, :, 1], U[:, :, 1] + U_S[1], show, ylabel="V·C_C (mol)", ulabel="T_j (K)",
+        points=([100], [42.0]), title="Fig. 4.12: yield and jacket temperature")
+    figs["fig4_13_convergence"] = _figures.convergence(
+        {"max |e| at points": np.array(res["error_max"])}, ylabel="max |e_k| at points",
+        title="Fig. 4.13")
+    if "unconstrained" in recs:
+        k = min(Ku, K)
+        figs["fig4_11_output_constraint"] = _figures.final_batches(
+            t, {f"T ≤ 311.15 K, iteration {k}": Y[k - 1, :, 0] + T_S,
+                f"no output bound, iteration {Ku}": np.asarray(recs["unconstrained"].y)[-1, :, 0]
+                + T_S}, bound=311.15, ylabel="T (K)", xlabel="time (min)",
+            title="Fig. 4.11: with and without the output constraint")
+    return figs
+
+
+EXPERIMENT = register(
+    "ch4-example4",
+    description="PTP ILMPC of the nonlinear semi-batch reactor (4.78)-(4.80); figures 4.11-4.13; "
+                "thesis model (4.79) or our linearisation",
+    params=dict(n_batches=50, n_batches_unconstrained=5, model="thesis", observer="ilo",
+                p0=100, m0=40, R=0.01, P=0.02, E=1e5, qp_max_iter=4000, seed=0),
+    quick=dict(n_batches=3, n_batches_unconstrained=0, qp_max_iter=300),
+    help=dict(model="'thesis' (4.79) or 'linearised' (ours: jacfwd, ZOH, minreal, incremental)",
+              n_batches_unconstrained="iterations without T ≤ 311.15 K (Fig. 4.11; 0 skips)"),
+    thesis=(
+        ThesisValue("terminal yield, iteration 1 (mol)", "38.366", "constrained.terminal_yield.0",
+                    "ours ≈ 38.00 (model (4.79), ILO; the Kalman loop the same)"),
+        ThesisValue("terminal yield, iteration 3 (mol)", "41.107", "constrained.terminal_yield.2",
+                    "ours ≈ 38.15: Q_feed already at its 1.5 L/min bound"),
+        ThesisValue("terminal yield, iteration 50 (mol)", "42.000", "constrained.terminal_yield.49",
+                    "unreachable in (4.78) as printed: an open-loop L-BFGS-B optimisation of "
+                    "the input within (4.80) gives at most 38.30 mol with T free (two starts) "
+                    "and 38.01 mol with T on the points (max_open_loop_yield, "
+                    "tests/test_experiments_ch4.py)"),
+        ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall",
+                    "ours ≈ 308.4 K: heating does not raise the yield of our reactor, so the "
+                    "controller never approaches the bound"),
+        ThesisValue("eigenvalues of the core of (4.79)", "0.846, 0.973, 1.000",
+                    "linearisation.eig_linearised", "ours at the printed x_s: 0.936 = "
+                    "e^{−(k1 C_A + k2 C_C)} (C_B, 298.15 K), 0.963 = e^{−UA/(ρCp V)} (V = 100 L), "
+                    "1 (V). Not a sampling-time change (rate ratio 6.0 vs 1.8). The T ← T_j "
+                    "column agrees (step response within 1 % over 10 min), the feed column "
+                    "not (10-40 %). Eigenvalues alone fit T ≈ 305 K, V ≈ 136 L, but there the "
+                    "T ← T_j column breaks (0.24 vs 0.32 K/K at 10 min): the thesis's "
+                    "linearisation point is not identifiable from the text"),
+    ),
+    assumptions=(
+        "Deviation variables: the controller's u is [Q_feed, T_j] − u_s, u_s = [0, 298.15], and "
+        "its y is [T − 298.15, V·C_C]; so batch 0 (u ≡ 0) is Q = 0, T_j = 298.15 K and u(−1) = u_s "
+        "for the δu bounds (4.80).",
+        "Reference points: T = 308.15 K at every minute t = 30..80 and 303.15 K at t = 100; "
+        "V·C_C = 42 mol at t = 100. Q̃ = I on all of them.",
+        "Kalman covariances diag(0.1, 0.1, 0.1, 0.01, 0.01): state block (0.1 × 3) and input "
+        "block (0.01 × 2) of the augmented model; measurement diag(0.001, 0.001). "
+        "Observer: the ILO (4.31)-(4.33) with L = Cᵀ(CCᵀ)⁻¹ of (4.79) as printed "
+        "(‖I − GᵉL‖₂ = 0.0088, ilo_lifted_norm); observer='kalman' gives the same yields "
+        "to 0.01 mol (38.00 / 38.15 / 38.16 at iterations 1 / 3 / 50).",
+        "The plant has no noise; the feed is closed on every interval that starts before 31 min.",
+        "(4.79) as printed is used as the incremental model (its core Ā, B̄, C̄ augmented by "
+        "jl.ILMPC reproduces it exactly).",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -13,7 +13,6 @@ lower bound of ‖e_k‖.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -21,11 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import jilmpc as jl
-from jilmpc import analysis, plotting
+from jilmpc import analysis
 from jilmpc.estimation.batch_kalman import bkf_gains
 from jilmpc.identification.ili import ili_init, ili_markov, ili_update
 from jilmpc.lifted import block_toeplitz
 
+from . import _figures
 from .registry import ThesisValue, register
 
 A1 = np.array([[0.5145, -0.0460], [0.7359, 0.9745]])
@@ -140,33 +140,21 @@ def summarise(out, floor, *, tail: int, skip: int = 0) -> dict:
     return res
 
 
-def tracking_figure(t, Y, R, batches, title):
-    """Measured outputs of the given 1-based batches over their own references."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(batches), 1, figsize=(6.4, 1.6 * len(batches)), sharex=True)
-    for ax, k in zip(np.atleast_1d(axes), batches, strict=True):
-        ax.plot(t, R[k - 1], "k--", lw=1.0, label="reference")
-        ax.plot(t, Y[k - 1], lw=0.8, label=f"batch {k}")
-        ax.legend(fontsize=7, loc="upper right")
-        ax.grid(True, alpha=0.3)
-    np.atleast_1d(axes)[0].set_title(title, fontsize=9)
-    np.atleast_1d(axes)[-1].set_xlabel("time")
-    fig.tight_layout()
-    return fig
+def tracking_figures(t, y0, R, numbers, example: str) -> dict:
+    """Realisation 0's measured outputs of batches 2-6 over their references, one figure per
+    approach: y0 {approach: (K, N)}, R (K, N), numbers ((approach, "5_4"), ...)."""
+    return {f"fig{num}_{ap}": _figures.tracking_stack(
+        t, y0[ap], R, [2, 3, 4, 5, 6],
+        title=f"Fig. {num.replace('_', '.')}: {LABELS[ap]} ({example}, realisation 0)")
+        for ap, num in numbers}
 
 
-def norms_figure(summary, floor, title, *, extra=None):
-    series = {LABELS[ap]: np.asarray(summary[ap]["mean_error_norm"]) for ap in APPROACHES if ap in summary}
-    if extra:
-        series.update(extra)
-    fig = plotting.error_norms(series, hline=(floor, f"noise floor (5.60) = {floor:.2f}"), title=title)
-    ax = fig.axes[0]
-    for ap in APPROACHES:
-        if ap in summary:
-            k = np.arange(1, len(summary[ap]["q10_error_norm"]) + 1)
-            ax.fill_between(k, summary[ap]["q10_error_norm"], summary[ap]["q90_error_norm"], alpha=0.15)
-    return fig
+def norms_figure(summary, floor, title):
+    """Mean ‖e_k‖ per approach with its 10-90 % band over realisations and the noise floor."""
+    return _figures.mean_bands(
+        {LABELS[ap]: (summary[ap]["mean_error_norm"], summary[ap]["q10_error_norm"],
+                      summary[ap]["q90_error_norm"]) for ap in APPROACHES if ap in summary},
+        hline=(floor, f"noise floor (5.60) = {floor:.2f}"), title=title)
 
 
 def monte_carlo_thesis_values(fig: str) -> tuple:
@@ -189,59 +177,9 @@ def monte_carlo_thesis_values(fig: str) -> tuple:
     )
 
 
-@register(
-    "ch5-example1",
-    description="Ch. 5 Example 1: deterministic, batch-domain and time-domain Kalman ILC for random "
-                "batch-varying references (5.58)-(5.59), Monte-Carlo over noise, Figs. 5.4-5.8",
-    params={"N": 500, "n_batches": 30, "n_real": 32, "seed": 0, "p_ili": 100, "p_obs": 20,
-            "era_order": 2, "ident": "deterministic", "qilc_R": [0.0, 0.1, 1.0, 10.0],
-            "qilc_real": 4, "qilc_batches": 12, "tail": 5, "measured_check": True},
-    quick={"N": 200, "n_batches": 12, "n_real": 32, "qilc_real": 4, "qilc_batches": 8, "tail": 4,
-           "measured_check": False},
-    help={"N": "samples per batch (thesis 500)", "n_batches": "batches K",
-          "n_real": "noise realisations (vmap)", "p_ili": "Markov parameters identified by (5.21)",
-          "p_obs": "observer Markov parameters of OKID (5.46)", "era_order": "ERA model order",
-          "ident": "output fed to identification: deterministic | true | measured",
-          "qilc_R": "Q-ILC input weights R (Fig. 5.8; 0 = the law (5.26))",
-          "qilc_real": "realisations for Fig. 5.8", "qilc_batches": "batches for Fig. 5.8",
-          "tail": "final error = mean over the last `tail` batches",
-          "measured_check": "also run (5.21)+(5.26) with identification on measured outputs"},
-    thesis=(
-        ThesisValue("noise floor ‖y‖ of (5.60)", "27.49", "noise_floor",
-                    "(5.60) as printed; the thesis and the full run use N = 500, --quick a shorter N"),
-        *monte_carlo_thesis_values("Fig. 5.7"),
-    ),
-    assumptions=(
-        "Identification data: the thesis's Fig. 5.4 (good tracking from batch 2 after a unit-step "
-        "batch 1) is impossible with the stated noise if (5.21) sees measured outputs: one unit-step "
-        "batch determines each Markov parameter with std ≈ √3 ≈ 1.7 (CB = 0.038). We feed the "
-        "identification ((5.21) and OKID for (A, B, C)) the noise-free response G_p u_k (the y_k = "
-        "G_{k-1}u_k of (5.34)); 'ident' switches to 'true'/'measured'. ident_measured_check runs "
-        "all three laws on measured outputs, with U_k^† as printed (each batch identifies "
-        "from itself alone: diverges) and with the identification accumulated over batches "
-        "(jl.RLS(3000): identification.ili.rls_update, ridge prior 3000): converges after a large transient in batches 2-4. "
-        "Approach 2's Kalman gain comes from OKID on the measured outputs.",
-        "(5.21) identifies p_ili = 100 Markov parameters (U_k's first 100 block rows; CA^100B/CB ≈ 4e-6).",
-        "Batch KF: P⁻ → ∞ before batch 1, so Ê_1 = Ẽ_1 and P_1 = R; Q = 0.01 I, R = 1.5 I as printed. "
-        "Its covariance recursion uses G_1 (identified from the noise-free step response, the same "
-        "in every realisation; later G_k differ by < 1e-5), computed once and shared (bkf_gains).",
-        "U_k^† of (5.21) via the Cholesky factor of U_kU_kᵀ (U_k has full row rank; equal to the "
-        "SVD pseudo-inverse, faster); OKID on measured data likewise, on noise-free data via the "
-        "Gram eigendecomposition with truncation (Ū_k is rank deficient there).",
-        "ERA order 2 from 20 recovered Markov parameters; OKID with p = 20 observer parameters; if the "
-        "identified filter A − KCA is unstable its gain is set to 0 (model output).",
-        "The error norm is ‖r_k − ỹ_k‖ on measured outputs t = 1..N (what (5.60) bounds); references "
-        "are one fixed random sequence (seed), noise varies over realisations.",
-        "(5.60) as printed gives 27.41 for N = 500 (27.44 with t = 0..500); the thesis prints 27.49. "
-        "No reading of (5.60) found gives 27.49: a stationary x(0) gives 27.414, the exact ZOH "
-        "matrices (C = 0.09375) 27.414, w as continuous noise (Van Loan) 27.414; the references "
-        "(d_i) do not enter. State noise adds only 0.003 to the per-sample variance 1.5; 27.49 "
-        "would need Q ≈ 0.0375 instead of 0.01. The norm of one sampled noise vector has std "
-        "≈ 0.87 around 27.41, so a value computed from a simulated realisation would fit.",
-    ),
-)
-def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, qilc_R,
-        qilc_real, qilc_batches, tail, measured_check) -> dict:
+def run(*, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, qilc_R, qilc_real,
+        qilc_batches, tail, measured_check) -> dict:
+    """The three laws over n_real noise realisations, the noise floor (5.60), Fig. 5.8's Q-ILC."""
     plant = jl.stochastic_plant(A1, B1, C1, GAMMA1, 0.01, 1.5, N)
     key = jax.random.key(seed)
     kr, kn, kq, km = jax.random.split(key, 4)
@@ -295,21 +233,77 @@ def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, i
                 }
             res["ident_measured_check"][gain] = entry
 
-    # figures
-    t = np.arange(1, N + 1)
-    R = np.asarray(refs)
-    figs = []
-    for ap, num in (("deterministic", "5_4"), ("batch", "5_5"), ("time", "5_6")):
-        fig = tracking_figure(t, out[ap]["y"][0], R, [2, 3, 4, 5, 6],
-                              f"Fig. {num.replace('_', '.')}: {LABELS[ap]} (Example 1, realisation 0)")
-        figs += plotting.save(fig, out_dir / f"fig{num}_{ap}")
-    figs += plotting.save(norms_figure(res, floor, f"Fig. 5.7: mean ‖e_k‖ over {n_real} realisations "
-                                       "(10-90 % bands)"), out_dir / "fig5_7_error_norms")
-    fig = plotting.error_norms({f"R = {r}": np.asarray(v) for r, v in qres.items()},
-                               hline=(floor, "noise floor"),
-                               title="Fig. 5.8: approach 2 with Q-ILC (5.28), Q = I")
-    figs += plotting.save(fig, out_dir / "fig5_8_qilc")
-    res["figures"] = figs
     # per-batch error norms of realisation 0 (for the report)
     res["error_norms_realisation0"] = {ap: out[ap]["error_norm"][0].tolist() for ap in out}
+    res["_y0"] = {ap: out[ap]["y"][0] for ap in out}
+    res["_references"] = np.asarray(refs)
     return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 5.4-5.8: tracking per approach, mean error norms, approach 2 with Q-ILC gains."""
+    floor = res["noise_floor"]
+    figs = tracking_figures(np.arange(1, cfg["N"] + 1), res["_y0"], res["_references"],
+                            (("deterministic", "5_4"), ("batch", "5_5"), ("time", "5_6")),
+                            "Example 1")
+    figs["fig5_7_error_norms"] = norms_figure(
+        res, floor, f"Fig. 5.7: mean ‖e_k‖ over {cfg['n_real']} realisations (10-90 % bands)")
+    figs["fig5_8_qilc"] = _figures.convergence(
+        {f"R = {r}": np.asarray(v) for r, v in res["qilc"].items()},
+        hline=(floor, "noise floor"), title="Fig. 5.8: approach 2 with Q-ILC (5.28), Q = I")
+    return figs
+
+
+EXPERIMENT = register(
+    "ch5-example1",
+    description="Ch. 5 Example 1: deterministic, batch-domain and time-domain Kalman ILC for random "
+                "batch-varying references (5.58)-(5.59), Monte-Carlo over noise, Figs. 5.4-5.8",
+    params={"N": 500, "n_batches": 30, "n_real": 32, "seed": 0, "p_ili": 100, "p_obs": 20,
+            "era_order": 2, "ident": "deterministic", "qilc_R": [0.0, 0.1, 1.0, 10.0],
+            "qilc_real": 4, "qilc_batches": 12, "tail": 5, "measured_check": True},
+    quick={"N": 200, "n_batches": 12, "n_real": 32, "qilc_real": 4, "qilc_batches": 8, "tail": 4,
+           "measured_check": False},
+    help={"N": "samples per batch (thesis 500)", "n_batches": "batches K",
+          "n_real": "noise realisations (vmap)", "p_ili": "Markov parameters identified by (5.21)",
+          "p_obs": "observer Markov parameters of OKID (5.46)", "era_order": "ERA model order",
+          "ident": "output fed to identification: deterministic | true | measured",
+          "qilc_R": "Q-ILC input weights R (Fig. 5.8; 0 = the law (5.26))",
+          "qilc_real": "realisations for Fig. 5.8", "qilc_batches": "batches for Fig. 5.8",
+          "tail": "final error = mean over the last `tail` batches",
+          "measured_check": "also run (5.21)+(5.26) with identification on measured outputs"},
+    thesis=(
+        ThesisValue("noise floor ‖y‖ of (5.60)", "27.49", "noise_floor",
+                    "(5.60) as printed; the thesis and the full run use N = 500, --quick a shorter N"),
+        *monte_carlo_thesis_values("Fig. 5.7"),
+    ),
+    assumptions=(
+        "Identification data: the thesis's Fig. 5.4 (good tracking from batch 2 after a unit-step "
+        "batch 1) is impossible with the stated noise if (5.21) sees measured outputs: one unit-step "
+        "batch determines each Markov parameter with std ≈ √3 ≈ 1.7 (CB = 0.038). We feed the "
+        "identification ((5.21) and OKID for (A, B, C)) the noise-free response G_p u_k (the y_k = "
+        "G_{k-1}u_k of (5.34)); 'ident' switches to 'true'/'measured'. ident_measured_check runs "
+        "all three laws on measured outputs, with U_k^† as printed (each batch identifies "
+        "from itself alone: diverges) and with the identification accumulated over batches "
+        "(jl.RLS(3000): identification.ili.rls_update, ridge prior 3000): converges after a large transient in batches 2-4. "
+        "Approach 2's Kalman gain comes from OKID on the measured outputs.",
+        "(5.21) identifies p_ili = 100 Markov parameters (U_k's first 100 block rows; CA^100B/CB ≈ 4e-6).",
+        "Batch KF: P⁻ → ∞ before batch 1, so Ê_1 = Ẽ_1 and P_1 = R; Q = 0.01 I, R = 1.5 I as printed. "
+        "Its covariance recursion uses G_1 (identified from the noise-free step response, the same "
+        "in every realisation; later G_k differ by < 1e-5), computed once and shared (bkf_gains).",
+        "U_k^† of (5.21) via the Cholesky factor of U_kU_kᵀ (U_k has full row rank; equal to the "
+        "SVD pseudo-inverse, faster); OKID on measured data likewise, on noise-free data via the "
+        "Gram eigendecomposition with truncation (Ū_k is rank deficient there).",
+        "ERA order 2 from 20 recovered Markov parameters; OKID with p = 20 observer parameters; if the "
+        "identified filter A − KCA is unstable its gain is set to 0 (model output).",
+        "The error norm is ‖r_k − ỹ_k‖ on measured outputs t = 1..N (what (5.60) bounds); references "
+        "are one fixed random sequence (seed), noise varies over realisations.",
+        "(5.60) as printed gives 27.41 for N = 500 (27.44 with t = 0..500); the thesis prints 27.49. "
+        "No reading of (5.60) found gives 27.49: a stationary x(0) gives 27.414, the exact ZOH "
+        "matrices (C = 0.09375) 27.414, w as continuous noise (Van Loan) 27.414; the references "
+        "(d_i) do not enter. State noise adds only 0.003 to the per-sample variance 1.5; 27.49 "
+        "would need Q ≈ 0.0375 instead of 0.01. The norm of one sampled noise vector has std "
+        "≈ 0.87 around 27.41, so a value computed from a simulated realisation would fit.",
+    ),
+    run=run,
+    figures=figures,
+)

@@ -13,25 +13,22 @@ that is not reported).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jilmpc as jl
-from jilmpc import analysis, plotting
+from jilmpc import analysis
 from jilmpc.systems import c2d, van_loan
 
 from .ch5_example1 import (
-    LABELS,
     controllers,
     monte_carlo_thesis_values,
     norms_figure,
     run_monte_carlo,
     shared_gains,
     summarise,
-    tracking_figure,
+    tracking_figures,
 )
 from .registry import ThesisValue, register
 
@@ -66,7 +63,47 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
     return amplitude * (_ramp(t, heat[0] * T, heat[1] * T) - _ramp(t, cool[0] * T, cool[1] * T))
 
 
-@register(
+def run(*, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, amplitude, tail) -> dict:
+    """The three laws on the reactor (5.61)-(5.62) over the reference cycle; noise floor."""
+    Ac, Bc, Cc = reactor_continuous()
+    sysd = c2d(Ac, Bc, Cc, DT)
+    A, B, C = (np.asarray(M) for M in (sysd.A, sysd.B, sysd.C))
+    Qd = np.asarray(van_loan(Ac, QC, DT))
+    plant = jl.stochastic_plant(A, B, C, np.eye(2), Qd, RV, N, dt=DT)
+    types = {k: reference_type(k, N, amplitude) for k in ("normal", "shutdown", "startup")}
+    kinds = ["normal"] + [CYCLE[k % len(CYCLE)] for k in range(n_batches + 1)]   # r_0..r_{K+1}
+    refs = jnp.asarray(np.stack([types[k] for k in kinds]))
+    floor = float(analysis.noise_floor(A, C, np.eye(2), Qd, RV, N))
+    kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=float(np.mean(np.diag(Qd))), R_bkf=RV,
+              ident=ident, ili_method="chol", okid_method="chol")
+    Ks = shared_gains(plant, jnp.ones(N), p_ili, kw["Q_bkf"], RV, n_batches + 1, "chol")
+    out, timing = run_monte_carlo(plant, controllers(refs, jnp.ones(N), bkf_shared=Ks, **kw),
+                                  n_batches + 1, jax.random.key(seed), n_real)
+    res = summarise(out, floor, tail=tail, skip=1)
+    res["noise_floor"] = floor
+    res["sqrt2_floor"] = float(np.sqrt(2) * floor)
+    res["Qd"] = Qd.tolist()
+    res["timing_s"] = timing
+    res["n_real"] = n_real
+    res["reference_types"] = kinds[1:-1]
+
+    res["error_norms_realisation0"] = {ap: out[ap]["error_norm"][0, 1:].tolist() for ap in out}
+    res["_y0"] = {ap: out[ap]["y"][0][1:] for ap in out}   # batch 0 (the unit step) not shown
+    res["_references"] = np.asarray(refs)[1:]
+    return res
+
+
+def figures(res, cfg) -> dict:
+    """Figs 5.9-5.12: tracking per approach over the three reference types, mean error norms."""
+    figs = tracking_figures(DT * np.arange(1, cfg["N"] + 1), res["_y0"], res["_references"],
+                            (("deterministic", "5_9"), ("batch", "5_10"), ("time", "5_11")),
+                            "Example 2")
+    figs["fig5_12_error_norms"] = norms_figure(
+        res, res["noise_floor"], f"Fig. 5.12: mean ‖e_k‖ over {cfg['n_real']} realisations")
+    return figs
+
+
+EXPERIMENT = register(
     "ch5-example2",
     description="Ch. 5 Example 2: linearised batch reactor (5.61)-(5.62) with normal / faster "
                 "shut-down / faster start-up references; three approaches; Figs. 5.9-5.12",
@@ -102,39 +139,6 @@ def reference_type(kind: str, N: int, amplitude: float) -> np.ndarray:
         "Batch 0 (unit step, not reported) gives the step response the thesis assumes known; its "
         "reference slot is the normal profile.",
     ),
+    run=run,
+    figures=figures,
 )
-def run(out_dir: Path, *, N, n_batches, n_real, seed, p_ili, p_obs, era_order, ident, amplitude, tail) -> dict:
-    Ac, Bc, Cc = reactor_continuous()
-    sysd = c2d(Ac, Bc, Cc, DT)
-    A, B, C = (np.asarray(M) for M in (sysd.A, sysd.B, sysd.C))
-    Qd = np.asarray(van_loan(Ac, QC, DT))
-    plant = jl.stochastic_plant(A, B, C, np.eye(2), Qd, RV, N, dt=DT)
-    types = {k: reference_type(k, N, amplitude) for k in ("normal", "shutdown", "startup")}
-    kinds = ["normal"] + [CYCLE[k % len(CYCLE)] for k in range(n_batches + 1)]   # r_0..r_{K+1}
-    refs = jnp.asarray(np.stack([types[k] for k in kinds]))
-    floor = float(analysis.noise_floor(A, C, np.eye(2), Qd, RV, N))
-    kw = dict(p=p_ili, p_obs=p_obs, era_order=era_order, Q_bkf=float(np.mean(np.diag(Qd))), R_bkf=RV,
-              ident=ident, ili_method="chol", okid_method="chol")
-    Ks = shared_gains(plant, jnp.ones(N), p_ili, kw["Q_bkf"], RV, n_batches + 1, "chol")
-    out, timing = run_monte_carlo(plant, controllers(refs, jnp.ones(N), bkf_shared=Ks, **kw),
-                                  n_batches + 1, jax.random.key(seed), n_real)
-    res = summarise(out, floor, tail=tail, skip=1)
-    res["noise_floor"] = floor
-    res["sqrt2_floor"] = float(np.sqrt(2) * floor)
-    res["Qd"] = Qd.tolist()
-    res["timing_s"] = timing
-    res["n_real"] = n_real
-    res["reference_types"] = kinds[1:-1]
-
-    t = DT * np.arange(1, N + 1)
-    R = np.asarray(refs)[1:]
-    figs = []
-    for ap, num in (("deterministic", "5_9"), ("batch", "5_10"), ("time", "5_11")):
-        fig = tracking_figure(t, out[ap]["y"][0][1:], R, [2, 3, 4, 5, 6],
-                              f"Fig. {num.replace('_', '.')}: {LABELS[ap]} (Example 2, realisation 0)")
-        figs += plotting.save(fig, out_dir / f"fig{num}_{ap}")
-    figs += plotting.save(norms_figure(res, floor, f"Fig. 5.12: mean ‖e_k‖ over {n_real} realisations"),
-                          out_dir / "fig5_12_error_norms")
-    res["figures"] = figs
-    res["error_norms_realisation0"] = {ap: out[ap]["error_norm"][0, 1:].tolist() for ap in out}
-    return res

@@ -62,7 +62,6 @@ class Experiment:
     help: Mapping[str, str]
     thesis: tuple[ThesisValue, ...]
     assumptions: tuple[str, ...]
-    legacy: bool = False  # run(out_dir, **cfg) writing its own figures (being converted)
 
 
 REGISTRY: dict[str, Experiment] = {}
@@ -73,7 +72,7 @@ def register(
     *,
     description: str,
     params: Mapping[str, Any],
-    run: Callable[..., dict] | None = None,
+    run: Callable[..., dict],
     figures: Callable[[Mapping[str, Any], Mapping[str, Any]], dict] | None = None,
     quick: Mapping[str, Any] | None = None,
     help: Mapping[str, str] | None = None,
@@ -86,34 +85,22 @@ def register(
 
         EXPERIMENT = register("ch9-demo", description="...", params={"n_batches": 10},
                               quick={"n_batches": 3}, run=run, figures=figures)
-
-    Without ``run`` it returns a decorator for the old ``run(out_dir, **cfg)`` style
-    (kept only while the experiments are converted).
     """
     if name in REGISTRY:
         raise ValueError(f"experiment {name!r} registered twice")
+    if not callable(run) or (figures is not None and not callable(figures)):
+        raise TypeError(f"{name}: run (and figures, when given) must be functions")
     unknown = set(quick or {}) - set(params)
     if unknown:
         raise ValueError(f"{name}: quick overrides {sorted(unknown)} are not parameters")
-    reserved = {"figures", "svg"} & set(params) if run is not None else set()
+    reserved = {"figures", "svg"} & set(params)
     if reserved:
         raise ValueError(f"{name}: {sorted(reserved)} are run_experiment's switches, not "
                          "parameters; drop them from params")
-
-    def make(fn: Callable[..., dict], legacy: bool) -> Experiment:
-        exp = Experiment(name, description, fn, figures, dict(params), dict(quick or {}),
-                         dict(help or {}), tuple(thesis), tuple(assumptions), legacy)
-        REGISTRY[name] = exp
-        return exp
-
-    if run is not None:
-        return make(run, legacy=False)
-
-    def deco(fn: Callable[..., dict]) -> Callable[..., dict]:
-        make(fn, legacy=True)
-        return fn
-
-    return deco
+    exp = Experiment(name, description, run, figures, dict(params), dict(quick or {}),
+                     dict(help or {}), tuple(thesis), tuple(assumptions))
+    REGISTRY[name] = exp
+    return exp
 
 
 def coerce(name: str, key: str, raw: str, default: Any) -> Any:
@@ -242,21 +229,12 @@ def run_experiment(
     out_dir = Path(out_root) / name
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if exp.legacy:
-        if "figures" in exp.params and (figures is not None or svg):
-            cfg["figures"] = draw
-        if "svg" in exp.params:
-            cfg["svg"] = svg
-        results = exp.run(out_dir, **cfg)
-    else:
-        results = exp.run(**cfg)
+    results = exp.run(**cfg)
     elapsed = time.perf_counter() - t0
     files: list[str] = []
     t0 = time.perf_counter()
     if draw and exp.figures is not None:
         files = save_figures(exp.figures(results, cfg), out_dir, svg=svg)
-    elif exp.legacy:
-        files = sorted(p.name for p in out_dir.glob("*.png"))
     summary = {
         "schema_version": SCHEMA_VERSION,
         "experiment": name,

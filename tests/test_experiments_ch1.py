@@ -4,11 +4,11 @@ import json
 
 import numpy as np
 
-from experiments import REGISTRY, run_experiment
+from jilmpc_experiments import REGISTRY, run_experiment
 
 
 def test_example_1_1_quick(tmp_path):
-    summary = run_experiment("ch1-example-1-1", tmp_path, quick=True, overrides={"figures": True})
+    summary = run_experiment("ch1-example-1-1", tmp_path, quick=True, figures=True)
     res = summary["results"]
     # (1.24), printed to 4 decimals in the thesis
     assert res["norms_printed"] == {"model1": "0.5745", "model2": "0.9977", "model3": "2.7664"}
@@ -32,5 +32,5 @@ def test_example_1_1_quick(tmp_path):
     np.testing.assert_allclose(err["model1"][0], np.sqrt(50.0), rtol=1e-12)
     saved = json.loads((tmp_path / "ch1-example-1-1" / "summary.json").read_text())
     assert saved["results"]["norms_printed"]["model3"] == "2.7664"
-    assert len(res["figures"]) == 6
-    assert all((tmp_path / "ch1-example-1-1" / p.split("/")[-1]).exists() for p in res["figures"])
+    assert len(summary["figures"]) == 6
+    assert all((tmp_path / "ch1-example-1-1" / p.split("/")[-1]).exists() for p in summary["figures"])

@@ -3,12 +3,20 @@
 import numpy as np
 import pytest
 
-from experiments import run_experiment
+from jilmpc_experiments import run_experiment
+
+
+def run_with_figures(name, out, n_figures):
+    """The quick configuration with its figures: the results, after checking the files."""
+    s = run_experiment(name, out, quick=True, figures=True)
+    assert len(s["figures"]) == n_figures
+    assert all((out / name / f).is_file() for f in s["figures"])
+    return s["results"]
 
 
 @pytest.fixture(scope="module")
 def case1(tmp_path_factory):
-    return run_experiment("ch2-case1", tmp_path_factory.mktemp("c1"), quick=True)["results"]
+    return run_with_figures("ch2-case1", tmp_path_factory.mktemp("c1"), 7)
 
 
 def test_case1_learning_and_disturbance(case1):
@@ -37,7 +45,7 @@ def test_case1_constraints(case1):
 
 
 def test_case2_constraints_and_rejection(tmp_path):
-    res = run_experiment("ch2-case2", tmp_path, quick=True)["results"]
+    res = run_with_figures("ch2-case2", tmp_path, 3)
     assert np.max(res["u_abs_max"]) <= 15 + 1e-6
     assert np.max(res["du_abs_max"]) <= 5 + 1e-6
     assert res["qp_status_max"] == 0
@@ -49,7 +57,7 @@ def test_case2_constraints_and_rejection(tmp_path):
 
 
 def test_ch3_example(tmp_path):
-    res = run_experiment("ch3-example", tmp_path, quick=True)["results"]
+    res = run_with_figures("ch3-example", tmp_path, 6)
     en = np.asarray(res["disturbance_run"]["error_norm"])
     assert np.all(np.diff(en[:6]) < 0)
     assert en[7] < en[6]  # the batch-7 disturbance's effect decays in batch 8
@@ -65,7 +73,7 @@ def test_ch3_example(tmp_path):
 
 
 def test_case3_reactor(tmp_path):
-    res = run_experiment("ch2-case3", tmp_path, quick=True)["results"]
+    res = run_with_figures("ch2-case3", tmp_path, 4)
     en = np.asarray(res["error_norm"]["ilmpc"])
     assert np.all(np.diff(en[:7]) < 0)  # batches 1..7: learning
     assert en[7] > en[6]  # the repetitive disturbance appears in batch 8 ...

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from experiments import run_experiment
+from jilmpc_experiments import run_experiment
 
 RANGE = 8.0  # reference values span −3..5 in Examples 1-3
 
@@ -14,7 +14,7 @@ def out(tmp_path_factory):
 
 
 def test_example1(out):
-    s = run_experiment("ch4-example1", out, quick=True)
+    s = run_experiment("ch4-example1", out, quick=True, figures=True)
     r = s["results"]
     em = np.array(r["error_max"])
     assert len(em) == 16 and r["batch_before_disturbance"] == 13
@@ -82,7 +82,7 @@ def test_example4(out):
 def best_yield():
     """Open-loop optimum of V·C_C(100) over inputs within (4.80), T free (scipy L-BFGS-B
     through the diffrax reactor), and the constant-feed probe."""
-    from experiments.ch4_example4 import best_constant_feed_yield, max_open_loop_yield
+    from jilmpc_experiments.ch4_example4 import best_constant_feed_yield, max_open_loop_yield
 
     return max_open_loop_yield(maxiter=200), best_constant_feed_yield()[0]
 

@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import run_experiment
-from experiments.ch5_example1 import A1, C1, GAMMA1
-from experiments.ch5_example2 import DT, QC, RV, reactor_continuous
 from jilmpc import analysis
 from jilmpc.systems import c2d, van_loan
+from jilmpc_experiments import run_experiment
+from jilmpc_experiments.ch5_example1 import A1, C1, GAMMA1
+from jilmpc_experiments.ch5_example2 import DT, QC, RV, reactor_continuous
 
 
 def test_noise_floors_against_thesis():
@@ -52,7 +52,7 @@ def _check_claims(r, n_batches):
 
 @pytest.fixture(scope="module")
 def ex1(tmp_path_factory):
-    return run_experiment("ch5-example1", tmp_path_factory.mktemp("ch5"), quick=True)
+    return run_experiment("ch5-example1", tmp_path_factory.mktemp("ch5"), quick=True, figures=True)
 
 
 def test_example1_quick_claims(ex1):
@@ -60,17 +60,18 @@ def test_example1_quick_claims(ex1):
     assert r["n_real"] >= 32
     _check_claims(r, 12)
     assert r["qilc_final"]["10.0"] > r["qilc_final"]["0.0"]
-    assert len(r["figures"]) == 5
+    assert len(ex1["figures"]) == 5
 
 
 def test_example2_quick_claims(tmp_path):
     cmd = [sys.executable, "-c", "import sys; from jilmpc.cli import main; sys.exit(main(sys.argv[1:]))",
-           "run", "ch5-example2", "--quick", "--out", str(tmp_path)]
+           "run", "ch5-example2", "--quick", "--figures", "--out", str(tmp_path)]
     # ~45 s of CPU; it used to hang ~3 runs in 5 (batched LAPACK calls deadlocking XLA's pool)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=Path(__file__).parents[1])
     assert proc.returncode == 0, proc.stderr[-2000:]
-    r = json.loads((tmp_path / "ch5-example2" / "summary.json").read_text())["results"]
+    s = json.loads((tmp_path / "ch5-example2" / "summary.json").read_text())
+    r = s["results"]
     assert r["n_real"] >= 32
     assert abs(r["noise_floor"] - 7.57) < 0.01
     _check_claims(r, 7)
-    assert len(r["figures"]) == 4
+    assert len(s["figures"]) == 4
