@@ -14,13 +14,13 @@ import pytest
 import scipy.sparse as sp
 
 import jilmpc as jl
-from experiments._ch4_common import POINTS, siso
 from jilmpc.analysis import ptp_converged_error, ptp_converged_error_lifted
 from jilmpc.controllers import ptp_ilc
 from jilmpc.lifted import difference_matrix, extraction_matrix, lifted, parse_points
 from jilmpc.plants import open_loop
 from jilmpc.simulate import run_batch
 from jilmpc.systems import StateSpace, incremental, polymul, tf2ss
+from jilmpc_experiments._ch4_common import POINTS, siso
 
 
 def _random_pair(seed, n_x, n_u, n_y, mismatch=0.15):

@@ -96,7 +96,13 @@ def test_linearisation_against_thesis_model():
     eigenvalues do not (the thesis's printed model is not reproducible from its
     stated operating point: see experiments/ch4_example4.py), so that is only reported.
     """
-    from experiments.ch4_example4 import U_S, X_S, compare_models, linearised_model, thesis_model
+    from jilmpc_experiments.ch4_example4 import (
+        U_S,
+        X_S,
+        compare_models,
+        linearised_model,
+        thesis_model,
+    )
 
     lin = linearised_model()
     assert lin.n_x == 5 and lin.n_u == 2 and lin.n_y == 2
