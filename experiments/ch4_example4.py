@@ -228,10 +228,10 @@ def figures(res, cfg) -> dict:
     figs["fig4_12_temperature"], figs["fig4_12_feed"] = _figures.output_input_figures(
         t, Y[:, :, 0] + T_S, U[:, :, 0] + U_S[0], show, ylabel="T (K)", ulabel="Q_feed (L/min)",
         y_bounds=(None, 311.15), points=([p for p, _ in T_pts], [v + T_S for _, v in T_pts]),
-        title="Fig. 4.12: reactor temperature and feed")
+        xlabel="time (min)", title="Fig. 4.12")
     figs["fig4_12_yield"], figs["fig4_12_jacket"] = _figures.output_input_figures(
         t, Y[:, :, 1], U[:, :, 1] + U_S[1], show, ylabel="V·C_C (mol)", ulabel="T_j (K)",
-        points=([100], [42.0]), title="Fig. 4.12: yield and jacket temperature")
+        points=([100], [42.0]), xlabel="time (min)", title="Fig. 4.12")
     figs["fig4_13_convergence"] = _figures.convergence(
         {"max |e| at points": np.array(res["error_max"])}, ylabel="max |e_k| at points",
         title="Fig. 4.13")
