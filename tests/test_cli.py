@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import jilmpc_experiments
 from jilmpc import cli, plotting
 from jilmpc_experiments import fmt_value, registry, thesis_rows
 
@@ -169,3 +170,11 @@ def test_every_package_folder_is_installed():
     assert tool["package-dir"] == {"jilmpc_experiments": "experiments"}
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "jilmpc").rglob("*.py")}
     assert set(tool["packages"]) == found | {"jilmpc_experiments"}
+
+
+def test_every_experiment_module_is_imported():
+    """jilmpc_experiments/__init__ imports each experiment module (each registers one)."""
+    mods = {p.stem for p in (ROOT / "experiments").glob("*.py")
+            if not p.stem.startswith("_") and p.stem != "registry"}
+    assert {m for m in mods if not hasattr(jilmpc_experiments, m)} == set()
+    assert len(registry.REGISTRY) >= len(mods)
