@@ -95,13 +95,7 @@ def compare_batches(t, runs: Mapping[str, np.ndarray], batches: Sequence[int], *
     if points is not None:
         ax.plot(np.asarray(points[0]), np.asarray(points[1]), "ko", mfc="none", ms=7,
                 label="reference points")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
+    return plotting.finish(fig, ax, xlabel=xlabel, ylabel=ylabel, title=title, legend_size=7)
 
 
 def final_batches(t, runs: Mapping[str, np.ndarray], *, ax=None, reference=None,
@@ -123,14 +117,7 @@ def final_batches(t, runs: Mapping[str, np.ndarray], *, ax=None, reference=None,
         ax.plot(t, np.asarray(reference), "k--", label="reference")
     if bound is not None:
         ax.axhline(bound, color="r", ls=":")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
+    return plotting.finish(fig, ax, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
 def final_outputs_inputs(t, outputs: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarray],

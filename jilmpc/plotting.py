@@ -14,6 +14,19 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
+def finish(fig, ax, *, xlabel: str, ylabel: str, title: str | None = None,
+           legend_size: int = 8):
+    """Label, grid and legend an axis in the figures' common style; tighten the layout."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=legend_size)
+    fig.tight_layout()
+    return fig
+
+
 def batch_lines(
     t, Y, batches: Sequence[int], *, reference=None, ref_t=None, ax=None, ylabel: str = "y",
     xlabel: str = "time", title: str | None = None, points=None, label_fmt: str = "batch {k}",
@@ -44,14 +57,7 @@ def batch_lines(
         for b in bounds:
             if b is not None:
                 ax.axhline(b, color="r", ls=":", lw=1.0)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
+    return finish(fig, ax, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
 def error_norms(norms: dict[str, np.ndarray] | np.ndarray, *, log: bool = True, ax=None,
