@@ -4,7 +4,7 @@ Public API, re-exported from the modules; nothing else lives here. Control
 numerics are float64: call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import analysis, controllers, estimation, identification, plants, qp, systems
+from . import analysis, controllers, estimation, identification, plants, qp, status, systems
 from ._misc import after
 from .controllers import (
     ILI,

@@ -11,6 +11,7 @@ from .kkt import residuals
 from .types import (
     DUAL_INFEASIBLE,
     MAX_ITER,
+    NON_CONVEX,
     PRIMAL_INFEASIBLE,
     SOLVED,
     STATUS_NAMES,
@@ -21,5 +22,5 @@ from .types import (
 
 __all__ = [
     "solve", "prepare", "solve_prepared", "residuals", "QPSettings", "QPSolution", "Prepared",
-    "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE", "STATUS_NAMES",
+    "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE", "NON_CONVEX", "STATUS_NAMES",
 ]

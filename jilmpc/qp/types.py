@@ -5,12 +5,14 @@ from __future__ import annotations
 import equinox as eqx
 from jaxtyping import Array, Float, Int
 
-SOLVED = 0
-MAX_ITER = 1
-PRIMAL_INFEASIBLE = 2
-DUAL_INFEASIBLE = 3
-STATUS_NAMES = {SOLVED: "solved", MAX_ITER: "max_iter", PRIMAL_INFEASIBLE: "primal_infeasible",
-                DUAL_INFEASIBLE: "dual_infeasible"}
+from ..status import (  # noqa: F401  (re-exported by jilmpc.qp)
+    DUAL_INFEASIBLE,
+    MAX_ITER,
+    NON_CONVEX,
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    STATUS_NAMES,
+)
 
 
 class QPSettings(eqx.Module):
