@@ -60,7 +60,13 @@ def ilmpc_batch_map(ctrl, plant) -> np.ndarray:
         Φ (N n_y, N n_y) as NumPy.
 
     Example:
-        >>> Phi = ilmpc_batch_map(ctrl, plant_sys); rho = spectral_radius(Phi)
+        >>> plant = jl.StateSpace([[0.9]], [[1.0]], [[1.0]])
+        >>> model = jl.StateSpace([[0.85]], [[1.1]], [[1.0]])          # mismatched
+        >>> ctrl = jl.ILMPC(model, reference=np.ones((5, 1)), p=5, m=5, Q=1.0, W=0.1,
+        ...                 noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
+        >>> Phi = ilmpc_batch_map(ctrl, plant)
+        >>> Phi.shape, bool(jl.analysis.spectral_radius(Phi) < 1)     # e_k → 0
+        ((5, 5), True)
     """
     if ctrl.constrained:
         raise ValueError("Φ (2.55) is for the unconstrained ILMPC: build the controller without bounds")
@@ -117,7 +123,13 @@ def ilmpc_converged_error(ctrl, plant, r=None, *, free=None) -> np.ndarray:
         e* (N, n_y) (NumPy); converged error for t = 1..N.
 
     Example:
-        >>> e_star = ilmpc_converged_error(ctrl, plant_sys)   # → 0 when R = 0 (Theorem 3.2)
+        >>> plant = jl.StateSpace([[0.9]], [[1.0]], [[1.0]])
+        >>> model = jl.StateSpace([[0.85]], [[1.1]], [[1.0]])          # mismatched
+        >>> ctrl = jl.ILMPC(model, reference=np.ones((5, 1)), p=5, m=5, Q=1.0,
+        ...                 noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
+        >>> e_star = ilmpc_converged_error(ctrl, plant)
+        >>> e_star.shape, bool(np.all(np.abs(e_star) < 1e-9))   # 0 when R = 0 (Theorem 3.2)
+        ((5, 1), True)
     """
     N, nu, ny = ctrl.N, ctrl.n_u, ctrl.n_y
     G = np.asarray(lifted(StateSpace(np.asarray(ctrl.A), np.asarray(ctrl.B), np.asarray(ctrl.C)), N)[0])
@@ -221,8 +233,9 @@ def ptp_converged_error(plant, model, points, *, N: int, Q=1.0, S=0.0, R=0.0, x0
 
     Example:
         >>> sys = jl.StateSpace([[0.9]], [[1.0]], [[1.0]])
-        >>> ptp_converged_error(sys, sys, [[(5, 1.0), (10, 0.0)]], N=10)   # S = R = 0
-        Array([0., 0.], dtype=float64)
+        >>> e = ptp_converged_error(sys, sys, [[(5, 1.0), (10, 0.0)]], N=10)   # S = R = 0
+        >>> e.shape, bool(np.all(np.abs(e) < 1e-12))
+        ((2,), True)
     """
     if plant.n_u != model.n_u or plant.n_y != model.n_y:
         raise ValueError(f"plant and model must have the same inputs/outputs: plant "

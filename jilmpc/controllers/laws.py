@@ -97,7 +97,12 @@ def general_law(T_u, T_e) -> ILCLaw:
         T_e: (N n_u, N n_y) learning matrix.
 
     Example (Example 1.1, law (1.23)):
-        >>> law = general_law(jnp.eye(N), jnp.linalg.pinv(G_model))
+        >>> G = jl.lifted(jl.StateSpace([[0.9]], [[1.0]], [[1.0]]), 4)[0]   # exact model
+        >>> law = general_law(jnp.eye(4), jnp.linalg.pinv(G))
+        >>> state = law.init(jnp.zeros(4))                        # u_1 = 0, so e_1 = r
+        >>> u2, state = law.update(jnp.ones(4), state)
+        >>> np.round(G @ u2, 6)                                   # one batch to e_2 = 0
+        Array([1., 1., 1., 1.], dtype=float64)
     """
     T_u, T_e = _f64(T_u), _f64(T_e)
     if T_u.ndim != 2 or T_u.shape[0] != T_u.shape[1] or T_e.ndim != 2 or T_e.shape[0] != T_u.shape[0]:
@@ -398,9 +403,13 @@ class ILCController(AbstractController):
             as :class:`~jilmpc.ILMPC` has. With ``u1`` given, batch 0 is not used.
 
     Example (Lee's Q-ILC (1.15) on the model's lifted matrix):
-        >>> G = jl.lifted(model, N)[0]
-        >>> ctrl = ILCController(lee_law(G, Q=1.0, R=0.1), reference=r)
-        >>> rec = jl.simulate(jl.LinearPlant(plant, N), ctrl, 20, jax.random.key(0))
+        >>> plant = jl.StateSpace([[0.9]], [[1.0]], [[1.0]])
+        >>> model = jl.StateSpace([[0.85]], [[1.1]], [[1.0]])          # mismatched
+        >>> G = jl.lifted(model, 10)[0]
+        >>> ctrl = ILCController(lee_law(G, Q=1.0, R=0.01), reference=np.ones(10))
+        >>> rec = jl.simulate(jl.LinearPlant(plant, 10), ctrl, 20, jax.random.key(0))
+        >>> rec.error_norm.shape, bool(rec.error_norm[-1] < 1e-6 * rec.error_norm[0])
+        ((20,), True)
     """
 
     law: ILCLaw

@@ -147,7 +147,9 @@ class ILI(eqx.Module):
     ``g0`` (p, q, m) Markov parameters known before batch 1 (kept for the first update;
     the prior mean with RLS); ``gain``: "pinv" (U_k^†) or :class:`RLS` ("rls" = ``RLS()``).
 
-    >>> ILI(100, method="chol")
+    Example:
+        >>> ILI(100, method="chol")
+        ILI(p=100, method='chol', rtol=None, g0=None, rls=None)
     """
 
     p: int = eqx.field(static=True)
@@ -176,7 +178,9 @@ class OKID(eqx.Module):
     Cholesky of the Gram matrix, the identification OKID by its eigendecomposition);
     ``gain`` "pinv" or :class:`RLS` as for :class:`ILI`.
 
-    >>> OKID(p=20, order=2, L=20, method="chol")
+    Example:
+        >>> OKID(p=20, order=2, L=20, method="chol")
+        OKID(p=20, order=2, L=20, method='chol', rls=None)
     """
 
     p: int = eqx.field(static=True)
@@ -204,7 +208,9 @@ class BatchKalman(eqx.Module):
     covariance recursion shared by all realisations (O(N²) per batch); None runs the full
     filter with each batch's G_k (O(N³) per batch).
 
-    >>> BatchKalman(0.01, 1.5)
+    Example:
+        >>> BatchKalman(0.01, 1.5)
+        BatchKalman(Q=f64[], R=f64[], gains=None)
     """
 
     Q: jax.Array
@@ -250,9 +256,12 @@ class StochasticILC(AbstractController):
         R: None or the Q-ILC weight (5.28) (scalar or (N m, N m)).
 
     Example:
+        >>> plant = jl.stochastic_plant([[0.9]], [[1.0]], [[1.0]], [[1.0]], 0.01, 1.5, N=40)
         >>> refs = jax.random.normal(jax.random.key(1), (6, 40))           # r_1..r_6 (K + 1, N q)
         >>> ctrl = jl.StochasticILC("batch", refs, jnp.ones(40))
         >>> rec = jl.simulate(plant, ctrl, 5, jax.random.key(2))
+        >>> rec.y.shape, rec.u.shape, rec.error_norm.shape
+        ((5, 41, 1), (5, 40, 1), (5,))
     """
 
     refs: jax.Array

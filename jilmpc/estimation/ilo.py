@@ -43,10 +43,13 @@ class ILO(eqx.Module):
         ValueError: ρ(I − C L) ≥ 1 (Theorem 4.1), or C rank-deficient for the default L.
 
     Example:
-        >>> ilo = ILO(A, B, C, K)            # L = Cᵀ(CCᵀ)⁻¹
-        >>> v = ilo.init_memory(N)           # batch 1
-        >>> x = ilo.update(x, u_prev, y, v[t - 1])           # inside the batch, t = 1..N
-        >>> v = ilo.update_memory(v, y_err[1:])              # after the batch, (N, n_y)
+        >>> ilo = ILO([[0.9]], [[1.0]], [[1.0]], [[0.5]])    # L = Cᵀ(CCᵀ)⁻¹ = 1
+        >>> v = ilo.init_memory(5)                           # batch 1: v = 0, (N, n_x)
+        >>> x = ilo.update(ilo.init(), jnp.array([1.0]), jnp.array([1.2]), v[0])  # t = 1
+        >>> np.round(x, 6)             # x̂(1|0) = A·0 + B·1 = 1, then + K (1.2 − C·1)
+        Array([1.1], dtype=float64)
+        >>> ilo.update_memory(v, jnp.ones((5, 1))).shape    # after the batch, y^e (N, n_y)
+        (5, 1)
     """
 
     filter: KalmanFilter

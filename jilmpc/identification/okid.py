@@ -97,7 +97,10 @@ def era(g: jax.Array, n: int, alpha: int | None = None, beta: int | None = None)
     A = Σ_n^{-1/2} U_nᵀ H(1) V_n Σ_n^{-1/2}, B = Σ_n^{1/2} V_nᵀ[:, :m],
     C = U_n[:q] Σ_n^{1/2} (balanced realisation).
 
-    >>> A, B, C = era(jilmpc.systems.markov([[0.5]], [[1.0]], [[1.0]], 10), 1)   # A = 0.5
+    Example:
+        >>> A, B, C = era(jl.systems.markov([[0.5]], [[1.0]], [[1.0]], 10), 1)
+        >>> np.round(A, 6), np.round(C @ B, 6)              # the pole and g_0 = CB
+        (Array([[0.5]], dtype=float64), Array([[1.]], dtype=float64))
     """
     L, q, m = g.shape
     alpha = L // 2 if alpha is None else alpha

@@ -48,8 +48,14 @@ def arx_second_order(u, y, dt: float = 1.0) -> ARXModel:
         :class:`ARXModel`.
 
     Example:
-        >>> m = arx_second_order(np.ones(20), y_step, dt=1.0)
-        >>> m.sys                                   # a jl.StateSpace
+        The step response of y(t+1) = 1.2 y(t) − 0.35 y(t−1) + 0.1 u(t) + 0.05 u(t−1):
+
+        >>> y = np.zeros(21)
+        >>> for t in range(20):
+        ...     y[t + 1] = 1.2 * y[t] - 0.35 * (y[t - 1] if t else 0.0) + 0.1 + (0.05 if t else 0.0)
+        >>> m = arx_second_order(np.ones(20), y, dt=1.0)
+        >>> np.round(m.den, 6), np.round(m.num, 6), m.sys.n_x
+        (array([ 1.  , -1.2 ,  0.35]), array([0.1 , 0.05]), 2)
     """
     u = np.asarray(u, dtype=np.float64).reshape(-1)
     y = np.asarray(y, dtype=np.float64).reshape(-1)
@@ -90,7 +96,18 @@ def identify_second_order(response, step: float = 1.0, *, u0: float = 0.0, n_sam
         :class:`ARXModel` (``.num``, ``.den``, ``.sys`` a :class:`~jilmpc.systems.StateSpace`).
 
     Example:
-        >>> m = identify_second_order(lambda u: my_plant_response(u), step=1.0, u0=0.0)
+        A plant given as a function of its input sequence (here the ARX model of
+        :func:`arx_second_order`'s example, plus a constant offset the baseline removes):
+
+        >>> def plant(u):
+        ...     y = np.full(len(u) + 1, 3.0)
+        ...     for t in range(len(u)):
+        ...         y[t + 1] = (3.0 + 1.2 * (y[t] - 3.0) - 0.35 * (y[t - 1] - 3.0 if t else 0.0)
+        ...                     + 0.1 * u[t] + 0.05 * (u[t - 1] if t else 0.0))
+        ...     return y
+        >>> m = identify_second_order(plant, step=1.0, u0=0.0)
+        >>> np.round(m.den, 6), np.round(m.num, 6), round(m.gain, 6)
+        (array([ 1.  , -1.2 ,  0.35]), array([0.1 , 0.05]), 1.0)
     """
     try:
         step, u0 = float(step), float(u0)
