@@ -17,7 +17,16 @@ from . import (
     tune_ch2_case1,
 )
 from ._report import fmt_value, thesis_rows, write_report
-from .registry import REGISTRY, Experiment, ThesisValue, register, resolve, run_experiment
+from .registry import (
+    REGISTRY,
+    ClosedLoopWarning,
+    Experiment,
+    ThesisValue,
+    check_out_root,
+    register,
+    resolve,
+    run_experiment,
+)
 
-__all__ = ["REGISTRY", "Experiment", "ThesisValue", "fmt_value", "register", "resolve",
-           "run_experiment", "thesis_rows", "write_report"]
+__all__ = ["REGISTRY", "ClosedLoopWarning", "Experiment", "ThesisValue", "check_out_root",
+           "fmt_value", "register", "resolve", "run_experiment", "thesis_rows", "write_report"]

@@ -69,6 +69,14 @@ def _figures(out_root: Path, name: str, summary: dict | None) -> list[Path]:
     return [p for p in paths if p.is_file()]
 
 
+def _status(entry: dict) -> str:
+    """"ok", "ok, n unsolved steps" (closed-loop failures in its summary) or "FAILED"."""
+    if entry["error"] is not None:
+        return "FAILED"
+    n_bad = ((entry["summary"] or {}).get("failures") or {}).get("count", 0)
+    return f"ok, {n_bad} unsolved steps" if n_bad else "ok"
+
+
 def _md_cell(text: str) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
@@ -94,7 +102,7 @@ def write_report(out_root: str | Path, entries: Sequence[dict], *, quick: bool,
           "|---|---|---|---|"]
     for e in entries:
         exp = e["experiment"]
-        status = "ok" if e["error"] is None else "FAILED"
+        status = _status(e)
         md.append(f"| [{exp.name}](#{exp.name}) | {status} | {e['elapsed_s']:.1f} | "
                   f"{_md_cell(exp.description)} |")
     md.append("")
@@ -104,8 +112,8 @@ def write_report(out_root: str | Path, entries: Sequence[dict], *, quick: bool,
             "<th>description</th></tr>"]
     for e in entries:
         exp = e["experiment"]
-        status = "ok" if e["error"] is None else "FAILED"
-        cls = "ok" if e["error"] is None else "fail"
+        status = _status(e)
+        cls = "ok" if status == "ok" else "fail"
         body.append(f"<tr><td><a href='#{html.escape(exp.name)}'>{html.escape(exp.name)}</a></td>"
                     f"<td class='{cls}'>{status}</td><td>{e['elapsed_s']:.1f}</td>"
                     f"<td>{html.escape(exp.description)}</td></tr>")

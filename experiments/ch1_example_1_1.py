@@ -35,7 +35,7 @@ from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
 from . import _figures
-from .registry import ThesisValue, register
+from .registry import ThesisValue, positive_int, register
 
 
 def plant() -> StateSpace:
@@ -138,6 +138,7 @@ EXPERIMENT = register(
     description="Example 1.1: model-inversion ILC (1.23) with three models; norms (1.24), Figs 1.2-1.7",
     params={"N": 100, "n_batches": 30},
     quick={"n_batches": 12},
+    constraints={"N": positive_int, "n_batches": positive_int},
     help={
         "N": "terminal time (batch length); the thesis uses 100",
         "n_batches": "number of batches K",

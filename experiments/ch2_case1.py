@@ -28,7 +28,7 @@ from jilmpc.simulate import simulate
 from jilmpc.systems import tf2ss
 
 from . import _figures
-from .registry import register
+from .registry import at_most, finite, nonneg, nonneg_int, positive, positive_int, register
 
 DT = 0.25
 
@@ -137,6 +137,10 @@ EXPERIMENT = register(
     params={"n_batches": 20, "p": 80, "m": 10, "W": 0.1, "E": 100.0, "d1": 1.0, "d2": 1.0,
             "t_d1": 10.0, "t_d2": 20.0, "batch_d2": 11, "Rn_plant": 0.0, "seed": 0},
     quick={"n_batches": 12},
+    constraints={"n_batches": positive_int, "p": (positive_int, at_most(160)),
+                 "m": (positive_int, at_most("p")), "W": nonneg, "E": positive, "d1": finite,
+                 "d2": finite, "t_d1": (nonneg, at_most(40.0)), "t_d2": (nonneg, at_most(40.0)),
+                 "batch_d2": positive_int, "Rn_plant": nonneg, "seed": nonneg_int},
     help={"n_batches": "number of batches K", "p": "prediction horizon p0", "m": "control horizon m0",
           "W": "weight on Δδu (Ch. 2's R)", "E": "slack weight (Ch. 2's S) of the constrained run",
           "d1": "size of the repetitive step d¹", "d2": "size of the non-repetitive step d²",

@@ -21,7 +21,7 @@ from jilmpc.systems import tf2ss
 
 from . import _figures
 from .ch2_case1 import qilc
-from .registry import register
+from .registry import at_most, finite, nonneg, nonneg_int, positive_int, register
 
 PLANT_NUM = [[[1.9], [1.4]], [[1.2], [2.3]]]
 PLANT_DEN = [[[240.0, 31.0, 1.0], [130.0, 23.0, 1.0]], [[180.0, 28.0, 1.0], [96.0, 20.0, 1.0]]]
@@ -89,6 +89,10 @@ EXPERIMENT = register(
     params={"n_batches": 20, "N": 100, "p": 60, "m": 8, "W": 0.005, "d_size": 1.0, "t_dist": 30,
             "batch_dist": 11, "seed": 0},
     quick={"n_batches": 13},
+    constraints={"n_batches": positive_int, "N": positive_int, "p": (positive_int, at_most("N")),
+                 "m": (positive_int, at_most("p")), "W": nonneg, "d_size": finite,
+                 "t_dist": (nonneg_int, at_most("N")), "batch_dist": positive_int,
+                 "seed": nonneg_int},
     help={"n_batches": "number of batches", "N": "batch length (samples, dt = 1)",
           "p": "prediction horizon", "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)",
           "d_size": "disturbance step size", "t_dist": "disturbance start sample",

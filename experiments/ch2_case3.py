@@ -24,7 +24,7 @@ from jilmpc.simulate import simulate
 from . import _figures
 from .ch2_case1 import qilc
 from .ch3_example import reference
-from .registry import ThesisValue, register
+from .registry import ThesisValue, at_most, finite, nonneg, nonneg_int, positive_int, register
 
 
 def run(*, n_batches, N, p, m, W, d_size, t_dist, batch_rep, batch_nonrep, seed):
@@ -86,6 +86,10 @@ EXPERIMENT = register(
     params={"n_batches": 20, "N": 100, "p": 80, "m": 6, "W": 0.1, "d_size": 1.0, "t_dist": 30,
             "batch_rep": 8, "batch_nonrep": 14, "seed": 0},
     quick={"n_batches": 16},
+    constraints={"n_batches": positive_int, "N": positive_int, "p": (positive_int, at_most("N")),
+                 "m": (positive_int, at_most("p")), "W": nonneg, "d_size": finite,
+                 "t_dist": (nonneg_int, at_most("N")), "batch_rep": positive_int,
+                 "batch_nonrep": positive_int, "seed": nonneg_int},
     help={"n_batches": "number of batches", "N": "batch length (min)", "p": "prediction horizon",
           "m": "control horizon", "W": "weight on Δδu (Ch. 2's R)", "d_size": "disturbance step size (°C)",
           "t_dist": "disturbance start (min)", "batch_rep": "first batch of the repetitive disturbance",

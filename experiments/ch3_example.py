@@ -24,7 +24,7 @@ from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
 from . import _figures
-from .registry import register
+from .registry import at_least, at_most, finite, nonneg_int, positive_int, register
 
 
 def reactor_model_thesis() -> StateSpace:
@@ -131,6 +131,10 @@ EXPERIMENT = register(
     params={"N": 100, "n_batches_dist": 10, "n_batches_R": 300, "d_size": 2.0, "t_dist": 40,
             "batch_dist": 7, "seed": 0},
     quick={"n_batches_dist": 8, "n_batches_R": 12},
+    constraints={"N": (positive_int, at_least(80)),   # the horizon p = 80 of (3.30)
+                 "n_batches_dist": positive_int, "n_batches_R": positive_int, "d_size": finite,
+                 "t_dist": (nonneg_int, at_most("N")), "batch_dist": positive_int,
+                 "seed": nonneg_int},
     help={"N": "batch length (min)", "n_batches_dist": "batches of the disturbance run",
           "n_batches_R": "batches of each R run", "d_size": "step size of the disturbance",
           "t_dist": "disturbance start (min)", "batch_dist": "batch with the disturbance",

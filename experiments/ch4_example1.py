@@ -27,7 +27,20 @@ from ._ch4_common import (
     siso,
     step_disturbance,
 )
-from .registry import ThesisValue, register
+from .registry import (
+    ThesisValue,
+    above,
+    at_most,
+    boolean,
+    finite,
+    list_of,
+    nonneg,
+    nonneg_int,
+    one_of,
+    positive,
+    positive_int,
+    register,
+)
 
 PARAMS = dict(n_batches=30, disturbance_batches=[14, 15], disturbance_size=5.0, disturbance_time=35,
               observer="ilo", p0=100, m0=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
@@ -146,6 +159,12 @@ EXPERIMENT = register(
                 "figures 4.1-4.4",
     params=PARAMS,
     quick=dict(n_batches=16, constrained_run=False),
+    constraints=dict(n_batches=positive_int, disturbance_batches=list_of(positive_int, min_len=0),
+                     disturbance_size=finite, disturbance_time=(nonneg_int, at_most(100)),
+                     observer=one_of("kalman", "ilo"), p0=(positive_int, at_most(100)),
+                     m0=(positive_int, at_most("p0")), Q=positive, S=nonneg, R=nonneg, P=nonneg,
+                     E=positive, u_max=positive, y_lo=finite, y_hi=(finite, above("y_lo")),
+                     constrained_run=boolean, seed=nonneg_int),
     help=dict(n_batches="iterations", disturbance_batches="iterations with the step disturbance",
               observer="'kalman' (batch-difference filter 2.34) or 'ilo' (4.31)-(4.33)",
               constrained_run="also run with the soft output bounds (4.72) (Fig. 4.4)"),

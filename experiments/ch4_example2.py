@@ -15,7 +15,17 @@ from jilmpc.analysis import ptp_converged_error
 
 from . import _figures
 from ._ch4_common import POINTS, TIMES, VALUES, point_errors, siso
-from .registry import ThesisValue, register
+from .registry import (
+    ThesisValue,
+    at_most,
+    list_of,
+    nonneg,
+    nonneg_int,
+    one_of,
+    positive,
+    positive_int,
+    register,
+)
 
 
 def run(**cfg):
@@ -71,6 +81,10 @@ EXPERIMENT = register(
     params=dict(n_batches=30, R_values=[0.0, 0.1], observer="ilo", p0=100, m0=50, Q=1.0, S=0.0,
                 P=0.05, seed=0),
     quick=dict(n_batches=12),
+    constraints=dict(n_batches=positive_int, R_values=list_of(nonneg),
+                     observer=one_of("kalman", "ilo"), p0=(positive_int, at_most(100)),
+                     m0=(positive_int, at_most("p0")), Q=positive, S=nonneg, P=nonneg,
+                     seed=nonneg_int),
     help=dict(R_values="the weights on δu compared", observer="'kalman' or 'ilo'"),
     thesis=(
         ThesisValue("R = 0: output passes through the points at iteration 30 (Fig. 4.5)", "≈ 0",

@@ -26,7 +26,19 @@ from ._ch4_common import (
     step_disturbance,
 )
 from .ch4_example1 import design
-from .registry import ThesisValue, register
+from .registry import (
+    ThesisValue,
+    above,
+    at_most,
+    boolean,
+    finite,
+    nonneg,
+    nonneg_int,
+    one_of,
+    positive,
+    positive_int,
+    register,
+)
 
 
 def run_ilc(plant, model, K, *, S, P, Q, u_max, y_bounds=None, E=1e4, key):
@@ -142,6 +154,12 @@ EXPERIMENT = register(
                 observer="ilo", p0=100, m0=20, Q=1.0, S=1e-6, P=1e-4, E=1e4, u_max=20.0,
                 y_lo=-3.5, y_hi=5.5, constrained_run=True, constrained_batches=5, seed=0),
     quick=dict(n_batches=6, constrained_run=False),
+    constraints=dict(n_batches=positive_int, disturbance_batch=positive_int, disturbance_size=finite,
+                     disturbance_time=(nonneg_int, at_most(100)), observer=one_of("kalman", "ilo"),
+                     p0=(positive_int, at_most(100)), m0=(positive_int, at_most("p0")),
+                     Q=positive, S=nonneg, P=nonneg, E=positive, u_max=positive, y_lo=finite,
+                     y_hi=(finite, above("y_lo")), constrained_run=boolean,
+                     constrained_batches=positive_int, seed=nonneg_int),
     help=dict(constrained_run="also compare both under the soft output bounds (Fig. 4.10)"),
     thesis=(
         ThesisValue("PTP ILMPC converges faster and rejects the disturbance (Figs. 4.7-4.9)",

@@ -20,7 +20,16 @@ from jilmpc.systems import StateSpace, markov_parameters
 
 from . import _figures
 from .ch4_example1 import ilo_lifted_norm
-from .registry import ThesisValue, register
+from .registry import (
+    ThesisValue,
+    at_most,
+    nonneg,
+    nonneg_int,
+    one_of,
+    positive,
+    positive_int,
+    register,
+)
 
 X_S = (298.15, 1.0, 0.0, 1.0, 100.0)
 U_S = (0.0, 298.15)
@@ -252,6 +261,10 @@ EXPERIMENT = register(
     params=dict(n_batches=50, n_batches_unconstrained=5, model="thesis", observer="ilo",
                 p0=100, m0=40, R=0.01, P=0.02, E=1e5, qp_max_iter=4000, seed=0),
     quick=dict(n_batches=3, n_batches_unconstrained=0, qp_max_iter=300),
+    constraints=dict(n_batches=positive_int, n_batches_unconstrained=nonneg_int,
+                     model=one_of("thesis", "linearised"), observer=one_of("kalman", "ilo"),
+                     p0=(positive_int, at_most(100)), m0=(positive_int, at_most("p0")),
+                     R=nonneg, P=nonneg, E=positive, qp_max_iter=positive_int, seed=nonneg_int),
     help=dict(model="'thesis' (4.79) or 'linearised' (ours: jacfwd, ZOH, minreal, incremental)",
               n_batches_unconstrained="iterations without T ≤ 311.15 K (Fig. 4.11; 0 skips)"),
     thesis=(

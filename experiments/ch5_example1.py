@@ -26,7 +26,17 @@ from jilmpc.identification.ili import ili_init, ili_markov, ili_update
 from jilmpc.lifted import block_toeplitz
 
 from . import _figures
-from .registry import ThesisValue, register
+from .registry import (
+    ThesisValue,
+    at_most,
+    boolean,
+    list_of,
+    nonneg,
+    nonneg_int,
+    one_of,
+    positive_int,
+    register,
+)
 
 A1 = np.array([[0.5145, -0.0460], [0.7359, 0.9745]])
 B1 = np.array([[0.7359], [0.4082]])
@@ -263,6 +273,12 @@ EXPERIMENT = register(
             "qilc_real": 4, "qilc_batches": 12, "tail": 5, "measured_check": True},
     quick={"N": 200, "n_batches": 12, "n_real": 32, "qilc_real": 4, "qilc_batches": 8, "tail": 4,
            "measured_check": False},
+    constraints={"N": positive_int, "n_batches": positive_int, "n_real": positive_int,
+                 "seed": nonneg_int, "p_ili": (positive_int, at_most("N")),
+                 "p_obs": (positive_int, at_most("N")), "era_order": (positive_int, at_most("p_obs")),
+                 "ident": one_of("deterministic", "true", "measured"), "qilc_R": list_of(nonneg),
+                 "qilc_real": positive_int, "qilc_batches": positive_int,
+                 "tail": (positive_int, at_most("n_batches")), "measured_check": boolean},
     help={"N": "samples per batch (thesis 500)", "n_batches": "batches K",
           "n_real": "noise realisations (vmap)", "p_ili": "Markov parameters identified by (5.21)",
           "p_obs": "observer Markov parameters of OKID (5.46)", "era_order": "ERA model order",

@@ -30,7 +30,7 @@ from .ch5_example1 import (
     summarise,
     tracking_figures,
 )
-from .registry import ThesisValue, register
+from .registry import ThesisValue, at_most, finite, nonneg_int, one_of, positive_int, register
 
 UA, DHV, K0, ER, T0, CA0 = 0.09, -1.64, 2.53e19, 13550.0, 298.15, 0.9
 DT = 0.2
@@ -110,6 +110,11 @@ EXPERIMENT = register(
     params={"N": 500, "n_batches": 21, "n_real": 32, "seed": 0, "p_ili": 300, "p_obs": 20, "era_order": 2,
             "ident": "deterministic", "amplitude": 10.0, "tail": 7},
     quick={"N": 500, "n_batches": 7, "n_real": 32, "tail": 3},
+    constraints={"N": positive_int, "n_batches": positive_int, "n_real": positive_int,
+                 "seed": nonneg_int, "p_ili": (positive_int, at_most("N")),
+                 "p_obs": (positive_int, at_most("N")), "era_order": (positive_int, at_most("p_obs")),
+                 "ident": one_of("deterministic", "true", "measured"), "amplitude": finite,
+                 "tail": (positive_int, at_most("n_batches"))},
     help={"N": "samples (dt = 0.2 min; thesis 500)", "n_batches": "reported batches",
           "n_real": "noise realisations (vmap)", "p_ili": "Markov parameters identified by (5.21)",
           "p_obs": "OKID observer Markov parameters",

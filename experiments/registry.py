@@ -8,13 +8,22 @@ An experiment module calls :func:`register` once with
 * ``run(**cfg) -> dict``: computes only (no files). Keys starting with ``"_"`` may
   carry arrays or records for the figures; they are not written to summary.json;
 * ``figures(results, cfg) -> dict[str, Figure]`` (optional): matplotlib figures by
-  file stem, built from the shared helpers (``jilmpc.plotting``, ``._figures``).
+  file stem, built from the shared helpers (``jilmpc.plotting``, ``._figures``);
+* ``constraints``: per parameter, a check (or a tuple of checks) ``check(value, cfg) ->
+  None | str`` that returns what is wrong (``"must be a positive integer"``) or None;
+  ``cfg`` is the whole resolved configuration, so a check may compare parameters
+  (:func:`at_most`). The checks below cover the common cases.
 
-:func:`run_experiment` resolves and validates the configuration, runs with float64
-enabled, writes ``summary.json`` atomically (schema version, configuration, seed,
-package versions, results, figure files) and saves the figures (PNG, and SVG
-with ``svg=True``). Figures are the registry's switch, not a parameter: on by
-default, off for quick configurations unless asked for.
+:func:`resolve` coerces ``--set`` strings to the defaults' types and runs every check, so
+a bad value is one ValueError naming the parameter before anything is computed.
+:func:`run_experiment` resolves, checks the output folder (:func:`check_out_root`: nothing
+is created on a user error), runs with float64 enabled, then writes ``summary.json``
+atomically (schema version, configuration, seed, package versions, results, figure files,
+closed-loop failures) and saves the figures (PNG, and SVG with ``svg=True``). Figures are
+the registry's switch, not a parameter: on by default, off for quick configurations unless
+asked for. A closed-loop step that was not solved (a ``jl.Record`` among the results whose
+``ok`` is False) is a :class:`ClosedLoopWarning` naming the experiment, the record, the
+batch, the step and the status, and is counted in ``summary["failures"]``.
 """
 
 from __future__ import annotations
@@ -22,10 +31,13 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import json
+import math
+import numbers
 import os
 import platform
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -34,8 +46,105 @@ import jax
 import numpy as np
 
 from jilmpc import plotting
+from jilmpc.simulate import Record
+from jilmpc.status import SOLVED
 
-SCHEMA_VERSION = 2
+# 3: summary["failures"] (closed-loop steps not solved)
+SCHEMA_VERSION = 3
+
+Check = Callable[[Any, Mapping[str, Any]], "str | None"]
+
+
+class ClosedLoopWarning(RuntimeWarning):
+    """A closed-loop step of an experiment was not solved (``jl.Record.ok`` is False)."""
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def positive_int(v, cfg=None):
+    """Check: an integer ≥ 1."""
+    return None if _is_int(v) and v >= 1 else "must be a positive integer"
+
+
+def nonneg_int(v, cfg=None):
+    """Check: an integer ≥ 0."""
+    return None if _is_int(v) and v >= 0 else "must be an integer ≥ 0"
+
+
+def finite(v, cfg=None):
+    """Check: a finite number."""
+    return None if _is_real(v) and math.isfinite(v) else "must be a finite number"
+
+
+def positive(v, cfg=None):
+    """Check: a finite number > 0."""
+    return None if _is_real(v) and math.isfinite(v) and v > 0 else "must be a finite number > 0"
+
+
+def nonneg(v, cfg=None):
+    """Check: a finite number ≥ 0."""
+    return None if _is_real(v) and math.isfinite(v) and v >= 0 else "must be a finite number ≥ 0"
+
+
+def one_of(*choices) -> Check:
+    """Check: one of ``choices``."""
+    def check(v, cfg=None):
+        return None if v in choices else f"must be one of {', '.join(map(repr, choices))}"
+    return check
+
+
+def _compare(bound, ok: Callable[[Any, Any], bool], sign: str) -> Check:
+    def check(v, cfg):
+        b = cfg[bound] if isinstance(bound, str) else bound
+        if not _is_real(v) or not _is_real(b):
+            return None   # the type checks of the parameters report this
+        if ok(v, b):
+            return None
+        return f"must be {sign} {bound} = {b}" if isinstance(bound, str) else f"must be {sign} {b}"
+    return check
+
+
+def at_most(bound) -> Check:
+    """Check: ≤ ``bound``, a number or the name of another parameter (e.g. ``m ≤ p``)."""
+    return _compare(bound, lambda v, b: v <= b, "≤")
+
+
+def at_least(bound) -> Check:
+    """Check: ≥ ``bound``, a number or the name of another parameter."""
+    return _compare(bound, lambda v, b: v >= b, "≥")
+
+
+def above(bound) -> Check:
+    """Check: > ``bound``, a number or the name of another parameter (e.g. ``y_hi > y_lo``)."""
+    return _compare(bound, lambda v, b: v > b, ">")
+
+
+def boolean(v, cfg=None):
+    """Check: True or False."""
+    return None if isinstance(v, (bool, np.bool_)) else "must be true or false"
+
+
+def list_of(check: Check, *, min_len: int = 1) -> Check:
+    """Check: a list of at least ``min_len`` items, each passing ``check``."""
+    def check_list(v, cfg):
+        if not isinstance(v, (list, tuple)) or len(v) < min_len:
+            return f"must be a list of at least {min_len} item(s)"
+        for item in v:
+            msg = check(item, cfg)
+            if msg:
+                return f"item {item!r} {msg}"
+        return None
+    return check_list
+
+
+def _checks(c) -> tuple:
+    return tuple(c) if isinstance(c, (list, tuple)) else (c,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +171,7 @@ class Experiment:
     help: Mapping[str, str]
     thesis: tuple[ThesisValue, ...]
     assumptions: tuple[str, ...]
+    constraints: Mapping[str, tuple[Check, ...]] = dataclasses.field(default_factory=dict)
 
 
 REGISTRY: dict[str, Experiment] = {}
@@ -78,13 +188,19 @@ def register(
     help: Mapping[str, str] | None = None,
     thesis: tuple[ThesisValue, ...] = (),
     assumptions: tuple[str, ...] = (),
+    constraints: Mapping[str, Check | tuple[Check, ...]] | None = None,
 ):
     """Register an experiment under ``name`` and return its :class:`Experiment`.
 
+    ``constraints``: ``{parameter: check or (check, ...)}`` (see the module docstring);
+    the defaults and the quick configuration must pass them.
+
     Example::
 
-        EXPERIMENT = register("ch9-demo", description="...", params={"n_batches": 10},
-                              quick={"n_batches": 3}, run=run, figures=figures)
+        EXPERIMENT = register("ch9-demo", description="...", params={"n_batches": 10, "p": 5},
+                              quick={"n_batches": 3}, run=run, figures=figures,
+                              constraints={"n_batches": positive_int,
+                                           "p": (positive_int, at_most(100))})
     """
     if name in REGISTRY:
         raise ValueError(f"experiment {name!r} registered twice")
@@ -97,10 +213,33 @@ def register(
     if reserved:
         raise ValueError(f"{name}: {sorted(reserved)} are run_experiment's switches, not "
                          "parameters; drop them from params")
+    checks = {k: _checks(c) for k, c in (constraints or {}).items()}
+    unknown = set(checks) - set(params)
+    if unknown:
+        raise ValueError(f"{name}: constraints on {sorted(unknown)}, which are not parameters")
+    if not all(callable(c) for cs in checks.values() for c in cs):
+        raise TypeError(f"{name}: each constraint must be a function check(value, cfg)")
     exp = Experiment(name, description, run, figures, dict(params), dict(quick or {}),
-                     dict(help or {}), tuple(thesis), tuple(assumptions))
+                     dict(help or {}), tuple(thesis), tuple(assumptions), checks)
+    for cfg in (exp.params, {**exp.params, **exp.quick}):
+        problems = _problems(exp, cfg)
+        if problems:
+            raise ValueError(f"{name}: the default or quick configuration fails its own "
+                             f"constraints: {'; '.join(problems)}")
     REGISTRY[name] = exp
     return exp
+
+
+def _problems(exp: Experiment, cfg: Mapping[str, Any]) -> list[str]:
+    """One ``key=value: what is wrong`` per parameter that fails a check."""
+    out = []
+    for key, checks in exp.constraints.items():
+        for check in checks:
+            msg = check(cfg[key], cfg)
+            if msg:
+                out.append(f"{key}={cfg[key]!r}: {msg}")
+                break
+    return out
 
 
 def coerce(name: str, key: str, raw: str, default: Any) -> Any:
@@ -146,7 +285,63 @@ def resolve(name: str, overrides: Mapping[str, Any] | None = None, *, quick: boo
                 f"{name}: unknown parameter {key!r}; valid: {', '.join(sorted(exp.params))}{hint}"
             )
         cfg[key] = coerce(name, key, val, exp.params[key]) if isinstance(val, str) else val
+    problems = _problems(exp, cfg)
+    if problems:
+        raise ValueError(f"{name}: {problems[0]}")
     return cfg
+
+
+def check_out_root(out_root: str | Path, name: str | None = None) -> Path:
+    """Check, creating nothing, that ``out_root`` (and ``out_root/name``) can be created and
+    written; return it as a Path. ValueError naming the path otherwise."""
+    root = Path(out_root)
+    for path in ([root] if name is None else [root, root / name]):
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"output path {str(path)!r} exists and is not a directory")
+    probe = root / name if name is not None else root
+    parent = probe
+    while not parent.exists():
+        if parent.parent == parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"output path {str(root)!r} cannot be created: {str(parent)!r} is not "
+                         "a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"output path {str(root)!r} is not writable (no write permission on "
+                         f"{str(parent)!r})")
+    return root
+
+
+def records(results: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Record]]:
+    """Every ``jl.Record`` in ``results`` (dicts and lists, any depth), with its dotted key."""
+    out = []
+    items = results.items() if isinstance(results, Mapping) else enumerate(results)
+    for key, val in items:
+        path = f"{prefix}{key}"
+        if isinstance(val, Record):
+            out.append((path, val))
+        elif isinstance(val, (Mapping, list, tuple)):
+            out += records(val, path + ".")
+    return out
+
+
+def closed_loop_failures(name: str, results: Mapping[str, Any]) -> dict:
+    """``{"count": failed steps in all records, "records": [one entry per failing record]}``;
+    warns (:class:`ClosedLoopWarning`) once per record with a failed step."""
+    entries = []
+    for path, rec in records(results):
+        if rec.ok:
+            continue
+        first = rec.first_failure
+        count = int(np.sum(np.asarray(rec.status) != SOLVED))
+        lane = f" (lane {list(first.lane)})" if first.lane else ""
+        warnings.warn(f"{name}: {count} closed-loop step(s) not solved in {path}; first at "
+                      f"batch {first.batch}, t = {first.t}{lane}: status {first.status} "
+                      f"{first.name}", ClosedLoopWarning, stacklevel=3)
+        entries.append({"record": path, "count": count, "batch": first.batch, "t": first.t,
+                        "status": first.status, "name": first.name, "lane": list(first.lane)})
+    return {"count": sum(e["count"] for e in entries), "records": entries}
 
 
 def _versions() -> dict[str, str]:
@@ -221,16 +416,20 @@ def run_experiment(
 
     figures: save the experiment's figures; None (default): yes unless ``quick``, or
     when ``svg`` asks for them. svg: also write each figure as SVG beside its PNG.
+
+    A bad configuration or output path is a ValueError before any work, and a run that
+    raises leaves no folder behind: ``out_root/name`` is created only once the results exist.
     """
     jax.config.update("jax_enable_x64", True)
     cfg = resolve(name, overrides, quick=quick)
     exp = REGISTRY[name]
     draw = (svg or not quick) if figures is None else bool(figures)
-    out_dir = Path(out_root) / name
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_out_root(out_root, name) / name
     t0 = time.perf_counter()
     results = exp.run(**cfg)
     elapsed = time.perf_counter() - t0
+    failures = closed_loop_failures(name, results)
+    out_dir.mkdir(parents=True, exist_ok=True)
     files: list[str] = []
     t0 = time.perf_counter()
     if draw and exp.figures is not None:
@@ -245,6 +444,7 @@ def run_experiment(
         "elapsed_s": elapsed,
         "figures_s": time.perf_counter() - t0,
         "figures": files,
+        "failures": failures,
         "results": _jsonable(public(results)),
     }
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2))

@@ -25,7 +25,7 @@ import optax
 import jilmpc as jl
 
 from . import _figures
-from .registry import ThesisValue, register
+from .registry import ThesisValue, at_most, nonneg, nonneg_int, positive, positive_int, register
 
 ASSUMPTIONS = (
     "Reference r(t) = 1 − exp(−t·dt/8 s), t = 1..N: a reachable rise to the unit level (the "
@@ -135,6 +135,11 @@ EXPERIMENT = register(
             "steps": 15, "lr": 0.2, "dist_spread": 0.5, "roughness": 0.0, "seed": 0,
             "W0": 0.1, "E": 100.0},
     quick={"n_batches": 4, "n_train": 1, "n_test": 4, "steps": 3, "lr": 0.4},
+    constraints={"N": positive_int, "p": (positive_int, at_most("N")),
+                 "m": (positive_int, at_most("p")), "n_batches": positive_int,
+                 "n_train": positive_int, "n_test": positive_int, "steps": positive_int,
+                 "lr": positive, "dist_spread": nonneg, "roughness": nonneg, "seed": nonneg_int,
+                 "W0": positive, "E": positive},
     help={"N": "samples per batch (40 / 0.25 = 160)", "p": "prediction horizon p0",
           "m": "control horizon m0", "n_batches": "batches K per realisation",
           "n_train": "training realisations", "n_test": "held-out realisations",

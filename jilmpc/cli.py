@@ -12,9 +12,14 @@ Every run enables float64 (``jax_enable_x64``) and writes
 results) and the experiment's PNG figures (and SVG with ``--svg``); with
 ``--quick`` figures are written only when asked for (``--figures`` or ``--svg``).
 ``reproduce`` runs every registered experiment with a progress display and
-writes ``OUT/report.md`` and a self-contained ``OUT/report.html``. Mistakes
-(unknown experiment, unknown or malformed ``--set``) exit with status 2 and a
-one-line message.
+writes ``OUT/report.md`` and a self-contained ``OUT/report.html``.
+
+Every user mistake (unknown experiment, unknown or malformed ``--set``, a value the
+experiment's constraints reject, an output folder that cannot be created or written)
+exits with status 2 and a one-line message naming the parameter or path, before any
+work and without creating anything. A closed-loop step that was not solved is a
+``jilmpc: warning:`` line naming the experiment, the record, the batch, the step and the
+status; summary.json counts them (``failures``).
 """
 
 from __future__ import annotations
@@ -23,12 +28,21 @@ import argparse
 import sys
 import time
 import traceback
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from jilmpc_experiments import REGISTRY, resolve, run_experiment, thesis_rows, write_report
+from jilmpc_experiments import (
+    REGISTRY,
+    ClosedLoopWarning,
+    check_out_root,
+    resolve,
+    run_experiment,
+    thesis_rows,
+    write_report,
+)
 
 _BATCH_KEYS = ("n_batches", "batches", "n_iterations", "iterations", "K")
 
@@ -70,6 +84,27 @@ def _overrides(exp, sets: dict[str, str], batches: int | None, quick: bool) -> d
     return sets
 
 
+def _out_root(out: str, name: str | None = None) -> Path:
+    try:
+        return check_out_root(out, name)
+    except ValueError as exc:
+        raise CLIError(f"--out: {exc}") from None
+
+
+def _run_reporting_failures(name: str, out: Path, sets=None, **kw) -> dict:
+    """run_experiment, with its ClosedLoopWarnings printed as one ``jilmpc: warning:`` line
+    each (other warnings pass through as usual)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ClosedLoopWarning)
+        summary = run_experiment(name, out, sets, **kw)
+    for w in caught:
+        if issubclass(w.category, ClosedLoopWarning):
+            tqdm.write(f"jilmpc: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    return summary
+
+
 def _experiment_help(exp) -> str:
     lines = [f"usage: jilmpc run {exp.name} [--out DIR] [--batches K] [--set key=value ...] "
              "[--quick] [--figures | --no-figures] [--svg]", "", exp.description, "",
@@ -105,11 +140,14 @@ def _cmd_run(args, parser_run) -> int:
         print(_experiment_help(exp))
         return 0
     sets = _overrides(exp, _parse_sets(exp.name, args.set), args.batches, args.quick)
-    summary = run_experiment(exp.name, args.out, sets, quick=args.quick, figures=args.figures,
-                             svg=args.svg)
-    out_dir = Path(args.out) / exp.name
+    out = _out_root(args.out, exp.name)
+    summary = _run_reporting_failures(exp.name, out, sets, quick=args.quick,
+                                      figures=args.figures, svg=args.svg)
+    out_dir = out / exp.name
+    n_bad = summary["failures"]["count"]
     print(f"{exp.name}: done in {summary['elapsed_s']:.1f} s -> {out_dir / 'summary.json'}"
-          + (f" and {len(summary['figures'])} figure files" if summary["figures"] else ""))
+          + (f" and {len(summary['figures'])} figure files" if summary["figures"] else "")
+          + (f"; {n_bad} closed-loop step(s) not solved" if n_bad else ""))
     rows = thesis_rows(exp, summary["results"])
     if rows:
         w = max(len(r[0]) for r in rows)
@@ -124,7 +162,7 @@ def _cmd_reproduce(args) -> int:
         for n in args.only:
             _experiment(n)
         names = [n for n in names if n in set(args.only)]
-    out = Path(args.out)
+    out = _out_root(args.out)
     entries = []
     t_all = time.perf_counter()
     bar = tqdm(names, desc="reproduce", unit="exp", file=sys.stderr, disable=not args.progress)
@@ -134,16 +172,19 @@ def _cmd_reproduce(args) -> int:
         t0 = time.perf_counter()
         summary, err = None, None
         try:
-            summary = run_experiment(name, out, quick=args.quick, figures=args.figures,
-                                     svg=args.svg)
+            summary = _run_reporting_failures(name, out, quick=args.quick,
+                                              figures=args.figures, svg=args.svg)
         except Exception as exc:  # one failing experiment must not stop the report
             err = f"{type(exc).__name__}: {exc}".splitlines()[0]
             (out / name).mkdir(parents=True, exist_ok=True)
             (out / name / "error.txt").write_text(traceback.format_exc())
         dt = time.perf_counter() - t0
         entries.append({"experiment": exp, "summary": summary, "error": err, "elapsed_s": dt})
+        n_bad = 0 if summary is None else summary["failures"]["count"]
         tqdm.write(f"{'ok    ' if err is None else 'FAILED'} {name} ({dt:.1f} s)"
-                   + ("" if err is None else f": {err}"), file=sys.stderr)
+                   + ("" if err is None else f": {err}")
+                   + (f", {n_bad} closed-loop step(s) not solved" if n_bad else ""),
+                   file=sys.stderr)
     total = time.perf_counter() - t_all
     md, page = write_report(out, entries, quick=args.quick, elapsed_s=total)
     n_fail = sum(e["error"] is not None for e in entries)

@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 
 import jilmpc_experiments
-from jilmpc import cli, plotting
+from jilmpc import Record, cli, plotting
+from jilmpc.status import NONFINITE, PRIMAL_INFEASIBLE
 from jilmpc_experiments import fmt_value, registry, thesis_rows
 
 FAKE = "zz-test-fake"
 BROKEN = "zz-test-broken"
+FAILING = "zz-test-failing-steps"
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -40,11 +42,40 @@ def fake():
         thesis=(registry.ThesisValue("final norm", "0.1353", "stats.final", "e^{-0.5·4}"),
                 registry.ThesisValue("absent", "1.0", "stats.nope", "missing key")),
         assumptions=("a fake assumption",), run=run, figures=figures,
+        constraints={"n_batches": (registry.positive_int, registry.at_most(50)),
+                     "gain": registry.positive, "label": registry.one_of("a", "b c"),
+                     "seed": (registry.nonneg_int, registry.at_most("n_batches"))},
     )
     registry.register(BROKEN, description="always fails", params={"x": 1}, run=broken)
     yield
     registry.REGISTRY.pop(FAKE, None)
     registry.REGISTRY.pop(BROKEN, None)
+
+
+def _record(status) -> Record:
+    """A Record of K = 3 batches, N = 4 steps, with the given (3, 4) status codes."""
+    K, N = 3, 4
+    z = np.zeros
+    return Record(y=z((K, N + 1, 1)), y_meas=z((K, N + 1, 1)), u=z((K, N, 1)), du=z((K, N, 1)),
+                  e=z((K, N, 1)), slack=z((K, N)), status=np.asarray(status, np.int32),
+                  iterations=z((K, N), np.int32), error_norm=z(K), error_max=z(K),
+                  reference=z((K, N, 1)))
+
+
+@pytest.fixture
+def failing():
+    """An experiment whose results hold one clean record and one with three unsolved steps:
+    PRIMAL_INFEASIBLE at batch 2, t = 1 first, then NONFINITE twice in batch 3."""
+    bad = np.zeros((3, 4), int)
+    bad[1, 1] = PRIMAL_INFEASIBLE
+    bad[2, 2:] = NONFINITE
+    registry.register(FAILING, description="closed loop with unsolved steps",
+                      params={"n_batches": 3}, constraints={"n_batches": registry.positive_int},
+                      run=lambda n_batches: {"score": 1.0,
+                                             "_records": {"clean": _record(np.zeros((3, 4))),
+                                                          "bad": _record(bad)}})
+    yield
+    registry.REGISTRY.pop(FAILING, None)
 
 
 def test_list_subprocess():
@@ -108,6 +139,181 @@ def test_bad_input_exits_nonzero_with_one_line(fake, tmp_path, capsys, argv, mes
     assert err.count("\n") == 1 and "Traceback" not in err
     assert message in err
     assert not (tmp_path / FAKE).exists()  # nothing ran
+
+
+@pytest.mark.parametrize(
+    "sets, message",
+    [
+        (["n_batches=0"], "n_batches=0: must be a positive integer"),
+        (["n_batches=51"], "n_batches=51: must be ≤ 50"),
+        (["gain=nan"], "gain=nan: must be a finite number > 0"),
+        (["gain=-1"], "gain=-1.0: must be a finite number > 0"),
+        (["gain=inf"], "gain=inf: must be a finite number > 0"),
+        (["label=zz"], "label='zz': must be one of 'a', 'b c'"),
+        (["seed=4", "n_batches=3"], "seed=4: must be ≤ n_batches = 3"),   # across parameters
+    ],
+)
+def test_constraint_violations_exit_2_naming_the_parameter(fake, tmp_path, capsys, sets, message):
+    argv = ["run", FAKE, "--out", str(tmp_path / "out")]
+    for item in sets:
+        argv += ["--set", item]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"jilmpc: error: {FAKE}: ") and message in err, err
+    assert list(tmp_path.iterdir()) == []  # no output folder
+
+
+def test_bad_output_paths_exit_2_before_any_work(fake, tmp_path, capsys):
+    afile = tmp_path / "a-file"
+    afile.write_text("x")
+    for out, message in [("/dev/null/x", "'/dev/null' is not a directory"),
+                         (str(afile), "exists and is not a directory"),
+                         (str(afile / "sub" / "dir"), "is not a directory")]:
+        for argv in (["run", FAKE, "--out", out], ["reproduce", "--only", FAKE, "--out", out,
+                                                   "--no-progress"]):
+            assert cli.main(argv) == 2, argv
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and err.startswith("jilmpc: error: --out: "), err
+            assert message in err and out in err, err
+    (tmp_path / FAKE).write_text("in the way")   # OUT/NAME is a file
+    assert cli.main(["run", FAKE, "--out", str(tmp_path)]) == 2
+    assert "exists and is not a directory" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", FAKE]   # nothing created
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0,
+                    reason="root may write to any folder, whatever its mode")
+def test_unwritable_output_folder_exits_2(fake, tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    try:
+        assert cli.main(["run", FAKE, "--out", str(locked / "out")]) == 2
+        assert "is not writable" in capsys.readouterr().err
+        assert list(locked.iterdir()) == []
+    finally:
+        locked.chmod(0o700)
+
+
+@pytest.mark.parametrize(
+    "name, sets, message",
+    [
+        ("ch2-case1", ["n_batches=0"], "n_batches=0: must be a positive integer"),
+        ("ch2-case1", ["W=nan"], "W=nan: must be a finite number ≥ 0"),
+        ("ch2-case1", ["p=1000"], "p=1000: must be ≤ 160"),
+        ("ch2-case1", ["m=90"], "m=90: must be ≤ p = 80"),
+        ("ch4-example4", ["model=other"], "model='other': must be one of 'thesis', 'linearised'"),
+        ("ch5-example1", ["p_ili=300", "N=200"], "p_ili=300: must be ≤ N = 200"),
+        ("ch3-example", ["N=50"], "N=50: must be ≥ 80"),
+    ],
+)
+def test_thesis_experiments_reject_bad_values_before_work(tmp_path, capsys, name, sets, message):
+    """The issue's cases on the registered experiments: each is refused by its constraints
+    (in-process, so nothing runs: a run would take seconds to minutes)."""
+    argv = ["run", name, "--out", str(tmp_path)]
+    for item in sets:
+        argv += ["--set", item]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err and name in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_every_parameter_of_every_experiment_is_constrained():
+    """A new parameter needs its check; register() already refuses defaults (and quick
+    configurations) that fail their own checks."""
+    for exp in registry.REGISTRY.values():
+        if not exp.name.startswith("zz-test"):
+            assert set(exp.constraints) == set(exp.params), exp.name
+
+
+def test_register_rejects_bad_constraints():
+    with pytest.raises(ValueError, match="default or quick configuration fails"):
+        registry.register("zz-test-c1", description="", params={"n": 0},
+                          constraints={"n": registry.positive_int}, run=lambda n: {})
+    with pytest.raises(ValueError, match="fails its own constraints: n=2: must be ≤ 1"):
+        registry.register("zz-test-c2", description="", params={"n": 1}, quick={"n": 2},
+                          constraints={"n": registry.at_most(1)}, run=lambda n: {})
+    with pytest.raises(ValueError, match="which are not parameters"):
+        registry.register("zz-test-c3", description="", params={"n": 1},
+                          constraints={"k": registry.positive_int}, run=lambda n: {})
+    with pytest.raises(TypeError, match="check"):
+        registry.register("zz-test-c4", description="", params={"n": 1},
+                          constraints={"n": "positive"}, run=lambda n: {})
+    assert not {f"zz-test-c{i}" for i in range(1, 5)} & set(registry.REGISTRY)
+
+
+def test_checks_accept_and_refuse():
+    """Each check on values on both sides of its boundary (bools are not integers)."""
+    cases = [(registry.positive_int, [1, np.int64(7)], [0, -1, 1.0, True, "1"]),
+             (registry.nonneg_int, [0, 3], [-1, 0.5, False]),
+             (registry.positive, [1e-300, 2], [0, -1.0, float("nan"), float("inf"), True]),
+             (registry.nonneg, [0.0, 5], [-1e-12, float("nan"), float("-inf")]),
+             (registry.finite, [-3.0, 0], [float("nan"), float("inf"), "x"]),
+             (registry.boolean, [True, False], [0, 1, "true"]),
+             (registry.list_of(registry.positive), [[1.0], [2, 3]], [[], [1, 0], 1.0]),
+             (registry.list_of(registry.positive_int, min_len=0), [[]], [[0]])]
+    for check, good, bad in cases:
+        assert [check(v, {}) for v in good] == [None] * len(good), check
+        assert all(isinstance(check(v, {}), str) for v in bad), check
+    assert registry.at_most("p")(5, {"p": 5}) is None and registry.at_most("p")(6, {"p": 5})
+    assert registry.at_least(80)(80, {}) is None and registry.at_least(80)(79, {})
+    assert registry.above("lo")(1.0, {"lo": 0.5}) is None and registry.above("lo")(0.5, {"lo": 0.5})
+
+
+def test_run_experiment_validates_python_overrides_too(fake, tmp_path):
+    with pytest.raises(ValueError, match="n_batches=0: must be a positive integer"):
+        registry.run_experiment(FAKE, tmp_path, {"n_batches": 0})
+    with pytest.raises(ValueError, match="output path '/dev/null/x' cannot be created"):
+        registry.run_experiment(FAKE, "/dev/null/x")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_run_that_raises_leaves_no_folder(fake, tmp_path):
+    with pytest.raises(RuntimeError, match="deliberate failure"):
+        registry.run_experiment(BROKEN, tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unsolved_closed_loop_steps_warn_and_are_counted(failing, tmp_path, capsys):
+    with pytest.warns(registry.ClosedLoopWarning) as caught:
+        summary = registry.run_experiment(FAILING, tmp_path / "py")
+    assert len(caught) == 1   # one warning per failing record; the clean one is silent
+    msg = str(caught[0].message)
+    assert msg == (f"{FAILING}: 3 closed-loop step(s) not solved in _records.bad; first at "
+                   "batch 2, t = 1: status 2 primal_infeasible")
+    assert summary["failures"] == {"count": 3, "records": [
+        {"record": "_records.bad", "count": 3, "batch": 2, "t": 1, "status": 2,
+         "name": "primal_infeasible", "lane": []}]}
+    on_disk = json.loads((tmp_path / "py" / FAILING / "summary.json").read_text())
+    assert on_disk["failures"]["count"] == 3
+
+    assert cli.main(["run", FAILING, "--out", str(tmp_path / "cli")]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == f"jilmpc: warning: {msg}\n"
+    assert "3 closed-loop step(s) not solved" in captured.out
+    assert cli.main(["reproduce", "--only", FAILING, "--out", str(tmp_path / "rep"),
+                     "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert f"jilmpc: warning: {msg}" in err and "3 closed-loop step(s) not solved" in err
+    assert "| ok, 3 unsolved steps |" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_clean_records_give_no_warning(fake, tmp_path, recwarn):
+    summary = registry.run_experiment(FAKE, tmp_path)
+    assert summary["failures"] == {"count": 0, "records": []}
+    assert not [w for w in recwarn if issubclass(w.category, registry.ClosedLoopWarning)]
+
+
+def test_bad_value_subprocess_exit_2_one_line(tmp_path):
+    """The console entry point end to end: exit 2, one stderr line, no folder."""
+    res = subprocess.run([sys.executable, "-m", "jilmpc.cli", "run", "ch2-case1", "--set",
+                          "n_batches=0", "--out", str(tmp_path / "out")],
+                         capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert res.returncode == 2
+    assert res.stderr == "jilmpc: error: ch2-case1: n_batches=0: must be a positive integer\n"
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_unknown_name_subprocess_has_no_traceback():
