@@ -1,4 +1,4 @@
-"""Monte-Carlo sweeps over PRNG keys and parameter grids: vmap, chunks, devices, resume.
+"""Monte-Carlo sweeps over PRNG keys and parameter grids: vmap, chunks, devices, processes, resume.
 
 ``sweep(fn, key, n)`` evaluates ``fn(key_i, params_p)`` for ``n`` independent
 realisations (keys ``jax.random.split(key, n)``) and, optionally, for every
@@ -6,35 +6,49 @@ parameter setting ``p`` of a grid, as one ``jax.vmap`` per chunk of work items.
 Each chunk is laid out along a 1-D ``jax.sharding.Mesh`` over ``devices`` (axis
 ``"d"``) with ``NamedSharding`` and run by one ``jax.jit`` with
 ``in_shardings``/``out_shardings``: XLA partitions the batch, there is no
-scheduler of ours. Several hosts: call ``jax.distributed.initialize()`` in every
-process first; ``jax.devices()`` then lists the devices of all hosts, inputs are
-assembled with ``jax.make_array_from_callback`` (each host holds the same keys)
-and results are gathered with ``multihost_utils.process_allgather``, so every
-process returns the full result (only process 0 writes checkpoints).
+scheduler of ours.
+
+Several processes (hosts): call ``jax.distributed.initialize()`` in every process
+first and run the same ``sweep`` call in each; ``jax.devices()`` then lists the
+devices of all processes, inputs are assembled with ``jax.make_array_from_callback``
+(each process holds the same keys) and results are gathered with
+``multihost_utils.process_allgather``, so every process returns the full result.
 
 Work items are ordered parameter-major: item ``i`` is setting ``i // n`` with
 realisation ``i % n``. The same ``n`` keys are used for every setting (common
 random numbers), so differences between settings are not blurred by noise.
-Realisation keys depend only on ``key`` and ``n``, never on chunking or devices,
-so chunking and sharding do not change results.
+Realisation keys depend only on ``key`` and ``n``, never on chunking, devices or
+the number of processes.
 
-Resuming: with ``checkpoint_dir`` every finished chunk is written atomically
-(``chunk_00003.npz`` via a temporary file and ``os.replace``) together with a
-JSON manifest. Both carry a configuration hash of: the traced computation of
-``fn`` (its jaxpr with Python addresses removed, and the values of every array
-it closes over, e.g. controller weights), the keys, the parameter values, ``n``
-and the chunk size. A re-run with the same hash loads finished chunks and
-computes only the rest, so an interrupted-then-resumed sweep returns exactly the
-arrays of an uninterrupted one; a different hash discards the old chunks.
+Checkpoints (``checkpoint_dir``): every finished chunk of items ``[lo, hi)`` is
+written as ``chunk_<lo>_<hi>.npz`` (a temporary file, fsync, ``os.replace``), then
+``manifest.json`` (written the same way) records the configuration hash and each
+chunk's item range and SHA-256. The configuration hash covers the traced
+computation of ``fn`` (its jaxpr with Python addresses removed, and the values of
+every array it closes over, e.g. controller weights), the keys, the parameter
+values, ``n`` and ``config``; the chunk size and the devices are not part of it,
+because they do not change what an item computes. A re-run with the same hash
+loads every chunk that verifies (checksum, readable, same hash, shapes) and
+computes only the missing items, so an interrupted-then-resumed sweep returns the
+arrays of an uninterrupted one, also with another chunk size or process count.
+Faults are repaired, never hidden: a chunk that fails its checksum or cannot be
+read is named in a ``RuntimeWarning``, renamed ``<name>.corrupt-<k>`` and its items
+recomputed; a manifest that cannot be read is renamed the same way and rebuilt from
+the chunks that verify. A finished chunk is deleted only with ``overwrite=True``;
+a directory holding another configuration's checkpoint is a ``ValueError``. With
+several processes, process 0 alone reads and writes the directory and broadcasts
+what it loaded, so the other processes need not see it.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import itertools
 import json
 import os
 import re
+import warnings
 import weakref
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -43,8 +57,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as PS
+from tqdm.auto import tqdm
+
+from ._misc import as_positive_int
 
 __all__ = ["grid", "sweep", "sweep_stats", "SweepStats", "config_hash"]
 
@@ -60,25 +78,30 @@ _CHUNK_MEMORY: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 # fn -> {(key impl, has params, devices): jitted vmapped runner}: a repeated sweep of the
 # same fn reuses its compiled chunk function (XLA's cache is keyed by the jitted callable).
 _RUNNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_FORMAT = "jilmpc.sweep-checkpoint/2"  # in the manifest and in every configuration hash
+_MANIFEST = "manifest.json"
 
 
 def grid(axes: Mapping[str, Sequence[Any]]) -> dict[str, np.ndarray]:
     """Cartesian product of parameter lists as a dict of stacked arrays.
 
-    ``grid({"R": [0.1, 0.01], "m": [5, 10, 20]})`` gives 6 settings in
-    ``itertools.product`` order (the last key varies fastest):
-    ``{"R": [0.1, 0.1, 0.1, 0.01, 0.01, 0.01], "m": [5, 10, 20, 5, 10, 20]}``.
-    A result of ``sweep`` over it reshapes to ``(2, 3, n, ...)``.
+    The settings come in ``itertools.product`` order (the last key varies fastest); a
+    result of ``sweep`` over them reshapes to ``(len(axes[k0]), len(axes[k1]), ..., n, ...)``.
 
     Returns:
         dict of arrays with leading axis ``prod(len(v))``.
+
+    Example:
+        >>> g = jl.grid({"R": [0.1, 0.01], "m": [5, 10, 20]})
+        >>> g["R"].tolist(), g["m"].tolist()
+        ([0.1, 0.1, 0.1, 0.01, 0.01, 0.01], [5, 10, 20, 5, 10, 20])
     """
     if not isinstance(axes, Mapping) or not axes:
         raise ValueError("grid: pass a non-empty dict {name: list of values}")
     names = list(axes)
     lists = []
     for name in names:
-        vals = list(axes[name]) if not isinstance(axes[name], np.ndarray) else list(axes[name])
+        vals = list(axes[name])
         if not vals:
             raise ValueError(f"grid: parameter {name!r} has no values")
         lists.append(vals)
@@ -109,18 +132,16 @@ def _hash_update_tree(h, tree) -> None:
         h.update(np.ascontiguousarray(arr).tobytes())
 
 
-def config_hash(fn: Callable, keys, params, n: int, chunk_size: int, extra: Any = None) -> str:
-    """SHA-256 of the sweep configuration (see the module docstring)."""
+def _trace_config(fn: Callable, keys, params, n: int, extra: Any):
+    """(configuration hash, ``fn``'s output shapes for one item) from one trace of ``fn``."""
     h = hashlib.sha256()
-    h.update(f"jilmpc.sweep/1 n={n} chunk={chunk_size} x64={jax.config.jax_enable_x64}".encode())
+    h.update(f"{_FORMAT} n={n} x64={jax.config.jax_enable_x64}".encode())
     h.update(str(jax.random.key_impl(keys)).encode())
     h.update(np.ascontiguousarray(np.asarray(jax.random.key_data(keys))).tobytes())
     _hash_update_tree(h, params)
-    k0 = keys[0]
     p0 = None if params is None else jax.tree.map(lambda a: jnp.asarray(a)[0], params)
-    closed = jax.make_jaxpr(fn)(k0, p0)
-    text = re.sub(r"0x[0-9a-fA-F]+", "0x", str(closed.jaxpr))
-    h.update(text.encode())
+    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(keys[0], p0)
+    h.update(re.sub(r"0x[0-9a-fA-F]+", "0x", str(closed.jaxpr)).encode())
     for c in closed.consts:
         try:
             arr = np.asarray(c)
@@ -130,7 +151,26 @@ def config_hash(fn: Callable, keys, params, n: int, chunk_size: int, extra: Any 
         h.update(np.ascontiguousarray(arr).tobytes())
     if extra is not None:
         h.update(json.dumps(extra, sort_keys=True, default=str).encode())
-    return h.hexdigest()
+    return h.hexdigest(), out_shape
+
+
+def config_hash(fn: Callable, keys, params, n: int, extra: Any = None) -> str:
+    """SHA-256 (hex) of a sweep's configuration: what ``checkpoint_dir`` resumes on.
+
+    ``keys`` are the ``n`` realisation keys, ``params`` the stacked settings (or
+    ``None``), ``extra`` the JSON-able ``config`` of :func:`sweep`. Covers ``fn``'s
+    jaxpr (Python addresses removed) and the arrays it closes over, the keys, the
+    parameter values, ``n``, ``extra`` and x64; not the chunk size or the devices.
+
+    Example:
+        >>> from jilmpc.sweep import config_hash
+        >>> keys = jax.random.split(jax.random.key(0), 4)
+        >>> a = config_hash(lambda k, p: jax.random.normal(k), keys, None, 4)
+        >>> b = config_hash(lambda k, p: 2.0 * jax.random.normal(k), keys, None, 4)
+        >>> len(a), a == b
+        (64, False)
+    """
+    return _trace_config(fn, keys, params, n, extra)[0]
 
 
 def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, budget: int,
@@ -186,24 +226,217 @@ def _put(arr: np.ndarray, sharding) -> jax.Array:
 def _gather(tree):
     if jax.process_count() == 1:
         return jax.tree.map(np.asarray, tree)
-    from jax.experimental import multihost_utils
-
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def _broadcast_from_0(arrays: list[np.ndarray]) -> list[np.ndarray]:
+    """Process 0's arrays on every process, bit for bit (sent as bytes: the broadcast is a
+    sum with the other processes' zeros, which would turn -0.0 into +0.0)."""
+    if jax.process_count() == 1:
+        return arrays
+    raw = [np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays]
+    got = multihost_utils.broadcast_one_to_all(raw)
+    return [np.asarray(g, np.uint8).view(a.dtype).reshape(a.shape) for g, a in zip(got, arrays, strict=True)]
 
 
-def _atomic_savez(path: Path, arrays: dict) -> None:
+def _fsync_dir(path: Path) -> None:
+    if hasattr(os, "O_DIRECTORY"):  # POSIX: make the rename itself durable
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one."""
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
     with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        fh.write(data)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _move_aside(path: Path) -> Path:
+    """Rename ``path`` to ``<name>.corrupt-<k>`` with the first unused k (kept for the user)."""
+    k = 1
+    while path.with_name(f"{path.name}.corrupt-{k}").exists():
+        k += 1
+    aside = path.with_name(f"{path.name}.corrupt-{k}")
+    os.replace(path, aside)
+    return aside
+
+
+def _chunk_name(lo: int, hi: int) -> str:
+    return f"chunk_{lo:09d}_{hi:09d}.npz"
+
+
+class _Chunk(NamedTuple):
+    lo: int
+    hi: int
+    sha256: str
+    leaves: list
+
+
+class _Checkpoint:
+    """One checkpoint directory as process 0 sees it (the module docstring's rules)."""
+
+    def __init__(self, path: Path, chash: str, total: int, specs: list, meta: dict):
+        self.path, self.chash, self.total, self.specs, self.meta = path, chash, total, specs, meta
+        self.entries: dict[str, dict] = {}  # file name -> {"lo", "hi", "sha256"}
+
+    def changed(self) -> ValueError:
+        return ValueError(
+            f"sweep: checkpoint_dir {self.path} holds the checkpoint of another configuration "
+            "(fn, the arrays it closes over, key, n, params or config differ, or an older "
+            "jilmpc wrote it); pass overwrite=True to delete it and start again, or choose a "
+            "new checkpoint_dir")
+
+    def _warn(self, message: str) -> None:
+        warnings.warn(f"sweep: {message}", RuntimeWarning, stacklevel=5)  # the caller of sweep
+
+    def open(self, overwrite: bool) -> list[_Chunk]:
+        """Prepare the directory and return the finished chunks that verify."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        for tmp in self.path.glob(".tmp-*"):  # a write an interrupted run did not finish
+            tmp.unlink(missing_ok=True)
+        manifest = self.path / _MANIFEST
+        files = sorted(self.path.glob("chunk_*.npz"))
+        if overwrite:
+            for f in files:
+                f.unlink()
+            manifest.unlink(missing_ok=True)
+            return []
+        listed, unreadable = self._read_manifest()
+        if unreadable is not None:
+            aside = _move_aside(manifest)
+            self._warn(f"checkpoint manifest {manifest} is unreadable ({unreadable}); moved to "
+                       f"{aside.name}, rebuilt from the chunks that verify")
+        elif listed is None and files:
+            self._warn(f"checkpoint_dir {self.path} has chunk files but no {_MANIFEST}; "
+                       "rebuilt from the chunks that verify")
+        entries = {} if listed is None else listed["chunks"]
+        covered = np.zeros(self.total, bool)
+        loaded = []
+        for f in files:
+            chunk, why = self._verify(f, entries.get(f.name))
+            if why is not None:
+                aside = _move_aside(f)
+                self._warn(f"checkpoint chunk {f} is corrupt ({why}); moved to {aside.name}, "
+                           "its items are recomputed")
+            elif not covered[chunk.lo:chunk.hi].any():  # (an overlapping file is left alone)
+                covered[chunk.lo:chunk.hi] = True
+                loaded.append(chunk)
+                self.entries[f.name] = {"lo": chunk.lo, "hi": chunk.hi, "sha256": chunk.sha256}
+        for name in sorted(set(entries) - {f.name for f in files}):
+            self._warn(f"checkpoint chunk {self.path / name} is listed in {_MANIFEST} but "
+                       "missing; its items are recomputed")
+        if listed is None or set(entries) != set(self.entries):
+            self._write_manifest()
+        return loaded
+
+    def _read_manifest(self):
+        """(manifest, None), (None, None) if there is none, or (None, why it is unreadable);
+        a readable manifest of another configuration or format raises ``changed()``."""
+        path = self.path / _MANIFEST
+        if not path.exists():
+            return None, None
+        try:
+            m = json.loads(path.read_text())
+            chash, fmt = m["config_hash"], m.get("format")
+            if not isinstance(chash, str):
+                raise TypeError("config_hash is not a string")
+            chunks = {} if fmt != _FORMAT else {
+                str(c["file"]): {"lo": int(c["lo"]), "hi": int(c["hi"]), "sha256": str(c["sha256"])}
+                for c in m["chunks"]}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            return None, f"{type(exc).__name__}: {exc}"
+        if fmt != _FORMAT or chash != self.chash:
+            raise self.changed()
+        return {"config_hash": chash, "chunks": chunks}, None
+
+    def _verify(self, path: Path, entry: dict | None):
+        """(chunk, None) if ``path`` is a finished chunk of this sweep, else (None, why); a
+        readable chunk of another configuration raises ``changed()``."""
+        data = path.read_bytes()
+        digest = hashlib.sha256(data).hexdigest()
+        if entry is not None and entry["sha256"] != digest:
+            return None, f"its SHA-256 is not the one in {_MANIFEST}"
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                stored = str(z["__config_hash__"])
+                if stored == self.chash:
+                    lo, hi = (int(v) for v in z["__range__"])
+                    leaves = [z[f"leaf_{j}"] for j in range(int(z["__n_leaves__"]))]
+        except Exception as exc:  # a damaged zip or .npy raises BadZipFile, EOFError, zlib.error, ...
+            return None, f"unreadable: {type(exc).__name__}: {exc}"
+        if stored != self.chash:
+            raise self.changed()
+        if not (0 <= lo < hi <= self.total) or path.name != _chunk_name(lo, hi) or (
+                entry is not None and (entry["lo"], entry["hi"]) != (lo, hi)):
+            return None, f"its item range [{lo}, {hi}) does not fit its name or the sweep"
+        if len(leaves) != len(self.specs) or any(
+                leaf.shape != (hi - lo, *s.shape) or leaf.dtype != s.dtype
+                for leaf, s in zip(leaves, self.specs, strict=False)):
+            return None, "its arrays do not have the shapes of this sweep's output"
+        return _Chunk(lo, hi, digest, leaves), None
+
+    def write(self, lo: int, hi: int, leaves: list) -> None:
+        arrays = {f"leaf_{j}": leaf for j, leaf in enumerate(leaves)}
+        arrays["__config_hash__"] = np.asarray(self.chash)
+        arrays["__n_leaves__"] = np.asarray(len(leaves))
+        arrays["__range__"] = np.asarray([lo, hi])
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        data = buf.getvalue()
+        name = _chunk_name(lo, hi)
+        _atomic_write(self.path / name, data)
+        self.entries[name] = {"lo": lo, "hi": hi, "sha256": hashlib.sha256(data).hexdigest()}
+        self._write_manifest()
+
+    def _write_manifest(self) -> None:
+        chunks = [{"file": name, **e} for name, e in sorted(self.entries.items(), key=lambda x: x[1]["lo"])]
+        manifest = {"format": _FORMAT, "config_hash": self.chash, **self.meta, "chunks": chunks}
+        _atomic_write(self.path / _MANIFEST, json.dumps(manifest, indent=1).encode())
+
+
+def _open_checkpoint(path: Path, chash: str, total: int, specs: list, meta: dict,
+                     overwrite: bool):
+    """Process 0 opens the checkpoint; every process gets (checkpoint or None, covered items,
+    loaded values (total, ...) per output leaf)."""
+    store, loaded, failure = None, [], None
+    if jax.process_index() == 0:
+        store = _Checkpoint(path, chash, total, specs, meta)
+        try:
+            loaded = store.open(overwrite)
+        except (ValueError, OSError) as exc:
+            failure = exc
+    if jax.process_count() > 1:
+        (code,) = _broadcast_from_0([np.asarray([failure is not None], np.uint8)])
+        if code[0] and failure is None:
+            raise ValueError(f"sweep: process 0 could not use checkpoint_dir {path} (its error "
+                             "says why); nothing was computed")
+    if failure is not None:
+        raise failure
+    covered = np.zeros(total, bool)
+    values = [np.zeros((total, *s.shape), s.dtype) for s in specs]
+    for ch in loaded:
+        covered[ch.lo:ch.hi] = True
+        for v, leaf in zip(values, ch.leaves, strict=True):
+            v[ch.lo:ch.hi] = leaf
+    covered, *values = _broadcast_from_0([covered, *values])
+    return store, covered, values
+
+
+def _pieces(missing: np.ndarray, chunk: int) -> list[tuple[int, int]]:
+    """Contiguous runs of the ``missing`` items, split into ranges of at most ``chunk``."""
+    out = []
+    for run in np.split(missing, np.flatnonzero(np.diff(missing) != 1) + 1):
+        for s in range(0, run.size, chunk):
+            out.append((int(run[s]), int(run[min(s + chunk, run.size) - 1]) + 1))
+    return out
 
 
 def sweep(
@@ -215,6 +448,7 @@ def sweep(
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     checkpoint_dir: str | os.PathLike | None = None,
+    overwrite: bool = False,
     progress: bool = True,
     memory_budget: int = DEFAULT_MEMORY_BUDGET,
     config: Any = None,
@@ -227,7 +461,7 @@ def sweep(
             ``lambda k, p: jl.simulate(plant, ctrl, 20, k).error_norm``. Must be
             jit/vmap-able.
         key: a PRNG key; realisation i uses ``jax.random.split(key, n)[i]``.
-        n: number of realisations per setting.
+        n: number of realisations per setting (an integer ≥ 1).
         params: ``None``; a pytree whose leaves share a leading axis of P
             settings; or a dict of lists, expanded to their cartesian product by
             ``grid`` (P = product of the lengths).
@@ -237,27 +471,40 @@ def sweep(
             per device (arguments, outputs and temporaries, all counted per item),
             at most 256 items per device on CPU (larger vmaps run slower there).
         devices: devices to shard each chunk over (default ``jax.devices()``,
-            all hosts' devices after ``jax.distributed.initialize``).
-        checkpoint_dir: if given, finished chunks are saved there and reused by a
-            re-run with the same configuration hash (module docstring).
-        progress: draw a tqdm bar advancing once per chunk.
+            all processes' devices after ``jax.distributed.initialize``).
+        checkpoint_dir: if given, finished chunks are saved there and a re-run
+            with the same configuration computes only the items not yet saved
+            (module docstring: checksums, repair of corrupt files, several
+            processes).
+        overwrite: delete a checkpoint already in ``checkpoint_dir`` and start
+            again. Without it a checkpoint of another configuration is a
+            ``ValueError`` and nothing there is touched.
+        progress: draw a tqdm bar advancing once per computed chunk.
         memory_budget: bytes per chunk for the automatic chunk size.
         config: extra JSON-able data mixed into the configuration hash (use it
             for anything ``fn`` reads that the trace does not see).
 
     Returns:
         The pytree ``fn`` returns, with NumPy leaves of shape ``(n, ...)``
-        (no ``params``) or ``(P, n, ...)``.
+        (no ``params``) or ``(P, n, ...)``, the same on every process.
 
     Example:
-        >>> out = sweep(lambda k, p: jax.random.normal(k, (3,)) * p["s"], key, 8,
-        ...             params={"s": [1.0, 2.0]}, progress=False)   # (2, 8, 3)
+        >>> f = lambda k, p: jax.random.normal(k, (3,)) * p["s"]
+        >>> out = jl.sweep(f, jax.random.key(0), 8, params={"s": [1.0, 2.0]}, progress=False)
+        >>> out.shape
+        (2, 8, 3)
+        >>> bool(np.all(out[1] == 2.0 * out[0]))           # common random numbers
+        True
+        >>> keys = jax.random.split(jax.random.key(0), 8)  # realisation i: key split(key, n)[i]
+        >>> bool(np.allclose(out[0, 5], jax.random.normal(keys[5], (3,)), rtol=0, atol=1e-15))
+        True
     """
-    from tqdm.auto import tqdm
-
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"sweep: n must be a positive integer, got {n}")
+    n = as_positive_int(n, "sweep: n")
+    if chunk_size is not None:
+        chunk_size = as_positive_int(chunk_size, "sweep: chunk_size")
+    memory_budget = as_positive_int(memory_budget, "sweep: memory_budget")
+    if not isinstance(overwrite, bool):
+        raise TypeError(f"sweep: overwrite must be True or False, got {overwrite!r}")
     if _is_grid_spec(params):
         params = grid(params)
     if params is not None:
@@ -293,8 +540,8 @@ def sweep(
 
         batched = jax.vmap(one, in_axes=(0, None if params is None else 0))
         in_sh = (shard, None if params is None else shard)
-        per_fn[cache_key] = (batched, jax.jit(batched, in_shardings=in_sh, out_shardings=shard))
-    batched, run_chunk = per_fn[cache_key]
+        per_fn[cache_key] = jax.jit(batched, in_shardings=in_sh, out_shardings=shard)
+    run_chunk = per_fn[cache_key]
 
     if chunk_size is None:
         try:
@@ -304,80 +551,38 @@ def sweep(
         chunk = _auto_chunk(run_chunk, key_data, params, n, devices, shard, total,
                             memory_budget, mem_cache)
     else:
-        chunk = int(chunk_size)
-        if chunk < 1:
-            raise ValueError(f"sweep: chunk_size must be a positive integer, got {chunk_size}")
-        chunk = -(-min(chunk, -(-total // n_dev) * n_dev) // n_dev) * n_dev
-    n_chunks = -(-total // chunk)
+        chunk = -(-min(chunk_size, -(-total // n_dev) * n_dev) // n_dev) * n_dev
 
-    ckpt = None
-    chash = None
-    done: set[int] = set()
+    store, out_struct, values = None, None, None
+    covered = np.zeros(total, bool)
     if checkpoint_dir is not None:
-        ckpt = Path(checkpoint_dir)
-        ckpt.mkdir(parents=True, exist_ok=True)
-        chash = config_hash(fn, keys, params, n, chunk, config)
-        manifest = ckpt / "manifest.json"
-        old = None
-        if manifest.exists():
-            try:
-                old = json.loads(manifest.read_text())
-            except (json.JSONDecodeError, OSError):
-                old = None
-        if old is None or old.get("config_hash") != chash:
-            for f in ckpt.glob("chunk_*.npz"):
-                f.unlink(missing_ok=True)
-        for f in ckpt.glob(".tmp-*"):
-            f.unlink(missing_ok=True)
-        for i in range(n_chunks):
-            if (ckpt / f"chunk_{i:05d}.npz").exists():
-                done.add(i)
+        chash, out_shape = _trace_config(fn, keys, params, n, config)
+        out_struct = jax.tree.structure(out_shape)
+        meta = {"n": n, "n_settings": n_set, "total": total, "chunk_size": chunk}
+        store, covered, values = _open_checkpoint(Path(checkpoint_dir), chash, total,
+                                                  jax.tree.leaves(out_shape), meta, overwrite)
 
-    out_struct = None
-    pieces: list = [None] * n_chunks
-    bar = tqdm(total=n_chunks, disable=not progress, desc="sweep", unit="chunk",
-               initial=0, leave=False)
-    try:
-        for c in range(n_chunks):
-            lo, hi = c * chunk, min((c + 1) * chunk, total)
-            if c in done:
-                with np.load(ckpt / f"chunk_{c:05d}.npz") as z:
-                    if str(z["__config_hash__"]) == chash:
-                        pieces[c] = [z[f"leaf_{j}"] for j in range(int(z["__n_leaves__"]))]
-                        bar.update(1)
-                        continue
-            items = np.arange(lo, lo + chunk)
-            items = np.minimum(items, total - 1)  # pad the last chunk by repetition
+    todo = _pieces(np.flatnonzero(~covered), chunk)
+    with tqdm(total=len(todo), disable=not progress, desc="sweep", unit="chunk",
+              leave=False) as bar:
+        for lo, hi in todo:
+            items = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad by repetition
             kd = _put(key_data[items % n], shard)
             pp = None if params is None else jax.tree.map(
                 lambda a, it=items: _put(a[it // n], shard), params)
-            out = _gather(run_chunk(kd, pp))
-            leaves, out_struct = jax.tree.flatten(out)
-            leaves = [np.asarray(leaf)[: hi - lo] for leaf in leaves]
-            pieces[c] = leaves
-            if ckpt is not None and jax.process_index() == 0:
-                arrays = {f"leaf_{j}": leaf for j, leaf in enumerate(leaves)}
-                arrays["__config_hash__"] = np.asarray(chash)
-                arrays["__n_leaves__"] = np.asarray(len(leaves))
-                _atomic_savez(ckpt / f"chunk_{c:05d}.npz", arrays)
-                _atomic_write_text(ckpt / "manifest.json", json.dumps({
-                    "config_hash": chash, "n": n, "n_settings": n_set, "chunk_size": chunk,
-                    "n_chunks": n_chunks,
-                    "done": sorted(i for i in range(n_chunks)
-                                   if (ckpt / f"chunk_{i:05d}.npz").exists()),
-                }, indent=1))
+            leaves, out_struct = jax.tree.flatten(_gather(run_chunk(kd, pp)))
+            leaves = [leaf[: hi - lo] for leaf in leaves]
+            if values is None:
+                values = [np.empty((total, *leaf.shape[1:]), leaf.dtype) for leaf in leaves]
+            for v, leaf in zip(values, leaves, strict=True):
+                v[lo:hi] = leaf
+            if store is not None:
+                store.write(lo, hi, leaves)
             bar.update(1)
-    finally:
-        bar.close()
 
-    if out_struct is None:  # every chunk came from disk: structure from a shape-only trace
-        kd = jnp.asarray(key_data[:1])
-        pp = None if params is None else jax.tree.map(lambda a: jnp.asarray(a)[:1], params)
-        out_struct = jax.tree.structure(jax.eval_shape(batched, kd, pp))
-    leaves = [np.concatenate([p[j] for p in pieces], axis=0) for j in range(len(pieces[0]))]
     if params is not None:
-        leaves = [leaf.reshape((n_set, n) + leaf.shape[1:]) for leaf in leaves]
-    return jax.tree.unflatten(out_struct, leaves)
+        values = [v.reshape((n_set, n, *v.shape[1:])) for v in values]
+    return jax.tree.unflatten(out_struct, values)
 
 
 class SweepStats(NamedTuple):
@@ -402,6 +607,13 @@ def sweep_stats(values, *, q: Sequence[float] = (0.05, 0.25, 0.5, 0.75, 0.95),
     values: e.g. per-batch error norms ``(n_realisations, K)`` from a sweep of
     ``rec.error_norm``; statistics are taken along ``axis`` (the realisations),
     giving ``(K,)`` per statistic.
+
+    Example:
+        >>> s = jl.sweep_stats(np.array([[1.0, 10.0], [2.0, 20.0], [4.0, 30.0]]), q=(0.5,))
+        >>> np.round(s.mean, 6).tolist(), s.quantiles.tolist(), s.n
+        ([2.333333, 20.0], [[2.0, 20.0]], 3)
+        >>> round(float(s.std[1]), 6)
+        10.0
     """
     v = np.asarray(values, dtype=np.float64)
     n = v.shape[axis]

@@ -4,12 +4,15 @@ References are independent: an explicit Python loop over ``fn(key_i, p)``
 (``jax.random.split`` keys), NumPy statistics, and a fresh uninterrupted run.
 """
 
+import hashlib
+import json
 import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -113,13 +116,19 @@ def test_bad_arguments():
         sweep(toy, jax.random.key(0), 0, progress=False)
     with pytest.raises(ValueError, match="chunk_size"):
         sweep(toy, jax.random.key(0), 2, chunk_size=0, progress=False)
+    # one integer rule: a float count is an error, never truncated; NumPy integers are counts
+    for bad in (2.7, 2.0, True, "3"):
+        with pytest.raises(TypeError, match="n must be an integer"):
+            sweep(toy, jax.random.key(0), bad, progress=False)
+    with pytest.raises(TypeError, match="chunk_size must be an integer"):
+        sweep(toy, jax.random.key(0), 4, chunk_size=2.5, progress=False)
+    out = sweep(toy, jax.random.key(0), np.int64(3), chunk_size=np.int32(2), progress=False)
+    assert out["norm"].shape == (3, 5)
 
 
 def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
     """chunk_size=None: the chunk XLA compiles fits memory_budget (its own memory analysis of
     a vmap of that many items, measured here), and on CPU a chunk has at most 256 items."""
-    import json
-
     key = jax.random.key(4)
 
     def compiled_bytes(b):
@@ -153,47 +162,217 @@ def test_stats_and_plot(tmp_path):
     assert plotting.save(fig, tmp_path / "sweep.png") == [str(tmp_path / "sweep.png")]
 
 
-def test_checkpoint_reuse_and_stale_configuration(tmp_path):
+def _state(folder):
+    """Every file in a checkpoint folder: name -> (bytes, mtime_ns)."""
+    return {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in sorted(folder.iterdir())}
+
+
+def _chunks(folder):
+    return sorted(f.name for f in folder.glob("chunk_*.npz"))
+
+
+def _manifest(folder):
+    return json.loads((folder / "manifest.json").read_text())
+
+
+def test_checkpoint_reuse_and_changed_configuration(tmp_path):
     key = jax.random.key(5)
     first = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
-    files = sorted(tmp_path.glob("chunk_*.npz"))
-    assert len(files) == 3 and (tmp_path / "manifest.json").exists()
-    stamp = {f: f.stat().st_mtime_ns for f in files}
+    assert len(_chunks(tmp_path)) == 3
+    m = _manifest(tmp_path)
+    assert [(c["lo"], c["hi"]) for c in m["chunks"]] == [(0, 2), (2, 4), (4, 6)]
+    for c in m["chunks"]:  # the manifest's checksum is the file's SHA-256
+        assert c["sha256"] == hashlib.sha256((tmp_path / c["file"]).read_bytes()).hexdigest()
+    before = _state(tmp_path)
     again = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
     np.testing.assert_array_equal(first["norm"], again["norm"])
-    assert {f: f.stat().st_mtime_ns for f in files} == stamp  # loaded, not recomputed
+    assert _state(tmp_path) == before  # loaded, nothing rewritten
 
-    # a changed closed-over constant changes the trace constants -> new hash, stale chunks dropped
+    # another configuration: a closed-over constant (trace constants), the key, n, config
     shift = jnp.asarray(1.0)
-    changed = sweep(lambda k, p: jax.tree.map(lambda x: x + shift, toy(k, p)), key, 6,
-                    chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+
+    def shifted(k, p):
+        return jax.tree.map(lambda x: x + shift, toy(k, p))
+
+    for fn, k, n, extra in ((shifted, key, 6, None), (toy, jax.random.key(6), 6, None),
+                            (toy, key, 7, None), (toy, key, 6, {"plant": "other"})):
+        with pytest.raises(ValueError, match="overwrite=True") as err:
+            sweep(fn, k, n, chunk_size=2, checkpoint_dir=tmp_path, config=extra, progress=False)
+        assert str(tmp_path) in str(err.value) and "new checkpoint_dir" in str(err.value)
+        assert _state(tmp_path) == before  # nothing deleted or overwritten
+    # the user asks: the old checkpoint goes, the new configuration is computed and saved
+    changed = sweep(shifted, key, 6, chunk_size=2, checkpoint_dir=tmp_path, overwrite=True,
+                    progress=False)
     np.testing.assert_allclose(changed["norm"], first["norm"] + 1.0, rtol=0, atol=1e-12)
-    # a different key or n: recomputed too
-    other = sweep(toy, jax.random.key(6), 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
-    assert not np.allclose(other["norm"], first["norm"])
-    back = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    assert len(_chunks(tmp_path)) == 3 and _state(tmp_path) != before
+    back = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, overwrite=True,
+                 progress=False)
     np.testing.assert_array_equal(back["norm"], first["norm"])
+    with pytest.raises(TypeError, match="overwrite"):
+        sweep(toy, key, 6, checkpoint_dir=tmp_path, overwrite="yes", progress=False)
 
 
+def _interrupt_after(folder, n_chunks):
+    """The folder as a run killed after its first n_chunks chunks leaves it (the manifest
+    lists what was written before it; later chunk files never existed)."""
+    m = _manifest(folder)
+    for c in m["chunks"][n_chunks:]:
+        (folder / c["file"]).unlink()
+    m["chunks"] = m["chunks"][:n_chunks]
+    (folder / "manifest.json").write_text(json.dumps(m))
+
+
+def test_resume_with_another_chunk_size_keeps_finished_chunks(tmp_path):
+    key = jax.random.key(8)
+    full = sweep(toy, key, 10, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    _interrupt_after(tmp_path, 2)  # items 0-3 finished
+    kept = _state(tmp_path)
+    kept.pop("manifest.json")
+    resumed = sweep(toy, key, 10, chunk_size=4, checkpoint_dir=tmp_path, progress=False)
+    state = _state(tmp_path)
+    assert all(state[name] == v for name, v in kept.items())  # finished chunks untouched
+    assert [(c["lo"], c["hi"]) for c in _manifest(tmp_path)["chunks"]] == [
+        (0, 2), (2, 4), (4, 8), (8, 10)]
+    # per-item arithmetic does not depend on the chunk: bitwise equal
+    np.testing.assert_array_equal(resumed["norm"], full["norm"])
+    np.testing.assert_array_equal(resumed["y_end"], full["y_end"])
+
+
+def _flip(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _empty(path):
+    path.write_bytes(b"")
+
+
+def _other_values(path):
+    """A well-formed chunk of this sweep with wrong numbers: only the checksum can tell."""
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["leaf_0"] = arrays["leaf_0"] + 1.0
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+@pytest.mark.parametrize("damage", [_flip, _truncate, _empty, _other_values])
+def test_corrupt_chunk_is_named_moved_aside_and_recomputed_alone(tmp_path, damage):
+    key = jax.random.key(9)
+    full = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    names = _chunks(tmp_path)
+    bad = tmp_path / names[1]
+    damage(bad)
+    damaged = bad.read_bytes()
+    before = _state(tmp_path)
+    with pytest.warns(RuntimeWarning, match="corrupt") as rec:
+        again = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    assert len(rec) == 1 and str(bad) in str(rec[0].message)
+    np.testing.assert_array_equal(again["norm"], full["norm"])
+    np.testing.assert_array_equal(again["y_end"], full["y_end"])
+    state = _state(tmp_path)
+    assert state[names[1] + ".corrupt-1"][0] == damaged  # kept for the user
+    for name in (names[0], names[2]):
+        assert state[name] == before[name]  # the good chunks were not recomputed
+    assert state[names[1]] != before[names[1]]
+    with warnings.catch_warnings():  # repaired: the next run is clean
+        warnings.simplefilter("error")
+        sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+
+
+@pytest.mark.parametrize("text", ["{not json", '{"config_hash": 3}', "[1, 2]", "", None])
+def test_corrupt_or_missing_manifest_is_rebuilt_from_verified_chunks(tmp_path, text):
+    key = jax.random.key(10)
+    full = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    good = _manifest(tmp_path)
+    chunks_before = {k: v for k, v in _state(tmp_path).items() if k.startswith("chunk_")}
+    if text is None:
+        (tmp_path / "manifest.json").unlink()
+    else:
+        (tmp_path / "manifest.json").write_text(text)
+    with pytest.warns(RuntimeWarning, match="rebuilt from the chunks that verify") as rec:
+        again = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    assert len(rec) == 1 and str(tmp_path) in str(rec[0].message)
+    np.testing.assert_array_equal(again["norm"], full["norm"])
+    state = _state(tmp_path)
+    assert {k: v for k, v in state.items() if k.startswith("chunk_")} == chunks_before
+    assert _manifest(tmp_path) == good  # rebuilt: same hash, ranges and checksums
+    if text is not None:
+        assert state["manifest.json.corrupt-1"][0] == text.encode()
+
+
+def test_lost_manifest_and_corrupt_chunk_adopts_only_what_verifies(tmp_path):
+    """Without the manifest's checksums a damaged chunk is still found (the zip's CRC-32, the
+    stored configuration hash and item range), moved aside and recomputed."""
+    key = jax.random.key(12)
+    full = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    names = _chunks(tmp_path)
+    (tmp_path / "manifest.json").unlink()
+    _flip(tmp_path / names[2])
+    with pytest.warns(RuntimeWarning) as rec:
+        again = sweep(toy, key, 6, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    messages = sorted(str(w.message) for w in rec)
+    assert len(messages) == 2 and str(tmp_path / names[2]) in messages[0]
+    assert "no manifest.json" in messages[1]
+    np.testing.assert_array_equal(again["norm"], full["norm"])
+    assert (tmp_path / (names[2] + ".corrupt-1")).exists()
+    assert [c["file"] for c in _manifest(tmp_path)["chunks"]] == names
+
+
+def test_unlisted_chunk_is_adopted_listed_missing_chunk_recomputed(tmp_path):
+    key = jax.random.key(13)
+    full = sweep(toy, key, 8, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    m = _manifest(tmp_path)
+    names = [c["file"] for c in m["chunks"]]
+    # killed after a chunk's os.replace but before the manifest's: the chunk is on disk only
+    m["chunks"] = m["chunks"][:-1]
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    # and an unfinished temporary file of that run
+    (tmp_path / f".tmp-999-{names[0]}").write_bytes(b"partial")
+    before = _state(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = sweep(toy, key, 8, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    np.testing.assert_array_equal(again["norm"], full["norm"])
+    assert [c["file"] for c in _manifest(tmp_path)["chunks"]] == names
+    assert _state(tmp_path)[names[-1]] == before[names[-1]]  # adopted, not recomputed
+    assert not list(tmp_path.glob(".tmp-*"))
+    # a listed chunk that is gone: named, recomputed
+    (tmp_path / names[1]).unlink()
+    with pytest.warns(RuntimeWarning, match="listed in manifest.json but missing") as rec:
+        again = sweep(toy, key, 8, chunk_size=2, checkpoint_dir=tmp_path, progress=False)
+    assert str(tmp_path / names[1]) in str(rec[0].message)
+    np.testing.assert_array_equal(again["norm"], full["norm"])
+    assert _chunks(tmp_path) == names
+
+
+# The sweep is killed while it writes chunk STOP: its os.replace is held (the chunk's bytes
+# are in the temporary file, fsynced, not yet renamed), a marker file says so, and the test
+# sends SIGKILL. No sleeps: where the process stops does not depend on timing.
 KILL_SCRIPT = TOY + textwrap.dedent(
     """
-    import sys, time
+    import os, sys, threading
     import numpy as np
     from jilmpc.sweep import sweep
 
-    def slow(x):
-        time.sleep(0.25)
-        return np.zeros(x.shape, x.dtype)
+    ck, out, stop = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    real_replace = os.replace
 
-    def fn(key, params):
-        out = toy(key, params)
-        z = jax.pure_callback(slow, jax.ShapeDtypeStruct((), jnp.float64), out["norm"][0],
-                              vmap_method="expand_dims")
-        return {"norm": out["norm"] + z}
+    def held_replace(src, dst):
+        if stop >= 0 and os.path.basename(dst).startswith("chunk_") and len(
+                [f for f in os.listdir(ck) if f.startswith("chunk_")]) == stop:
+            open(os.path.join(os.path.dirname(ck), "stopped"), "w").close()
+            threading.Event().wait()  # until SIGKILL
+        return real_replace(src, dst)
 
-    res = sweep(fn, jax.random.key(11), 16, chunk_size=2, checkpoint_dir=sys.argv[1],
-                progress=False)
-    np.save(sys.argv[2], res["norm"])
+    os.replace = held_replace
+    res = sweep(toy, jax.random.key(11), 16, chunk_size=2, checkpoint_dir=ck, progress=False)
+    np.savez(out, norm=res["norm"], y_end=res["y_end"])
     """
 )
 
@@ -205,29 +384,35 @@ def _env(**extra):
     return env
 
 
-def test_interrupted_then_resumed_equals_uninterrupted(tmp_path):
+def test_killed_mid_write_then_resumed_equals_uninterrupted(tmp_path):
     script = tmp_path / "kill_sweep.py"
     script.write_text(KILL_SCRIPT)
     ck = tmp_path / "ck"
-    proc = subprocess.Popen([sys.executable, str(script), str(ck), str(tmp_path / "a.npy")],
+    marker = tmp_path / "stopped"
+    proc = subprocess.Popen([sys.executable, str(script), str(ck), str(tmp_path / "a.npz"), "3"],
                             env=_env(), cwd=ROOT)
-    deadline = time.time() + 90
-    while time.time() < deadline and len(list(ck.glob("chunk_*.npz"))) < 2:
-        time.sleep(0.02)
-        assert proc.poll() is None, "sweep finished or crashed before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done = sorted(ck.glob("chunk_*.npz"))
-    assert 2 <= len(done) < 8, f"killed after {len(done)} of 8 chunks"
-    stamp = {f: f.stat().st_mtime_ns for f in done}
-    subprocess.run([sys.executable, str(script), str(ck), str(tmp_path / "resumed.npy")],
+    try:
+        deadline = time.time() + 120
+        while not marker.exists():
+            assert proc.poll() is None, "the sweep ended before it reached chunk 3"
+            assert time.time() < deadline, "the sweep did not reach chunk 3 in 120 s"
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert len(_chunks(ck)) == 3  # chunks 0-2 finished, chunk 3 only in its temporary file
+    assert len(list(ck.glob(".tmp-*"))) == 1
+    assert len(_manifest(ck)["chunks"]) == 3
+    finished = {k: v for k, v in _state(ck).items() if k.startswith("chunk_")}
+    subprocess.run([sys.executable, str(script), str(ck), str(tmp_path / "resumed.npz"), "-1"],
                    env=_env(), cwd=ROOT, check=True)
-    assert {f: f.stat().st_mtime_ns for f in done} == stamp  # finished chunks were reused
-    assert len(list(ck.glob("chunk_*.npz"))) == 8
-    assert not list(ck.glob(".tmp-*"))
-    subprocess.run([sys.executable, str(script), str(tmp_path / "ck2"), str(tmp_path / "full.npy")],
-                   env=_env(), cwd=ROOT, check=True)
-    np.testing.assert_array_equal(np.load(tmp_path / "resumed.npy"), np.load(tmp_path / "full.npy"))
+    state = _state(ck)
+    assert all(state[k] == v for k, v in finished.items())  # finished chunks were reused
+    assert len(_chunks(ck)) == 8 and not list(ck.glob(".tmp-*"))
+    resumed = np.load(tmp_path / "resumed.npz")
+    full = sweep(toy, jax.random.key(11), 16, chunk_size=2, progress=False)  # uninterrupted
+    np.testing.assert_array_equal(resumed["norm"], full["norm"])  # bitwise
+    np.testing.assert_array_equal(resumed["y_end"], full["y_end"])
 
 
 SHARD_SCRIPT = TOY + textwrap.dedent(
