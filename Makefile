@@ -7,7 +7,7 @@ STAMP_RUN  := $(VENV)/.stamp-run
 STAMP_TEST := $(VENV)/.stamp-test
 STAMP_BENCH := $(VENV)/.stamp-bench
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench lint docs clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -39,5 +39,9 @@ bench: $(STAMP_BENCH)
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check .
 
+# The API reference site (mkdocs-material + mkdocstrings) into build/site; warnings are errors.
+docs: $(STAMP_TEST)
+	$(VENV)/bin/mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results .pytest_cache build/site

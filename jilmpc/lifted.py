@@ -322,7 +322,7 @@ def parse_points(points, n_y: int, N: int) -> ReferencePoints:
         r_tilde).
 
     Raises:
-        TypeError / ValueError naming ``points[i]`` and the rule it breaks.
+        ValueError: naming ``points[i]`` and the rule it breaks (TypeError for a wrong type).
 
     Example (Example 4.1's times):
         >>> rp = parse_points([[(2, 1.0), (4, 0.5)], [(2, 0.0), (5, 1.0)]], n_y=2, N=5)

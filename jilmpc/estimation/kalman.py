@@ -57,11 +57,12 @@ class KalmanFilter(eqx.Module):
     ``x̂(t|t−1) = A x̂(t−1|t−1) + B u(t−1) + Bd d(t−1)``,
     ``x̂(t|t) = x̂(t|t−1) + K (y(t) − C x̂(t|t−1))``.
     In ILMPC the signals are batch differences (Δx̂, Δδu, Δy, Δd) of the augmented
-    model; the filter does not care what they are.
+    model; the filter does not care what they are. Build it from a model with
+    :meth:`from_system` or design it with :meth:`design`.
 
     Args:
-        A (n_x, n_x), B (n_x, n_u), C (n_y, n_x), K (n_x, n_y), Bd (n_x, n_d) or ``None``.
-        Build from a model with :meth:`from_system` or design it with :meth:`design`.
+        A, B, C, K: (n_x, n_x), (n_x, n_u), (n_y, n_x) and (n_x, n_y) matrices.
+        Bd: (n_x, n_d) or ``None``.
 
     Example:
         >>> kf = KalmanFilter.design(StateSpace([[0.9]], [[1.0]], [[1.0]]), W=0.1, Rn=0.01)

@@ -72,7 +72,7 @@ def kkt_ok(res, eps_abs, eps_rel):
 
 
 def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine, x0=None, y0=None):
-    """Solve [[P, A_Sᵀ], [A_S, −E_S]] [x; y_S] = [rx; ry_S] with y = 0 off S.
+    """Solve ``[[P, A_Sᵀ], [A_S, −E_S]] [x; y_S] = [rx; ry_S]`` with y = 0 off S.
 
     Fixed size: ``act`` (m,) bool masks S. Factorises the regularised reduced matrix
     M = P + σI + Aᵀ diag(act/(e + δ)) A once and refines ``n_refine`` times against
