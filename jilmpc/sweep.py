@@ -236,7 +236,7 @@ def _broadcast_from_0(arrays: list[np.ndarray]) -> list[np.ndarray]:
         return arrays
     raw = [np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays]
     got = multihost_utils.broadcast_one_to_all(raw)
-    return [np.asarray(g, np.uint8).view(a.dtype).reshape(a.shape) for g, a in zip(got, arrays, strict=True)]
+    return [np.array(g, np.uint8).view(a.dtype).reshape(a.shape) for g, a in zip(got, arrays, strict=True)]
 
 
 def _fsync_dir(path: Path) -> None:

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jilmpc as jl
 from jilmpc import plotting
 from jilmpc.plotting import plot_sweep
 from jilmpc.sweep import grid, sweep, sweep_stats
@@ -77,6 +78,31 @@ def test_matches_explicit_loop_and_chunking_invariant():
     a = sweep(toy, key, 7, chunk_size=2, progress=False)
     b = sweep(toy, key, 7, chunk_size=5, progress=False)
     np.testing.assert_array_equal(a["norm"], b["norm"])
+
+
+def test_sweep_of_simulate_equals_a_loop_of_simulate_over_the_same_keys():
+    """jl.sweep over jl.simulate (a noisy plant under ILMPC) equals jl.simulate called once
+    per key in a Python loop, realisation i with key split(key, n)[i]; chunk 2 of 5 items
+    also runs the padded last chunk."""
+    A = np.array([[0.8, 0.1], [0.0, 0.6]])
+    B, C, N = np.array([[1.0], [0.5]]), np.array([[1.0, 0.3]]), 8
+    plant = jl.LinearPlant(jl.StateSpace(A * 1.05, B * 1.2, C), N=N,
+                           noise=jl.Noise(Qx=1e-4, Rn=1e-4))
+    ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=np.sin(np.linspace(0.0, 3.0, N))[:, None],
+                    p=4, m=2, W=0.1, noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
+
+    def fn(k, p):
+        rec = jl.simulate(plant, ctrl, 3, k)
+        return {"y": rec.y, "u": rec.u, "status": rec.status}
+
+    key = jax.random.key(14)
+    out = sweep(fn, key, 5, chunk_size=2, progress=False)
+    loop = [jl.simulate(plant, ctrl, 3, k) for k in jax.random.split(key, 5)]
+    # vmapped vs one realisation per call: the same QP iterations per lane, equal to rounding (1e-12 abs, |y| ~ 1)
+    np.testing.assert_allclose(out["y"], np.stack([r.y for r in loop]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["u"], np.stack([r.u for r in loop]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out["status"], np.stack([r.status for r in loop]))
+    assert not np.allclose(out["y"][0], out["y"][1])  # the keys differ, so do the noises
 
 
 def test_keys_independent_per_realisation():
