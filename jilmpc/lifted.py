@@ -133,6 +133,15 @@ def horizon_matrices(sys: StateSpace, p: int, m: int):
 
     Args:
         p: prediction horizon (≥ 1); m: control horizon (1 ≤ m ≤ p).
+
+    Example:
+        >>> G, F = horizon_matrices(jl.StateSpace([[0.5]], [[1.0]], [[1.0]]), p=3, m=2)
+        >>> G                                   # the first m = 2 block columns of (1.12)
+        Array([[1.  , 0.  ],
+               [0.5 , 1.  ],
+               [0.25, 0.5 ]], dtype=float64)
+        >>> F[:, 0]                             # C A, C A², C A³
+        Array([0.5  , 0.25 , 0.125], dtype=float64)
     """
     p = as_positive_int(p, "p")
     m = as_positive_int(m, "m")
@@ -154,6 +163,13 @@ def disturbance_matrix(sys: StateSpace, p: int, p_d: int, *, hold: bool = False)
     Args:
         sys: model with n_d ≥ 0 disturbance columns (n_d = 0 gives a (p n_y, 0) array).
         p: prediction horizon; p_d: disturbance horizon (1 ≤ p_d ≤ p).
+
+    Example:
+        >>> sys = jl.StateSpace([[0.5]], [[1.0]], [[1.0]], Bd=[[1.0]])
+        >>> disturbance_matrix(sys, 3, 1)[:, 0]              # only d(t) acts
+        Array([1.  , 0.5 , 0.25], dtype=float64)
+        >>> disturbance_matrix(sys, 3, 1, hold=True)[:, 0]   # d(t) held over the horizon
+        Array([1.  , 1.5 , 1.75], dtype=float64)
     """
     p = as_positive_int(p, "p")
     p_d = as_positive_int(p_d, "p_d")
@@ -176,6 +192,14 @@ def cumulative_matrix(m: int, n_u: int) -> jax.Array:
     """I_L of (2.39): block lower-triangular matrix of identities, (m n_u, m n_u).
 
     Maps increments to sums: ``u^m = I_m u(t−1) + I_L δu^m`` (2.35).
+
+    Example:
+        >>> cumulative_matrix(3, 1)
+        Array([[1., 0., 0.],
+               [1., 1., 0.],
+               [1., 1., 1.]], dtype=float64)
+        >>> bool(jnp.allclose(cumulative_matrix(3, 2) @ difference_matrix(3, 2), jnp.eye(6)))
+        True
     """
     m = as_positive_int(m, "m")
     n_u = as_positive_int(n_u, "n_u")
@@ -187,6 +211,10 @@ def difference_matrix(m: int, n_u: int) -> jax.Array:
 
     Maps values to first differences: ``δu^m = I_L u^m − I_a u(t−1)`` (4.22).
     The inverse of :func:`cumulative_matrix`.
+
+    Example:
+        >>> difference_matrix(3, 1) @ jnp.array([1.0, 3.0, 6.0])      # first differences
+        Array([1., 2., 3.], dtype=float64)
     """
     m = as_positive_int(m, "m")
     n_u = as_positive_int(n_u, "n_u")
@@ -194,14 +222,27 @@ def difference_matrix(m: int, n_u: int) -> jax.Array:
 
 
 def stacked_identity(m: int, n_u: int) -> jax.Array:
-    """I_m of (2.39): m identities stacked, (m n_u, n_u)."""
+    """I_m of (2.39): m identities stacked, (m n_u, n_u).
+
+    Example:
+        >>> stacked_identity(2, 2)
+        Array([[1., 0.],
+               [0., 1.],
+               [1., 0.],
+               [0., 1.]], dtype=float64)
+    """
     m = as_positive_int(m, "m")
     n_u = as_positive_int(n_u, "n_u")
     return jnp.tile(jnp.eye(n_u), (m, 1))
 
 
 def first_block(m: int, n_u: int) -> jax.Array:
-    """I_a of (3.4): an identity on top of zeros, (m n_u, n_u)."""
+    """I_a of (3.4): an identity on top of zeros, (m n_u, n_u).
+
+    Example:
+        >>> first_block(3, 1)[:, 0]
+        Array([1., 0., 0.], dtype=float64)
+    """
     m = as_positive_int(m, "m")
     n_u = as_positive_int(n_u, "n_u")
     return jnp.zeros((m * n_u, n_u)).at[:n_u].set(jnp.eye(n_u))

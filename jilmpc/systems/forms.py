@@ -39,6 +39,13 @@ def incremental(sys: StateSpace) -> StateSpace:
 
     Returns:
         :class:`StateSpace` with n_x + n_u states, the same n_u, n_y, n_d and dt.
+
+    Example:
+        >>> inc = incremental(jl.StateSpace([[0.9]], [[1.0]], [[1.0]]))
+        >>> np.asarray(inc.A), np.asarray(inc.B), np.asarray(inc.C)
+        (array([[0.9, 1. ],
+               [0. , 1. ]]), array([[1.],
+               [1.]]), array([[1., 0.]]))
     """
     n_x, n_u, n_y, n_d = sys.n_x, sys.n_u, sys.n_y, sys.n_d
     A = jnp.block([[sys.A, sys.B], [jnp.zeros((n_u, n_x)), jnp.eye(n_u)]])
@@ -59,6 +66,13 @@ def velocity(sys: StateSpace) -> StateSpace:
 
     Returns:
         :class:`StateSpace` with n_x + n_y states.
+
+    Example:
+        >>> vel = velocity(jl.StateSpace([[0.9]], [[1.0]], [[2.0]]))
+        >>> np.asarray(vel.A), np.asarray(vel.B), np.asarray(vel.C)
+        (array([[0.9, 0. ],
+               [1.8, 1. ]]), array([[1.],
+               [2.]]), array([[0., 1.]]))
     """
     n_x, n_y, n_d = sys.n_x, sys.n_y, sys.n_d
     A = jnp.block([[sys.A, jnp.zeros((n_x, n_y))], [sys.C @ sys.A, jnp.eye(n_y)]])
@@ -101,7 +115,14 @@ def _reachable_basis(A: np.ndarray, B: np.ndarray, tol: float) -> np.ndarray:
 
 
 def is_controllable(A, B, *, tol: float = 1e-9) -> bool:
-    """True if (A, B) is controllable (reachable subspace of full dimension)."""
+    """True if (A, B) is controllable (reachable subspace of full dimension).
+
+    Example:
+        >>> is_controllable([[1.0, 1.0], [0.0, 1.0]], [0.0, 1.0])   # a double integrator
+        True
+        >>> is_controllable(np.eye(2), [1.0, 0.0])                  # the second state is unreachable
+        False
+    """
     A = as_matrix(A, "A")
     B = as_matrix(np.reshape(B, (-1, 1)) if np.ndim(B) == 1 else B, "B")
     if A.shape[0] != A.shape[1] or B.shape[0] != A.shape[0]:
@@ -115,6 +136,12 @@ def is_observable(A, C, *, tol: float = 1e-9) -> bool:
     Args:
         A: (n, n); C: (p, n) (a 1-D C is read as one row).
         tol: relative rank tolerance.
+
+    Example:
+        >>> is_observable([[1.0, 1.0], [0.0, 1.0]], [1.0, 0.0])     # position sees velocity
+        True
+        >>> is_observable(np.eye(2), [1.0, 0.0])
+        False
     """
     A = as_matrix(A, "A")
     C = as_matrix(np.atleast_2d(C) if np.ndim(C) == 1 else C, "C")
@@ -135,15 +162,28 @@ def incremental_observable(sys: StateSpace, *, tol: float = 1e-9) -> bool:
     observable and ``[[Ā − I, B̄], [C̄, 0]]`` (2.6) has full column rank.
 
     Remark 2.1: this fails whenever n_u > n_y or B̄ lacks full column rank.
+
+    Example:
+        >>> incremental_observable(jl.StateSpace([[0.9]], [[1.0]], [[1.0]]))
+        True
+        >>> incremental_observable(jl.StateSpace([[0.9]], [[1.0, 1.0]], [[1.0]]))   # n_u > n_y
+        False
     """
     A, B, C = (np.asarray(M) for M in (sys.A, sys.B, sys.C))
     M = np.block([[A - np.eye(sys.n_x), B], [C, np.zeros((sys.n_y, sys.n_u))]])
-    return is_observable(A, C, tol=tol) and _full_column_rank(M, tol)
+    return bool(is_observable(A, C, tol=tol) and _full_column_rank(M, tol))
 
 
 def velocity_observable(sys: StateSpace, *, tol: float = 1e-9) -> bool:
     """Proposition 2.2: the velocity model (2.14) of ``sys`` is observable iff (C̄, Ā) is
-    observable and ``[[Ā − I, 0], [C̄Ā, 0], [0, I]]`` (2.16) has full column rank."""
+    observable and ``[[Ā − I, 0], [C̄Ā, 0], [0, I]]`` (2.16) has full column rank.
+
+    Example:
+        >>> velocity_observable(jl.StateSpace([[0.9]], [[1.0]], [[1.0]]))
+        True
+        >>> velocity_observable(jl.StateSpace(np.diag([0.5, 0.8]), [[1.0], [1.0]], [[1.0, 0.0]]))
+        False
+    """
     A, C = np.asarray(sys.A), np.asarray(sys.C)
     n_x, n_y = sys.n_x, sys.n_y
     M = np.block([
@@ -151,7 +191,7 @@ def velocity_observable(sys: StateSpace, *, tol: float = 1e-9) -> bool:
         [C @ A, np.zeros((n_y, n_y))],
         [np.zeros((n_y, n_x)), np.eye(n_y)],
     ])
-    return is_observable(A, C, tol=tol) and _full_column_rank(M, tol)
+    return bool(is_observable(A, C, tol=tol) and _full_column_rank(M, tol))
 
 
 # --- minimal realisation --------------------------------------------------------
@@ -174,6 +214,12 @@ def minimal_realization(sys: StateSpace, tol: float = 1e-9) -> StateSpace:
     Args:
         sys: a concrete (not traced) :class:`StateSpace`.
         tol: relative rank tolerance.
+
+    Example:
+        >>> sys = jl.StateSpace([[0.5, 0.0], [0.0, 0.8]], [[1.0], [0.0]], [[1.0, 1.0]])
+        >>> m = minimal_realization(sys)          # the pole at 0.8 is not reachable from u
+        >>> m.n_x, np.round(m.A, 6), np.round(m.C @ m.B, 6)
+        (1, Array([[0.5]], dtype=float64), Array([[1.]], dtype=float64))
     """
     A, B, C, Bd = (np.asarray(M) for M in (sys.A, sys.B, sys.C, sys.Bd))
     n_u = sys.n_u

@@ -53,5 +53,12 @@ def markov_parameters(sys: StateSpace, n: int, *, disturbance: bool = False) -> 
     Returns:
         (n, n_y, n_u) array (n_d in place of n_u if ``disturbance``), :func:`markov` of
         ``(sys.A, sys.B or sys.Bd, sys.C)``.
+
+    Example:
+        >>> sys = jl.StateSpace([[0.5]], [[1.0]], [[2.0]], Bd=[[1.0]])
+        >>> markov_parameters(sys, 3)[:, 0, 0]                    # C Aⁱ B = 2 · 0.5ⁱ
+        Array([2. , 1. , 0.5], dtype=float64)
+        >>> markov_parameters(sys, 2, disturbance=True)[:, 0, 0]  # C Aⁱ Bd
+        Array([2., 1.], dtype=float64)
     """
     return markov(sys.A, sys.Bd if disturbance else sys.B, sys.C, n)

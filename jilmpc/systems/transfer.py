@@ -19,6 +19,10 @@ def polymul(*factors) -> list[float]:
     """Product of polynomials in descending powers, e.g. ``polymul([5, 1], [3, 1]) == [15, 8, 1]``.
 
     For writing denominators such as (5s+1)(3s+1) of (2.64) in :func:`tf2ss`.
+
+    Example:
+        >>> polymul([5, 1], [3, 1])                 # (5s + 1)(3s + 1)
+        [15.0, 8.0, 1.0]
     """
     out = np.array([1.0])
     for i, f in enumerate(factors):
