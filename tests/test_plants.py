@@ -170,17 +170,29 @@ def test_noise_statistics_and_vmap_over_keys():
 
 
 def test_protocol_under_jit_vmap_traced_batch():
-    plant, _ = _case1_plant(N=20)
+    # the batch number k is traced under jit + vmap and switches d² (from t = 5, batch 11
+    # only) on and off: batch 11 differs from batches 10 and 12 by exactly d²'s response
+    # 0.2/(3s+1) (python-control, ZOH), the others equal each other. Tolerance 1e-10.
+    N = 20
+    d1 = np.sin(np.arange(N + 1) * 0.25 / 3.0)
+    plant = LinearPlant(([0.8], polymul([5, 1], [3, 1]), 0.25), N=N, disturbances=(
+        Disturbance(d1, through=([0.2], [2, 1])),
+        Disturbance.step(1.0, at=5, through=([0.2], [3, 1]), batches=11)))
 
     @jax.jit
     def batch_output(key, k):
-        return _open_loop(plant, key, k, jnp.zeros((20, 1)))[1][:, 0]
+        return _open_loop(plant, key, k, jnp.zeros((N, 1)))[1][:, 0]
 
-    ks = jnp.array([10, 11], dtype=jnp.int32)
-    ys = jax.vmap(batch_output)(jax.random.split(jax.random.key(0), 2), ks)
-    assert ys.shape == (2, 21)
-    assert float(jnp.max(jnp.abs(ys[1] - ys[0]))) == 0.0  # d² starts at t = 40 > N = 20
-    assert plant.n_u == 1 and plant.n_y == 1 and plant.n_d == 0 and plant.dt == 0.25 and plant.N == 20
+    ks = jnp.array([10, 11, 12], dtype=jnp.int32)
+    ys = np.asarray(jax.vmap(batch_output)(jax.random.split(jax.random.key(0), 3), ks))
+    assert ys.shape == (3, N + 1)
+    y1 = _dresp([0.2], [2, 1], 0.25, d1)
+    y2 = _dresp([0.2], [3, 1], 0.25, (np.arange(N + 1) >= 5).astype(float))
+    assert np.max(np.abs(y2)) > 0.1
+    np.testing.assert_allclose(ys[0], y1, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(ys[1], y1 + y2, rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(ys[2], ys[0])
+    assert (plant.n_u, plant.n_y, plant.n_d, plant.dt, plant.N) == (1, 1, 0, 0.25, N)
 
 
 # --- batch reactor (2.72)-(2.73) ------------------------------------------------------------

@@ -294,6 +294,16 @@ def test_is_controllable_close_poles():
     sys = tf2ss([[[1.0], [1.0]]], [[polymul([100, 1], [90, 1], [80, 1]), polymul([70, 1], [60, 1])]], dt=0.05)
     assert sys.n_x == 5
     assert is_controllable(sys.A, sys.B) and is_observable(sys.A, sys.C)
+    # the False case among the same close poles: a sixth state at one of the existing poles
+    # that the input does not reach (and the output does not see), mixed by a random
+    # similarity T so that no row or column of B or C is zero
+    A, B, C = (np.asarray(M) for M in (sys.A, sys.B, sys.C))
+    pole = np.real(np.linalg.eigvals(A))[0]
+    T = np.random.default_rng(0).normal(size=(6, 6)) + 3 * np.eye(6)
+    A6 = T @ scipy.linalg.block_diag(A, pole) @ np.linalg.inv(T)
+    B6, C6 = T @ np.vstack([B, np.zeros((1, 2))]), np.hstack([C, np.zeros((1, 1))]) @ np.linalg.inv(T)
+    assert np.min(np.abs(B6)) > 1e-6 and np.min(np.abs(C6)) > 1e-9
+    assert not is_controllable(A6, B6) and not is_observable(A6, C6)
 
 
 # --- minimal realisation -------------------------------------------------------------
