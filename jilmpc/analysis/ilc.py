@@ -35,6 +35,14 @@ def ilc_input_map(T_s, T_e, T_u=None) -> jax.Array:
 
     u_{k+1} = (T_u − T_e T_s) u_k + T_e (r − d); the thesis's convergence condition is
     ‖T_u − T_e T_s‖_i < 1 (‖I − T_e T_s‖₂ in Example 1.1, (1.24)). T_u defaults to I.
+
+    Example:
+        >>> T_s = jl.lifted(jl.StateSpace([[0.5]], [[1.0]], [[1.0]]), 3)[0]
+        >>> M = ilc_input_map(T_s, 0.5 * jnp.linalg.inv(T_s))       # half a model inversion
+        >>> np.round(M, 6)
+        Array([[0.5, 0. , 0. ],
+               [0. , 0.5, 0. ],
+               [0. , 0. , 0.5]], dtype=float64)
     """
     T_s, T_e, T_u = _ilc_mats(T_s, T_e, T_u)
     return T_u - T_e @ T_s
@@ -45,6 +53,11 @@ def ilc_error_map(T_s, T_e, T_u=None) -> jax.Array:
 
     T_u = I (default): M_e = I − T_s T_e (any T_s). Otherwise T_s must be square and
     invertible and M_e = T_s (T_u − T_e T_s) T_s⁻¹, similar to :func:`ilc_input_map`.
+
+    Example:
+        >>> T_s = jl.lifted(jl.StateSpace([[0.5]], [[1.0]], [[1.0]]), 3)[0]
+        >>> round(float(jl.analysis.induced_norm(ilc_error_map(T_s, 0.5 * jnp.eye(3)), 2)), 6) < 1
+        True
     """
     T_s, T_e, T_uu = _ilc_mats(T_s, T_e, T_u)
     if T_u is None:
@@ -56,7 +69,14 @@ def ilc_error_map(T_s, T_e, T_u=None) -> jax.Array:
 
 
 def ilc_converged_input(T_s, T_e, r, T_u=None, d=None) -> jax.Array:
-    """u* = (I − T_u + T_e T_s)⁻¹ T_e (r − d), the fixed point of (1.16) on y = T_s u + d."""
+    """u* = (I − T_u + T_e T_s)⁻¹ T_e (r − d), the fixed point of (1.16) on y = T_s u + d.
+
+    Example:
+        >>> T_s = jl.lifted(jl.StateSpace([[0.5]], [[1.0]], [[1.0]]), 3)[0]
+        >>> u = ilc_converged_input(T_s, 0.5 * jnp.eye(3), jnp.ones(3))
+        >>> np.round(T_s @ u, 6)                                     # T_u = I: y* = r
+        Array([1., 1., 1.], dtype=float64)
+    """
     T_s, T_e, T_u = _ilc_mats(T_s, T_e, T_u)
     c = jnp.asarray(r) - (0.0 if d is None else jnp.asarray(d))
     return jnp.linalg.solve(jnp.eye(T_s.shape[1]) - T_u + T_e @ T_s, T_e @ c)
@@ -66,6 +86,12 @@ def ilc_converged_error(T_s, T_e, r, T_u=None, d=None) -> jax.Array:
     """Converged error (1.17): e* = (I − T_s (I − T_u + T_e T_s)⁻¹ T_e)(r − d).
 
     Valid when ρ(T_u − T_e T_s) < 1; zero when T_u = I and T_e T_s is invertible.
+
+    Example:
+        >>> T_s = jl.lifted(jl.StateSpace([[0.5]], [[1.0]], [[1.0]]), 3)[0]
+        >>> e = ilc_converged_error(T_s, 0.5 * jnp.eye(3), jnp.ones(3), T_u=0.9 * jnp.eye(3))
+        >>> e.shape, bool(jnp.all(e > 0))        # a forgetting T_u ≠ I leaves an error
+        ((3,), True)
     """
     T_s = jnp.asarray(T_s)
     c = jnp.asarray(r) - (0.0 if d is None else jnp.asarray(d))
@@ -77,6 +103,13 @@ def hoilc_companion(T_s, Lambdas, Gammas) -> jax.Array:
 
     u_{k+1} = Σ_j (Λ_j − Γ_j T_s) u_{k−j} + const, so the stacked history
     [u_k; …; u_{k−n}] evolves by this ((n+1) N n_u)² matrix; ρ < 1 ⇔ convergence.
+
+    Example:
+        >>> T_s = jnp.eye(2)                         # y = u, a second-order law (n = 1)
+        >>> C = hoilc_companion(T_s, jnp.stack([0.5 * jnp.eye(2), 0.5 * jnp.eye(2)]),
+        ...                     jnp.stack([0.6 * jnp.eye(2), 0.2 * jnp.eye(2)]))
+        >>> C.shape, bool(jl.analysis.spectral_radius(C) < 1)
+        ((4, 4), True)
     """
     T_s, L, G = jnp.asarray(T_s), jnp.asarray(Lambdas), jnp.asarray(Gammas)
     n1, m = L.shape[0], L.shape[1]

@@ -21,6 +21,13 @@ def spectral_radius(M, *, block: int | None = None, tri_tol: float = 1e-12) -> j
     and ρ comes from those blocks; without it, a concrete M that is lower triangular up
     to ``tri_tol`` · max|M| (rounding, e.g. from a pseudo-inverse) uses its diagonal;
     anything else goes through ``jnp.linalg.eigvals``.
+
+    Example:
+        >>> M = jnp.array([[0.5, 0.0], [3.0, -0.8]])        # lower triangular: ρ from the diagonal
+        >>> round(float(spectral_radius(M)), 6)
+        0.8
+        >>> round(float(spectral_radius(jnp.array([[0.0, 1.0], [-0.25, 0.0]]))), 6)   # λ = ±0.5i
+        0.5
     """
     M = jnp.asarray(M)
     if M.ndim != 2 or M.shape[0] != M.shape[1]:
@@ -53,6 +60,11 @@ def induced_norm(M, ord=2) -> jax.Array:
 
     1: max column abs sum; 2: largest singular value; ∞ (``jnp.inf`` or ``"inf"``): max row
     abs sum.
+
+    Example:
+        >>> M = jnp.array([[1.0, -2.0], [0.5, 0.0]])
+        >>> [round(float(induced_norm(M, o)), 6) for o in (1, jnp.inf)]   # column / row abs sums
+        [2.0, 3.0]
     """
     M = jnp.asarray(M)
     if M.ndim != 2:
@@ -64,13 +76,24 @@ def induced_norm(M, ord=2) -> jax.Array:
 
 
 def induced_norms(M) -> dict:
-    """{"rho": ρ(M), "1": ‖M‖₁, "2": ‖M‖₂, "inf": ‖M‖_∞} (square M)."""
+    """{"rho": ρ(M), "1": ‖M‖₁, "2": ‖M‖₂, "inf": ‖M‖_∞} (square M).
+
+    Example:
+        >>> {k: round(float(v), 6) for k, v in induced_norms(jnp.diag(jnp.array([0.5, -0.9]))).items()}
+        {'rho': 0.9, '1': 0.9, '2': 0.9, 'inf': 0.9}
+    """
     return {"rho": spectral_radius(M), "1": induced_norm(M, 1), "2": induced_norm(M, 2),
             "inf": induced_norm(M, np.inf)}
 
 
 def batch_map_norms(Phi) -> dict:
-    """ρ(Φ) (Theorem 2.1) and ‖Φ‖_{1,2,∞} (Theorem 2.2) as floats: keys rho, 1, 2, inf."""
+    """ρ(Φ) (Theorem 2.1) and ‖Φ‖_{1,2,∞} (Theorem 2.2) as floats: keys rho, 1, 2, inf.
+
+    Example:
+        >>> norms = batch_map_norms(np.array([[0.5, 0.0], [1.0, 0.5]]))   # ρ < 1 but ‖Φ‖₂ > 1
+        >>> round(norms["rho"], 6), norms["2"] > 1
+        (0.5, True)
+    """
     Phi = np.asarray(Phi)
     return {"rho": float(np.max(np.abs(np.linalg.eigvals(Phi)))),
             "1": float(np.linalg.norm(Phi, 1)), "2": float(np.linalg.norm(Phi, 2)),

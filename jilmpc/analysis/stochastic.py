@@ -18,6 +18,11 @@ def output_covariance(A, C, Gamma, Qw, Rv, N: int) -> jax.Array:
     R_y(t) = Σ_{i=0}^{t-1} C A^i Γ Q Γᵀ (Aᵀ)^i Cᵀ + R. A (n, n), C (q, n), Γ (n, n_w),
     Qw (n_w, n_w) state noise, Rv (q, q) measurement noise (scalars/vectors accepted).
     Returns (N, q, q).
+
+    Example:
+        >>> Ry = output_covariance([[0.5]], [[1.0]], [[1.0]], 1.0, 0.1, 3)   # Σ 0.25^i + 0.1
+        >>> np.round(Ry[:, 0, 0], 6)
+        Array([1.1   , 1.35  , 1.4125], dtype=float64)
     """
     A = as_matrix(A, "A")
     C = as_matrix(C, "C")

@@ -142,6 +142,12 @@ def pid_law(Phi=None, Gamma=None, Psi=None, *, n_u: int | None = None, n_y: int 
             n_u = n_y). Give ``n_u``/``n_y`` if all are scalars.
         dt: sampling interval of the derivative and integral.
         e0: (n_y,) error at t = 0.
+
+    Example:
+        >>> law = pid_law(Phi=0.5)                       # P-type: u_{k+1}(t) = u_k(t) + 0.5 e_k(t+1)
+        >>> u, state = law.update(jnp.array([1.0, 2.0, 3.0]), law.init(jnp.zeros(3)))
+        >>> u
+        Array([0.5, 1. , 1.5], dtype=float64)
     """
     gains = [g for g in (Phi, Gamma, Psi) if g is not None]
     if not gains:
@@ -176,13 +182,26 @@ def arimoto_law(Gamma, *, dt: float = 1.0, e0=None) -> ILCLaw:
 
     e_k(0) = ``e0`` (default 0). Convergence needs ρ(I − CBΓ/dt) < 1, the discrete
     counterpart of (1.3). See :func:`pid_law` for the shapes.
+
+    Example:
+        >>> law = arimoto_law(1.0)                       # e_k(t+1) − e_k(t), e_k(0) = 0
+        >>> u, state = law.update(jnp.array([1.0, 3.0, 6.0]), law.init(jnp.zeros(3)))
+        >>> u
+        Array([1., 2., 3.], dtype=float64)
     """
     return pid_law(Gamma=Gamma, dt=dt, e0=e0)
 
 
 def pid_matrix(N: int, Phi=None, Gamma=None, Psi=None, *, n_u: int = 1, n_y: int = 1,
                dt: float = 1.0):
-    """Lifted learning matrix T_e (N n_u, N n_y) of :func:`pid_law` (with e0 = 0)."""
+    """Lifted learning matrix T_e (N n_u, N n_y) of :func:`pid_law` (with e0 = 0).
+
+    Example:
+        >>> pid_matrix(3, Phi=0.5, Gamma=1.0)            # 0.5 I + the difference matrix
+        Array([[ 1.5,  0. ,  0. ],
+               [-1. ,  1.5,  0. ],
+               [ 0. , -1. ,  1.5]], dtype=float64)
+    """
     shape = (n_u, n_y)
     for g in (Phi, Gamma, Psi):
         if g is not None and jnp.ndim(g) == 2:
@@ -209,6 +228,14 @@ def togai_yamano_law(B, *, method: str = "steepest", K=1.0) -> ILCLaw:
 
     Args:
         B: (n_y, n_u) one-step input-to-output map: B when C = I as in [22], C B in general.
+
+    Example:
+        >>> law = togai_yamano_law([[2.0]], method="gauss_newton")   # G = B⁺ = 1/2
+        >>> law.update(jnp.array([1.0, 4.0]), law.init(jnp.zeros(2)))[0]
+        Array([0.5, 2. ], dtype=float64)
+        >>> law = togai_yamano_law([[2.0]], K=0.1)                    # steepest: G = K Bᵀ = 0.2
+        >>> law.update(jnp.array([1.0, 4.0]), law.init(jnp.zeros(2)))[0]
+        Array([0.2, 0.8], dtype=float64)
     """
     B = _f64(B)
     if B.ndim == 1:
@@ -266,6 +293,11 @@ def tao_law(B, Q=1.0, R=0.0) -> ILCLaw:
 
     Args:
         B: (n_y, n_u) one-step map (C B); Q: (n_y)² weight; R: (n_u)² weight, BᵀQB + R ≻ 0.
+
+    Example:
+        >>> law = tao_law([[1.0]], Q=1.0, R=1.0)         # (1 + 1)⁻¹ (u_k + e_k(t+1))
+        >>> law.update(jnp.array([1.0, 3.0]), law.init(jnp.array([1.0, 1.0])))[0]
+        Array([1., 2.], dtype=float64)
     """
     Ku, Ke = _tao_gains(B, Q, R)
     n_u, n_y = Ke.shape
@@ -280,7 +312,13 @@ def tao_law(B, Q=1.0, R=0.0) -> ILCLaw:
 
 
 def tao_matrices(N: int, B, Q=1.0, R=0.0):
-    """Lifted (T_u, T_e) of :func:`tao_law` over N steps, for the (1.16)/(1.17) analysis."""
+    """Lifted (T_u, T_e) of :func:`tao_law` over N steps, for the (1.16)/(1.17) analysis.
+
+    Example:
+        >>> T_u, T_e = tao_matrices(2, [[1.0]], Q=1.0, R=1.0)
+        >>> np.diag(T_u), np.diag(T_e)
+        (array([0.5, 0.5]), array([0.5, 0.5]))
+    """
     Ku, Ke = _tao_gains(B, Q, R)
     I_N = jnp.eye(N)
     return jnp.kron(I_N, Ku), jnp.kron(I_N, Ke)
@@ -292,6 +330,11 @@ def amann_law(G, Q=1.0, R=1.0) -> ILCLaw:
     Args:
         G: (N n_y, N n_u) lifted model (1.13); Q: lifted output weight; R: lifted input-
             change weight (positive definite). Scalars, vectors (diagonals) or matrices.
+
+    Example:
+        >>> law = amann_law(jnp.eye(2), Q=1.0, R=2.0)    # u_{k+1} = u_k + e_k / 2
+        >>> law.update(jnp.array([1.0, -2.0]), law.init(jnp.ones(2)))[0]
+        Array([1.5, 0. ], dtype=float64)
     """
     G = _f64(G)
     Qm = weight(Q, G.shape[0], "Q")
@@ -305,6 +348,13 @@ def lee_law(G, Q=1.0, R=0.0) -> ILCLaw:
 
     Args:
         G: (N n_y, N n_u) lifted model; Q, R: lifted weights with GᵀQG + R ≻ 0.
+
+    Example:
+        >>> G = jl.lifted(jl.StateSpace([[0.9]], [[1.0]], [[1.0]]), 3)[0]
+        >>> law = lee_law(G, Q=1.0, R=0.0)               # R = 0 and an exact G: e_2 = 0
+        >>> u2, _ = law.update(jnp.ones(3), law.init(jnp.zeros(3)))
+        >>> np.round(G @ u2, 6)
+        Array([1., 1., 1.], dtype=float64)
     """
     G = _f64(G)
     Qm = weight(Q, G.shape[0], "Q")
@@ -324,6 +374,15 @@ def higher_order_law(Lambdas, Gammas) -> ILCLaw:
 
     Before batch 1 the past inputs are taken equal to u_1 and the past errors as zero.
     With n = 0 this is :func:`general_law` (T_u = Λ_0, T_e = Γ_0).
+
+    Example:
+        >>> n = 2                                        # n = 1: u_{k+1} = ½u_k + ½u_{k−1} + ½e_k
+        >>> law = higher_order_law(jnp.stack([0.5 * jnp.eye(n), 0.5 * jnp.eye(n)]),
+        ...                        jnp.stack([0.5 * jnp.eye(n), jnp.zeros((n, n))]))
+        >>> state = law.init(jnp.ones(n))                # the past input is taken equal to u_1
+        >>> u2, state = law.update(jnp.array([2.0, 0.0]), state)
+        >>> u2
+        Array([2., 1.], dtype=float64)
     """
     L, Gm = _f64(Lambdas), _f64(Gammas)
     if L.ndim != 3 or Gm.ndim != 3 or L.shape[0] != Gm.shape[0] or L.shape[1] != Gm.shape[1] \

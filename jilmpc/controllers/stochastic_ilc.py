@@ -66,6 +66,12 @@ def ilc_update(u: jax.Array, G: jax.Array, E: jax.Array, *, R=None) -> jax.Array
     (5.26): for a square G (m = q) this is the triangular solve G_k⁻¹E_k (equal
     to (GᵀG)⁻¹GᵀE, O(N²)); otherwise least squares. With ``R`` (scalar or
     (N m, N m)) it is the Q-ILC law (5.28) with Q = I (O(N³)).
+
+    Example:
+        >>> G = jnp.array([[1.0, 0.0], [0.5, 1.0]])
+        >>> u = ilc_update(jnp.zeros(2), G, jnp.array([1.0, 1.5]))       # (5.26): G⁻¹ E
+        >>> u, np.round(G @ u, 6)
+        (Array([1., 1.], dtype=float64), Array([1. , 1.5], dtype=float64))
     """
     if R is None:
         if G.shape[0] == G.shape[1]:
@@ -77,7 +83,13 @@ def ilc_update(u: jax.Array, G: jax.Array, E: jax.Array, *, R=None) -> jax.Array
 
 
 def convergence_residual(Gp, H) -> jax.Array:
-    """‖I − G_p H_k‖₂ (Theorem 5.1: BVRT tracking converges for every Δr only if 0)."""
+    """‖I − G_p H_k‖₂ (Theorem 5.1: BVRT tracking converges for every Δr only if 0).
+
+    Example:
+        >>> G = jnp.array([[1.0, 0.0], [0.5, 1.0]])
+        >>> round(float(convergence_residual(G, learning_gain(G))), 6)  # exact model: 0
+        0.0
+    """
     Gp = jnp.asarray(Gp)
     return jnp.linalg.norm(jnp.eye(Gp.shape[0]) - Gp @ jnp.asarray(H), 2)
 
@@ -90,6 +102,13 @@ def filtered_output(A, B, C, K, u: jax.Array, y: jax.Array) -> jax.Array:
 
     x̂(t) = A_K x̂(t-1) + B_K u(t-1) + K y(t), A_K = A − KCA, B_K = B − KCB;
     u: (N, m); y: (N+1, q) or (N, q) holding y(1..N). Returns (N, q). O(N n²).
+
+    Example:
+        >>> A, B, C = jnp.array([[0.5]]), jnp.array([[1.0]]), jnp.array([[1.0]])
+        >>> y = jnp.array([[0.0], [1.0], [1.5]])                          # y(0..2) of u = 1
+        >>> filtered_output(A, B, C, jnp.array([[1.0]]), jnp.ones((2, 1)), y)  # K C = I: ŷ = y
+        Array([[1. ],
+               [1.5]], dtype=float64)
     """
     yy = y[1:] if y.shape[0] == u.shape[0] + 1 else y
     AK = A - K @ C @ A
@@ -105,7 +124,16 @@ def filtered_output(A, B, C, K, u: jax.Array, y: jax.Array) -> jax.Array:
 
 
 def filter_matrices(A, B, C, K, N: int):
-    """Lifted filter (5.55)-(5.56): ŷ = Ḡ u + K̄ y with Ḡ from C A_K^i B_K, K̄ from C A_K^i K."""
+    """Lifted filter (5.55)-(5.56): ŷ = Ḡ u + K̄ y with Ḡ from C A_K^i B_K, K̄ from C A_K^i K.
+
+    Example:
+        >>> A, B, C = jnp.array([[0.5]]), jnp.array([[1.0]]), jnp.array([[1.0]])
+        >>> Gbar, Kbar = filter_matrices(A, B, C, jnp.array([[1.0]]), 3)  # K C = I: A_K = B_K = 0
+        >>> np.round(Gbar, 6).sum(), np.round(Kbar, 6)
+        (Array(0., dtype=float64), Array([[1., 0., 0.],
+               [0., 1., 0.],
+               [0., 0., 1.]], dtype=float64))
+    """
     AK = A - K @ C @ A
     BK = B - K @ C @ B
     return block_toeplitz(markov(AK, BK, C, N), N), block_toeplitz(markov(AK, K, C, N), N)
