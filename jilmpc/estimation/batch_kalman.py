@@ -43,6 +43,12 @@ def bkf_predict(state: BatchKFState, G: jax.Array, u: jax.Array, r_next: jax.Arr
     """Batch update (5.40): Ê⁻_{k+1} = −Ê_k + r_{k+2} − G_k u_k, P⁻_{k+1} = P_k + G_k Q G_kᵀ.
 
     G: (N q, N m) model G_k; u: u_k (N m,); r_next: r_{k+2} (N q,); Q: scalar or (N m, N m).
+
+    Example:
+        >>> st = bkf_init(jnp.zeros(2), 1.0)                        # Ê_1 = 0, P_1 = I
+        >>> pred = bkf_predict(st, jnp.eye(2), jnp.ones(2), 2.0 * jnp.ones(2), 1.0)
+        >>> pred.E, jnp.diag(pred.P)                                # −0 + 2 − 1; I + G Q Gᵀ
+        (Array([1., 1.], dtype=float64), Array([2., 2.], dtype=float64))
     """
     GQG = Q * (G @ G.T) if jnp.ndim(Q) == 0 else G @ Q @ G.T
     return BatchKFState(-state.E + r_next - G @ u, state.P + GQG)
@@ -52,6 +58,12 @@ def bkf_correct(pred: BatchKFState, E_tilde: jax.Array, R) -> BatchKFState:
     """Measurement update (5.41): K = P⁻(P⁻ + R)⁻¹, Ê = Ê⁻ + K(Ẽ − Ê⁻), P = (I − K)P⁻.
 
     Uses a Cholesky factorisation of P⁻ + R (symmetric positive definite).
+
+    Example:
+        >>> pred = BatchKFState(jnp.ones(2), 2.0 * jnp.eye(2))
+        >>> st = bkf_correct(pred, jnp.zeros(2), 2.0)              # K = 2 (2 + 2)⁻¹ = ½
+        >>> st.E, jnp.diag(st.P)
+        (Array([0.5, 0.5], dtype=float64), Array([1., 1.], dtype=float64))
     """
     S = pred.P + _cov(R, pred.E.shape[0])
     cf = jsl.cho_factor(S, lower=True)

@@ -54,6 +54,12 @@ def solve_right(resid: jax.Array, U: jax.Array, method: str, rtol=None) -> jax.A
     truncation rule on σ² = eigenvalues, relative tolerance rtol² with default (1e-7)²),
     handles rank deficiency; "chol": Uᵀ(UUᵀ)⁻¹ by Cholesky (U of full row rank). The Gram
     forms cost O(N r²) instead of an SVD of U.
+
+    Example:
+        >>> U = jnp.array([[1.0, 1.0, 1.0], [0.0, 1.0, 1.0]])      # (r, N) = (2, 3)
+        >>> resid = jnp.array([[2.0, 3.0]]) @ U
+        >>> [np.round(solve_right(resid, U, m), 6).tolist() for m in ("svd", "gram", "chol")]
+        [[[2.0, 3.0]], [[2.0, 3.0]], [[2.0, 3.0]]]
     """
     if method == "svd":
         return resid @ jnp.linalg.pinv(U, rtol=rtol)
@@ -103,7 +109,13 @@ def ili_update(state: ILIState, u: jax.Array, y: jax.Array, *, rtol=None, method
 
 
 def ili_markov(state: ILIState, n_u: int) -> jax.Array:
-    """The identified Markov parameters as (p, q, m)."""
+    """The identified Markov parameters as (p, q, m).
+
+    Example:
+        >>> st = ili_update(ili_init(1, 1, 2), jnp.ones((2, 1)), jnp.array([[1.0], [1.5]]))
+        >>> ili_markov(st, 1)[:, 0, 0]                            # g_0, g_1
+        Array([1. , 0.5], dtype=float64)
+    """
     q, pm = state.g.shape
     return state.g.reshape(q, pm // n_u, n_u).transpose(1, 0, 2)
 
@@ -143,6 +155,14 @@ def rls_update(state: RLSState, U: jax.Array, Y: jax.Array, *, forget: float = 1
     never averages down. U: (r, N) data matrix (:func:`jilmpc.lifted.input_toeplitz`, or
     Ū_k of (5.47)); Y: (q, N). S^† by eigendecomposition, eigenvalues ≤ rtol²·max dropped
     (rtol default 1e-7), so rank-deficient early batches are handled.
+
+    Example:
+        >>> state = rls_init(1, 2)                                 # two Markov parameters, S_0 = 0
+        >>> for k in range(2):                                      # two noise-free batches
+        ...     U = input_toeplitz(jax.random.normal(jax.random.key(k), (6, 1)), 2)
+        ...     state = rls_update(state, U, jnp.array([[1.0, 0.5]]) @ U)
+        >>> np.round(state.g, 6)
+        Array([[1. , 0.5]], dtype=float64)
     """
     S = forget * state.S + U @ U.T
     resid = Y - state.g @ U

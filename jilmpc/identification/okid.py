@@ -46,6 +46,16 @@ def okid_update(state: OKIDState, u: jax.Array, y: jax.Array, *, rtol=None, meth
     u: (N, m) = u(0..N-1); y: (N+1, q) = y(0..N) (y(0) enters ū(0) = [u(0); y(0)]).
     ``method`` for Ū_k^†: "svd", "gram" or "chol" (see :func:`jilmpc.identification.ili.solve_right`);
     noise-free data make Ū_k rank deficient (ARX relations), so use "svd" or "gram" there.
+
+    Example:
+        >>> u = jax.random.normal(jax.random.key(0), (30, 1))          # x(t+1) = 0.5 x + u, y = x
+        >>> x = [0.0]
+        >>> for t in range(30):
+        ...     x.append(0.5 * x[-1] + float(u[t, 0]))
+        >>> st = okid_update(okid_init(1, 1, 5), u, jnp.array(x)[:, None])
+        >>> g, h = observer_to_system(st.gbar, 1, 4)
+        >>> np.round(g[:, 0, 0], 6)                                     # C A^l B = 0.5^l
+        Array([1.   , 0.5  , 0.25 , 0.125], dtype=float64)
     """
     N, m = u.shape
     q = y.shape[1]
@@ -63,6 +73,12 @@ def observer_to_system(gbar: jax.Array, n_u: int, L: int):
     g_l = ḡ⁽¹⁾_l + Σ_{i<l} ḡ⁽²⁾_i g_{l-i-1}, and ``h`` (L, q, q) with h_l = C A^l M
     from h_l = −ḡ⁽²⁾_l + Σ_{i<l} ḡ⁽²⁾_i h_{l-i-1} (ḡ⁽²⁾_l = −C Ā^l M), both with
     ḡ_l = 0 for l ≥ p. L may exceed p.
+
+    Example:
+        >>> gbar = jnp.array([[1.0, -0.2]])     # p = 1: ḡ⁽¹⁾_0 = C B = 1, ḡ⁽²⁾_0 = −C M = −0.2
+        >>> g, h = observer_to_system(gbar, 1, 3)
+        >>> np.round(g[:, 0, 0], 6), np.round(h[:, 0, 0], 6)      # g_l = 1, −0.2, 0.04 …
+        (Array([ 1.  , -0.2 ,  0.04], dtype=float64), Array([ 0.2  , -0.04 ,  0.008], dtype=float64))
     """
     q = gbar.shape[0]
     m = n_u
@@ -129,6 +145,13 @@ def okid_kalman_gain(A: jax.Array, C: jax.Array, h: jax.Array):
     basis of (A, C). The identified observer Ā = A + MC is the Kalman predictor
     A − K_p C (OKID, Juang et al. 1993), so K_p = −M and the filter gain of (5.53)
     is K = A⁻¹K_p. Returns (K (n, q), K_p (n, q)).
+
+    Example:
+        >>> A, C = jnp.array([[0.5]]), jnp.array([[1.0]])
+        >>> h = (-0.3 * 0.5 ** jnp.arange(4))[:, None, None]        # h_l = C A^l M with M = −0.3
+        >>> K, K_p = okid_kalman_gain(A, C, h)
+        >>> np.round(K_p, 6), np.round(K, 6)                        # K_p = −M, K = A⁻¹ K_p
+        (Array([[0.3]], dtype=float64), Array([[0.6]], dtype=float64))
     """
     L, q, _ = h.shape
     O = markov(A, jnp.eye(A.shape[0]), C, L).reshape(L * q, A.shape[0])
