@@ -16,7 +16,16 @@ import numpy as np
 
 def finish(fig, ax, *, xlabel: str, ylabel: str, title: str | None = None,
            legend_size: int = 8):
-    """Label, grid and legend an axis in the figures' common style; tighten the layout."""
+    """Label, grid and legend an axis in the figures' common style; tighten the layout.
+
+    Example:
+        >>> fig, ax = plt.subplots()
+        >>> _ = ax.plot([0, 1], [0, 1], label="y")
+        >>> ax = finish(fig, ax, xlabel="t (min)", ylabel="y").axes[0]
+        >>> ax.get_xlabel(), ax.get_legend() is not None
+        ('t (min)', True)
+        >>> plt.close(fig)
+    """
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:
@@ -36,6 +45,13 @@ def batch_lines(
 
     Y: (K, T) array. reference: (T_r,) drawn dashed over ``ref_t`` (default ``t``).
     points: optional (times, values) drawn as markers (PTP reference points).
+
+    Example:
+        >>> Y = np.array([[0.0, 0.5, 0.8], [0.0, 0.9, 1.0]])          # K = 2 batches, 3 samples
+        >>> fig = batch_lines(np.arange(3), Y, [1, 2], reference=np.ones(3))
+        >>> [line.get_label() for line in fig.axes[0].lines]
+        ['reference', 'batch 1', 'batch 2']
+        >>> plt.close(fig)
     """
     Y = np.asarray(Y)
     t = np.asarray(t)
@@ -62,7 +78,15 @@ def batch_lines(
 
 def error_norms(norms: dict[str, np.ndarray] | np.ndarray, *, log: bool = True, ax=None,
                 ylabel: str = r"$\|e_k\|_2$", title: str | None = None, hline=None):
-    """Per-batch error norms (one line per entry of a dict), log scale by default."""
+    """Per-batch error norms (one line per entry of a dict), log scale by default.
+
+    Example:
+        >>> fig = error_norms({"ILMPC": [1.0, 0.1, 0.01], "Q-ILC": [1.0, 0.5, 0.25]})
+        >>> ax = fig.axes[0]
+        >>> ax.get_yscale(), [line.get_label() for line in ax.lines]
+        ('log', ['ILMPC', 'Q-ILC'])
+        >>> plt.close(fig)
+    """
     if ax is None:
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
     else:
@@ -88,7 +112,15 @@ def error_norms(norms: dict[str, np.ndarray] | np.ndarray, *, log: bool = True, 
 
 def quantile_band(values, *, q: tuple[float, float] = (0.1, 0.9), ax=None, label: str = "median",
                   log: bool = True, ylabel: str = r"$\|e_k\|_2$"):
-    """Median over realisations with a quantile band. values: (n_realisations, K)."""
+    """Median over realisations with a quantile band. values: (n_realisations, K).
+
+    Example:
+        >>> v = np.array([[1.0, 0.5], [2.0, 1.0], [3.0, 1.5]])       # 3 realisations, K = 2
+        >>> fig = quantile_band(v)
+        >>> fig.axes[0].lines[0].get_ydata().tolist()                # the median per batch
+        [2.0, 1.0]
+        >>> plt.close(fig)
+    """
     v = np.asarray(values)
     if ax is None:
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
@@ -110,7 +142,17 @@ def quantile_band(values, *, q: tuple[float, float] = (0.1, 0.9), ax=None, label
 
 
 def save(fig, path: str | Path, *, svg: bool = False) -> list[str]:
-    """Write ``path`` (.png) and optionally the .svg beside it; close the figure."""
+    """Write ``path`` (.png) and optionally the .svg beside it; close the figure.
+
+    Example:
+        >>> import shutil, tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> fig, ax = plt.subplots()
+        >>> files = save(fig, folder / "fig1", svg=True)          # also closes the figure
+        >>> [Path(f).name for f in files], all(Path(f).stat().st_size > 0 for f in files)
+        (['fig1.png', 'fig1.svg'], True)
+        >>> shutil.rmtree(folder)
+    """
     path = Path(path).with_suffix(".png")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -124,5 +166,13 @@ def save(fig, path: str | Path, *, svg: bool = False) -> list[str]:
 
 def plot_sweep(values, *, q: tuple[float, float] = (0.1, 0.9), ax=None, label: str = "median",
                log: bool = True, ylabel: str = r"$\|e_k\|_2$"):
-    """Median per batch of a sweep's (n, K) values with a quantile band (:func:`quantile_band`)."""
+    """Median per batch of a sweep's (n, K) values with a quantile band (:func:`quantile_band`).
+
+    Example:
+        >>> norms = np.exp(-np.arange(5.0))[None, :] * np.array([[1.0], [2.0], [4.0]])   # (n, K)
+        >>> fig = plot_sweep(norms)
+        >>> np.round(fig.axes[0].lines[0].get_ydata(), 6)[:2]        # median: the middle row
+        array([2.      , 0.735759])
+        >>> plt.close(fig)
+    """
     return quantile_band(np.asarray(values), q=q, ax=ax, label=label, log=log, ylabel=ylabel)
