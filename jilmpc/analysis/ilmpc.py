@@ -151,7 +151,14 @@ def ilmpc_converged_error(ctrl, plant, r=None, *, free=None) -> np.ndarray:
 
 
 def converged_error_scalar(G, Gp, Q, R, r):
-    """(3.29): e* = (1 − G G_p Q / (G G_p Q + R)) r for N = 1, SISO (G model, G_p plant)."""
+    """(3.29): e* = (1 − G G_p Q / (G G_p Q + R)) r for N = 1, SISO (G model, G_p plant).
+
+    Example:
+        >>> converged_error_scalar(G=1.0, Gp=2.0, Q=1.0, R=0.0, r=1.0)     # R = 0: no error
+        0.0
+        >>> round(converged_error_scalar(G=1.0, Gp=2.0, Q=1.0, R=2.0, r=1.0), 6)   # 1 − 2/4
+        0.5
+    """
     return (1.0 - G * Gp * Q / (G * Gp * Q + R)) * r
 
 
@@ -188,6 +195,18 @@ def ptp_converged_error_lifted(Gp, Gm, rows, r_tilde, Q, S, R, *, free=None, u_p
 
     Returns:
         ẽ* (n_pts,), or (ẽ*, u∞ (N n_u,)).
+
+    Example:
+        >>> Gp = jl.lifted(jl.StateSpace([[0.9]], [[1.0]], [[1.0]]), 4)[0]
+        >>> Gm = jl.lifted(jl.StateSpace([[0.8]], [[1.2]], [[1.0]]), 4)[0]     # mismatched model
+        >>> e = ptp_converged_error_lifted(Gp, Gm, [1, 3], jnp.array([1.0, 0.5]), jnp.eye(2),
+        ...                                jnp.zeros((4, 4)), jnp.zeros((4, 4)))
+        >>> e.shape, bool(jnp.all(jnp.abs(e) < 1e-9))                   # S = R = 0: ẽ* = 0
+        ((2,), True)
+        >>> e = ptp_converged_error_lifted(Gp, Gm, [1, 3], jnp.array([1.0, 0.5]), jnp.eye(2),
+        ...                                jnp.eye(4), jnp.zeros((4, 4)))
+        >>> bool(jnp.all(jnp.abs(e) > 1e-3))                            # a weight S on u: ẽ* ≠ 0
+        True
     """
     rows = np.asarray(rows, dtype=int)
     Gpt, Gmt = Gp[rows], Gm[rows]
