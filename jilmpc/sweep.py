@@ -426,7 +426,9 @@ def _open_checkpoint(path: Path, chash: str, total: int, specs: list, meta: dict
         covered[ch.lo:ch.hi] = True
         for v, leaf in zip(values, ch.leaves, strict=True):
             v[ch.lo:ch.hi] = leaf
-    covered, *values = _broadcast_from_0([covered, *values])
+    (covered,) = _broadcast_from_0([covered])
+    if covered.any():
+        values = _broadcast_from_0(values)
     return store, covered, values
 
 

@@ -8,8 +8,9 @@ With NUM_PROCESSES > 1 the process joins ``jax.distributed`` over a localhost co
 checkpoint. With CKPT_DIR the process then runs the
 sweep again with ``checkpoint_dir=CKPT_DIR``; STOP ≥ 0 holds process 0's ``os.replace`` of
 chunk STOP (the chunk is written to its temporary file, not yet renamed) after creating
-OUT_DIR/stopped, until the test kills the processes; STOP < 0 lets it finish and writes
-OUT_DIR/ckpt<PROCESS_ID>.npz.
+OUT_DIR/stopped, until the test kills the processes; STOP = -1 lets it finish and writes
+OUT_DIR/ckpt<PROCESS_ID>.npz; STOP = -2 expects the sweep to refuse CKPT_DIR (ValueError)
+and writes the message to OUT_DIR/refused<PROCESS_ID>.txt.
 """
 
 import os
@@ -82,8 +83,13 @@ def main() -> None:
         ckpt, stop = Path(sys.argv[5]), int(sys.argv[6])
         if stop >= 0 and pid == 0:
             _hold_chunk(ckpt, stop, out / "stopped")
-        res = run(ckpt)
-        np.savez(out / f"ckpt{pid}.npz", **res)
+        if stop == -2:
+            try:
+                run(ckpt)
+            except ValueError as exc:
+                (out / f"refused{pid}.txt").write_text(str(exc))
+            return
+        np.savez(out / f"ckpt{pid}.npz", **run(ckpt))
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ single-process sweep of the same function in this process (one device); realisat
 are compared with ``jax.random.split`` directly.
 """
 
+import json
 import os
 import signal
 import socket
@@ -70,16 +71,26 @@ def _check_full_result(got, ref, keys):
 
 
 def test_two_and_three_processes_equal_one(tmp_path):
+    """...and a checkpoint of another configuration is refused by every process (process 0
+    reads the directory, the others learn it from process 0 instead of waiting forever)."""
     ref, keys = _reference()
+    other = {"format": "jilmpc.sweep-checkpoint/2", "config_hash": "0" * 64, "chunks": []}
     for n_proc in (2, 3):
-        out = tmp_path / f"p{n_proc}"
+        out, ckpt = tmp_path / f"p{n_proc}", tmp_path / f"ck{n_proc}"
         out.mkdir()
-        _finish(_start(n_proc, out))
+        ckpt.mkdir()
+        (ckpt / "manifest.json").write_text(json.dumps(other))
+        _finish(_start(n_proc, out, ckpt, -2))
         results = [np.load(out / f"p{i}.npz") for i in range(n_proc)]
         for got in results:  # every process holds the full result
             _check_full_result(got, ref, keys)
         for got in results[1:]:
             np.testing.assert_array_equal(got["norm"], results[0]["norm"])
+        refused = [(out / f"refused{i}.txt").read_text() for i in range(n_proc)]
+        assert "overwrite=True" in refused[0] and str(ckpt) in refused[0]
+        assert all("process 0 could not use" in r for r in refused[1:])
+        assert json.loads((ckpt / "manifest.json").read_text()) == other
+        assert sorted(f.name for f in ckpt.iterdir()) == ["manifest.json"]
 
 
 def test_two_process_checkpoint_killed_midway_resumes_as_one_process(tmp_path):
