@@ -85,10 +85,14 @@ def augment(A, B, C):
 
 
 def kalman(A, B, C, q=0.1, rn=1e-2):
-    """Steady-state gain (2.63) of the augmented model with W = q I, R_n = rn I, by scipy's DARE."""
+    """Steady-state gain (2.63) of the augmented model by scipy's DARE: state-noise
+    covariance W = q I (or the matrix q, (n_x + n_u)²), R_n = rn I (or the matrix rn);
+    K = X Cᵀ(C X Cᵀ + R_n)⁻¹ with X the prior covariance."""
     Aa, _, Ca = augment(A, B, C)
-    X = sla.solve_discrete_are(Aa.T, Ca.T, q * np.eye(Aa.shape[0]), rn * np.eye(Ca.shape[0]))
-    return X @ Ca.T @ np.linalg.inv(Ca @ X @ Ca.T + rn * np.eye(Ca.shape[0]))
+    Wq = q * np.eye(Aa.shape[0]) if np.ndim(q) == 0 else np.asarray(q, float)
+    Rn = rn * np.eye(Ca.shape[0]) if np.ndim(rn) == 0 else np.asarray(rn, float)
+    X = sla.solve_discrete_are(Aa.T, Ca.T, Wq, Rn)
+    return X @ Ca.T @ np.linalg.inv(Ca @ X @ Ca.T + Rn)
 
 
 def simulate_np(A, B, C, u, Gamma=None, w=None, v=None):
@@ -309,3 +313,57 @@ class ILMPCReference:
                 u_ref[k - 1, t], sl[k - 1, t] = self.step(t, dX[k - 1, t], Y[k - 1], U[k - 1],
                                                           D[k - 1], U[k], D[k])
         return u_ref, sl
+
+
+def lifted_np(sys, N):
+    """Lifted (G, F) of (1.12)/(2.19) by explicit loops: block (i, j) of G (N n_y, N n_u) is
+    C A^{i−j} B for i ≥ j (y(i+1) from u(j)), F = [C A; …; C A^N] (N n_y, n_x)."""
+    A, B, C = (np.asarray(M, float) for M in (sys.A, sys.B, sys.C))
+    ny, nu = C.shape[0], B.shape[1]
+    G = np.zeros((N * ny, N * nu))
+    for i in range(N):
+        for j in range(i + 1):
+            G[i * ny:(i + 1) * ny, j * nu:(j + 1) * nu] = C @ np.linalg.matrix_power(A, i - j) @ B
+    F = np.vstack([C @ np.linalg.matrix_power(A, i + 1) for i in range(N)])
+    return G, F
+
+
+def difference_np(N, nu):
+    """δu = D u (δu(t) = u(t) − u(t−1), u(−1) = 0) as an (N n_u, N n_u) loop-built matrix."""
+    D = np.eye(N * nu)
+    for t in range(1, N):
+        for i in range(nu):
+            D[t * nu + i, (t - 1) * nu + i] = -1.0
+    return D
+
+
+def extraction_np(times, ny, N):
+    """Z of (4.7): one row per point, picking y_i(t) (lifted row (t−1) n_y + i) from y(1..N),
+    time-major (ordered by t, then by output)."""
+    rows = sorted((t - 1) * ny + i for i, ts in enumerate(times) for t in ts)
+    Z = np.zeros((len(rows), N * ny))
+    for a, b in enumerate(rows):
+        Z[a, b] = 1.0
+    return Z
+
+
+def ilmpc_closed_loop(ref, A, B, C, n_batches):
+    """ILMPCReference ``ref`` in closed loop with the noise-free plant x(t+1) = A x + B u,
+    y = C x, x(0) = 0, batch 0 at u ≡ 0 (no measured disturbance): every u_k(t) from
+    ``ref.step`` with Δx̂_k(t|t) recomputed from the data so far. Returns Y (K+1, N+1, n_y),
+    U (K+1, N, n_u), batch 0 first."""
+    N, nu = ref.N, ref.nu
+    Y = np.zeros((n_batches + 1, N + 1, C.shape[0]))
+    U = np.zeros((n_batches + 1, N, nu))
+    D = np.zeros((n_batches + 1, N + 1, 0))
+    Y[0] = simulate_np(A, B, C, U[0])
+    for k in range(1, n_batches + 1):
+        x = np.zeros(A.shape[0])
+        for t in range(N + 1):
+            Y[k, t] = C @ x
+            if t == N:
+                break
+            dx = ref._estimates(Y[:k + 1], U[:k + 1], D[:k + 1])[k - 1, t]
+            U[k, t] = ref.step(t, dx, Y[k - 1], U[k - 1], D[k - 1], U[k], D[k])[0]
+            x = A @ x + B @ U[k, t]
+    return Y, U

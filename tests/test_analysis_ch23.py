@@ -12,7 +12,7 @@ import pytest
 import jilmpc as jl
 from jilmpc import analysis
 
-from helpers import kalman
+from helpers import ILMPCReference, ilmpc_closed_loop, kalman
 
 
 def pair(seed, nu=1, ny=1):
@@ -37,10 +37,21 @@ def test_phi_predicts_simulated_error_map(seed, p, m, P):
     e = np.asarray(rec.e[:, :, 0])
     for k in range(1, 5):
         np.testing.assert_allclose(e[k], Phi @ e[k - 1], rtol=0, atol=1e-9 * np.linalg.norm(e[k - 1]))
-    nrm = analysis.batch_map_norms(Phi)
-    assert np.isclose(nrm["rho"], np.max(np.abs(np.linalg.eigvals(Phi))))
-    assert np.isclose(nrm["2"], np.linalg.svd(Phi, compute_uv=False)[0])
-    assert np.isclose(nrm["1"], np.abs(Phi).sum(0).max()) and np.isclose(nrm["inf"], np.abs(Phi).sum(1).max())
+    # Φ and jl.simulate both read ctrl's matrices: the independent explicit-loop ILMPC of
+    # tests/helpers (its own augmented model, horizons and gains) in closed loop with the
+    # plant gives the same batch-to-batch map
+    ref = ILMPCReference(A, B, C, kalman(A, B, C), r, p=p, m=m, W=0.2, P=P)
+    Y, _ = ilmpc_closed_loop(ref, Ap, Bp, Cp, 3)
+    e_ref = r[:, 0] - Y[1:, 1:, 0]
+    np.testing.assert_allclose(e_ref, e[:3], rtol=0, atol=1e-9)
+    for k in range(1, 3):
+        np.testing.assert_allclose(e_ref[k], Phi @ e_ref[k - 1], rtol=0,
+                                   atol=1e-9 * np.linalg.norm(e_ref[k - 1]))
+    nrm = analysis.batch_map_norms(Phi)   # the norms by numpy (1e-12: the same LAPACK)
+    assert np.isclose(nrm["rho"], np.max(np.abs(np.linalg.eigvals(Phi))), rtol=1e-12, atol=0)
+    assert np.isclose(nrm["2"], np.linalg.svd(Phi, compute_uv=False)[0], rtol=1e-12, atol=0)
+    assert np.isclose(nrm["1"], np.abs(Phi).sum(0).max(), rtol=1e-12, atol=0)
+    assert np.isclose(nrm["inf"], np.abs(Phi).sum(1).max(), rtol=1e-12, atol=0)
     assert nrm["rho"] <= nrm["2"] + 1e-12
 
 

@@ -297,12 +297,13 @@ def test_validation_errors():
 
 
 def test_noise_designs_kalman_gain():
-    """noise=jl.Noise(...) gives estimation.incremental_kalman_gain's K."""
-    A, B, C = np.array([[0.9]]), np.array([[0.5]]), np.array([[1.0]])
-    noise = jl.estimation.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4)
+    """noise=jl.Noise(Qx, Qu, Rn) gives the gain (2.63) of the augmented model (2.58) with
+    W = blkdiag(Qx, Qu), by scipy's DARE (rtol 1e-10: two Riccati solvers)."""
+    A, B, C = np.array([[0.9, 0.1], [0.0, 0.7]]), np.array([[0.5], [1.0]]), np.array([[1.0, 0.4]])
+    noise = jl.estimation.Noise(Qx=np.array([0.1, 0.05]), Qu=1e-4, Rn=1e-4)
     ctrl = ILMPC(StateSpace(A, B, C), reference=np.ones((10, 1)), p=5, W=0.1, noise=noise)
-    K = np.asarray(jl.estimation.incremental_kalman_gain(StateSpace(A, B, C), noise))
-    np.testing.assert_allclose(np.asarray(ctrl.K), K, rtol=1e-12)
+    K = kalman(A, B, C, q=np.diag([0.1, 0.05, 1e-4]), rn=1e-4)
+    np.testing.assert_allclose(np.asarray(ctrl.K), K, rtol=1e-10)
 
 
 def test_grad_through_design_wrt_weights():

@@ -1,8 +1,7 @@
 """The example notebooks execute end to end (nbclient): examples/quickstart.ipynb at a
-small size, examples/own_plant.ipynb as it is, its printed number checked against a
+small size, examples/own_plant.ipynb as it is; a number each prints is checked against a
 jl.simulate run made here."""
 
-import os
 import re
 from pathlib import Path
 
@@ -32,14 +31,29 @@ def _execute(path: Path):
 
 
 def test_quickstart_notebook_runs(monkeypatch):
+    # At the small size the notebook prints the error norms of its first jl.simulate run
+    # (4 decimals); the same plant and ILMPC, built here at N = 40 and 3 batches, must give
+    # them to that rounding (atol 5e-5 + 1e-12).
     for k, v in SMALL.items():
         monkeypatch.setenv(k, v)
     outputs, errors = _execute(NOTEBOOK)
-    assert "error norms per batch" in outputs
+    assert not errors
     assert "(4, 3)" in outputs  # the sweep's (realisations, batches)
     assert "W: 0.1 ->" in outputs
-    assert not errors
-    assert os.environ["JILMPC_NB_N"] == "40"
+    m = re.search(r"error norms per batch: \[([^\]]*)\]", outputs)
+    assert m is not None, outputs
+    printed = np.array([float(v) for v in m.group(1).split()])
+    N, K, dt = 40, 3, 0.25
+    plant = jl.LinearPlant(([0.8], [15.0, 8.0, 1.0], dt), N=N, disturbances=(
+        jl.Disturbance(1.0, through=([0.2], [2.0, 1.0])),
+        jl.Disturbance(1.0, at=N // 4, through=([0.2], [3.0, 1.0]), batches=11),
+    ), noise=jl.Noise(Qx=1e-6, Rn=1e-4))
+    r = 1.0 - np.exp(-np.arange(1, N + 1) * dt / 8.0)
+    ctrl = jl.ILMPC(jl.tf2ss([1.2], [12.0, 8.0, 1.0], dt), reference=r[:, None], p=N // 2, m=10,
+                    Q=1.0, W=0.1, noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
+    rec = jl.simulate(plant, ctrl, K, jax.random.key(0))
+    assert printed.shape == (K,)
+    np.testing.assert_allclose(printed, np.asarray(rec.error_norm), rtol=0, atol=5e-5 + 1e-12)
 
 
 def _tanks(s, h, q, p):

@@ -7,6 +7,8 @@ ILMPC law (4.57)–(4.61) written here with the thesis's incremental matrices, N
 normal equations, and OSQP for the constrained ILC update.
 """
 
+import importlib.metadata
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,11 +18,13 @@ import scipy.sparse as sp
 import jilmpc as jl
 from jilmpc.analysis import ptp_converged_error, ptp_converged_error_lifted
 from jilmpc.controllers import ptp_ilc
-from jilmpc.lifted import difference_matrix, extraction_matrix, lifted, parse_points
+from jilmpc.lifted import parse_points
 from jilmpc.plants import open_loop
 from jilmpc.simulate import run_batch
-from jilmpc.systems import StateSpace, incremental, polymul, tf2ss
+from jilmpc.systems import StateSpace, polymul, tf2ss
 from jilmpc_experiments._ch4_common import POINTS, siso
+
+from helpers import augment, difference_np, extraction_np, lifted_np
 
 
 def _random_pair(seed, n_x, n_u, n_y, mismatch=0.15):
@@ -54,15 +58,15 @@ def _thesis_iteration(plant, model, points, N, Q, S, R, P, n_iter):
     """
     n_u, n_y = model.n_u, model.n_y
     times = [[t for t, _ in p] for p in points]
-    Z = np.asarray(extraction_matrix(times, n_y, N))
+    Z = extraction_np(times, n_y, N)
     r = np.zeros(N * n_y)
     for i, p in enumerate(points):
         for t, v in p:
             r[(t - 1) * n_y + i] = v
     rt = Z @ r
-    Gm = Z @ np.asarray(lifted(incremental(model), N)[0])
-    Gp = Z @ np.asarray(lifted(incremental(plant), N)[0])
-    IL = np.asarray(difference_matrix(N, n_u))
+    Gm = Z @ lifted_np(StateSpace(*augment(*(np.asarray(M) for M in (model.A, model.B, model.C)))), N)[0]
+    Gp = Z @ lifted_np(StateSpace(*augment(*(np.asarray(M) for M in (plant.A, plant.B, plant.C)))), N)[0]
+    IL = difference_np(N, n_u)
     Qm = Q * np.eye(rt.shape[0])
     Sm, Rm, Pm = (w * np.eye(N * n_u) for w in (S, R, P))
     H = IL.T @ Gm.T @ Qm @ Gm @ IL + Sm + IL.T @ Rm @ IL + Pm
@@ -84,7 +88,7 @@ def test_converged_error_matches_explicit_iteration(seed, n_x, n_u, n_y):
     S, R, P = 1e-2, 5e-2, 1e-2
     e_it, errs = _thesis_iteration(plant, model, pts, N, 1.0, S, R, P, 3000)
     e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N, Q=1.0, S=S, R=R))
-    assert np.all(np.isfinite(errs)) and errs[-1] < 10 * errs[0]
+    assert np.all(np.isfinite(errs)) and abs(errs[-1] - errs[-2]) < 1e-13  # at its fixed point
     np.testing.assert_allclose(e_star, e_it, atol=1e-8)
     assert np.max(np.abs(e_star)) > 1e-4  # S, R > 0 leave an offset (Theorem 4.4)
 
@@ -97,7 +101,9 @@ def test_converged_error_zero_without_S_R(seed, n_u, n_y):
     pts = _points(np.random.default_rng(seed), n_y, N, 3)
     e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N))
     np.testing.assert_allclose(e_star, 0.0, atol=1e-10)
-    e_it, _ = _thesis_iteration(plant, model, pts, N, 1.0, 0.0, 0.0, 1e-2, 2000)
+    e_it, errs = _thesis_iteration(plant, model, pts, N, 1.0, 0.0, 0.0, 1e-2, 2000)
+    assert errs[0] > 0.1                                   # the points start far from reached
+    np.testing.assert_allclose(e_it, 0.0, atol=1e-8)       # the explicit iteration agrees
     np.testing.assert_allclose(e_it, 0.0, atol=1e-8)
 
 
@@ -108,11 +114,11 @@ def test_converged_error_free_response_and_u_prev():
     pts = [[(3, 1.0), (8, -0.5)]]
     x0, up = np.array([0.4, -0.2]), np.array([0.3])
     S, R = 0.05, 0.1
-    Gp, Fp = (np.asarray(a) for a in lifted(plant, N))
-    Gm = np.asarray(lifted(model, N)[0])
+    Gp, Fp = lifted_np(plant, N)
+    Gm = lifted_np(model, N)[0]
     rp = parse_points(pts, 1, N)
     rows, rt = rp.rows, rp.r_tilde
-    IL = np.asarray(difference_matrix(N, 1))
+    IL = np.asarray(difference_np(N, 1))
     Ia = np.zeros(N)
     Ia[0] = 1.0
     H = Gm[rows].T @ Gm[rows] + S * np.eye(N) + R * IL.T @ IL + 0.1 * np.eye(N)
@@ -131,7 +137,7 @@ def test_converged_error_is_differentiable_and_validates():
 
     N = 6
     plant, model = _random_pair(5, 2, 1, 1)
-    Gp, Gm = np.asarray(lifted(plant, N)[0]), np.asarray(lifted(model, N)[0])
+    Gp, Gm = lifted_np(plant, N)[0], lifted_np(model, N)[0]
     rows = np.array([2, 5])
     rt = jnp.array([1.0, -1.0])
 
@@ -159,8 +165,8 @@ def test_ptp_ilc_update_and_fixed_point():
     pts = _points(np.random.default_rng(1), 2, N, 2)
     S, P = 1e-2, 1e-2
     ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
-    Gp = np.asarray(lifted(plant, N)[0])
-    Gm = np.asarray(lifted(model, N)[0])
+    Gp = lifted_np(plant, N)[0]
+    Gm = lifted_np(model, N)[0]
     rp = parse_points(pts, 2, N)
     rows, rt = rp.rows, rp.r_tilde
     state = ilc.init()
@@ -194,8 +200,8 @@ def test_ptp_ilc_under_simulate_matches_lifted_loop():
     S, P = 1e-2, 1e-2
     ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
     rec = jl.simulate(jl.LinearPlant(plant, N), ilc, K, jax.random.key(0))
-    Gp = np.asarray(lifted(plant, N)[0])
-    Gm = np.asarray(lifted(model, N)[0])
+    Gp = lifted_np(plant, N)[0]
+    Gm = lifted_np(model, N)[0]
     rows, rt = _point_rows(pts, 2)
     H = Gm[rows].T @ Gm[rows] + (S + P) * np.eye(2 * N)
     u = np.zeros(2 * N)
@@ -230,8 +236,8 @@ def test_ptp_ilc_constrained_under_simulate_reports_its_update():
     lo, hi = -1.2, 1.5
     ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-3.0, 3.0), y_bounds=(lo, hi), E=1e3)
     rec = jl.simulate(jl.LinearPlant(plant, N), ilc, K, jax.random.key(0))
-    Gp = np.asarray(lifted(plant, N)[0])
-    Gm = np.asarray(lifted(model, N)[0])
+    Gp = lifted_np(plant, N)[0]
+    Gm = lifted_np(model, N)[0]
     U = np.asarray(rec.u)[:, :, 0]
     assert np.all(np.asarray(rec.status) == 0)
     assert np.all(np.abs(U) <= 3.0 + 1e-7)
@@ -256,17 +262,17 @@ def test_ptp_ilc_constrained_update_matches_osqp():
                   y_bounds=(-1.2, 1.5), E=E)
     u_k = 0.5 * np.sin(np.arange(N))
     state = ilc.init(u_k[:, None])
-    y_k = np.asarray(lifted(plant, N)[0]) @ u_k
+    y_k = lifted_np(plant, N)[0] @ u_k
     new = ilc.update(state, jnp.asarray(y_k[:, None]))
     assert int(new.status) == 0
     # explicit slack QP over z = [Δu; ε]
-    G = np.asarray(lifted(model, N)[0])
+    G = lifted_np(model, N)[0]
     rp = parse_points(pts, 1, N)
     rows, rt = rp.rows, rp.r_tilde
     e = rt - y_k[rows]
     H = G[rows].T @ G[rows] + 1e-3 * np.eye(N)
     f = -G[rows].T @ e
-    IL = np.asarray(difference_matrix(N, 1))
+    IL = np.asarray(difference_np(N, 1))
     Hz = sp.csc_matrix(np.block([[H, np.zeros((N, N))], [np.zeros((N, N)), E * np.eye(N)]]))
     fz = np.concatenate([f, np.zeros(N)])
     I, O = np.eye(N), np.zeros((N, N))
@@ -293,7 +299,7 @@ def test_ptp_ilc_validation():
     ilc = ptp_ilc(model, [[(3, 1.0)]], N=5, P=1e-3)
     with pytest.raises(ValueError, match="must be"):
         ilc.update(ilc.init(), jnp.zeros((4, 1)))
-    assert jl.__version__
+    assert jl.__version__ == importlib.metadata.version("jilmpc")
 
 
 # --- PTP ILMPC in closed loop (jl.ILMPC + jl.simulate) ----------------------------------

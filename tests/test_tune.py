@@ -145,8 +145,14 @@ def test_per_batch_remat_same_gradient_less_memory():
 
 def test_experiment_tune_ch2_case1_quick(tmp_path):
     s = run_experiment("tune-ch2-case1", tmp_path, quick=True, figures=True)
-    r = s["results"]
-    assert r["initial_weights"]["W"] == 0.1 and r["tuned_weights"]["W"] > 0
+    r, cfg = s["results"], s["config"]
+    W, per = r["weights_history"]["W"], r["train_loss"]["per_step"]
+    assert len(W) == len(per) == cfg["steps"] + 1 and W[0] == pytest.approx(cfg["W0"], rel=1e-14)
+    # Adam's first step in log W has length lr exactly (bias-corrected m̂/√v̂ = ±1 up to its
+    # eps); its sign (W down) is the code's own gradient, backed by the loss falling there
+    assert W[1] == pytest.approx(cfg["W0"] * np.exp(-cfg["lr"]), rel=1e-6) and per[1] < per[0]
+    best = int(np.argmin(per))  # the tuned W is the iterate with the least training loss
+    assert best > 0 and r["tuned_weights"]["W"] == W[best] and r["train_loss"]["after"] == per[best]
     assert r["train_loss"]["after"] < r["train_loss"]["before"]
     assert r["test_loss"]["after"] < r["test_loss"]["before"]  # held-out realisations improve
     assert (tmp_path / "tune-ch2-case1" / "loss_per_step.png").exists()
