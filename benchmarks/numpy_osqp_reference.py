@@ -3,12 +3,16 @@
 Same controller as ``jl.ILMPC`` with the Kalman observer (2.34): the offline design
 (per-step Hessians, linear-term maps, constraint matrices, unconstrained gains) is
 taken from the controller once and converted to NumPy; the online loop — linear
-term, bounds, one OSQP solve per time step (soft output rows as explicit slack
-variables, the form of (2.41)), Kalman update on batch differences, plant update —
-is plain Python/NumPy. The plant's per-batch draws (disturbances and noise) come
-from ``plant.reset(key, k)`` so trajectories can be compared with ``jl.simulate``
+term, bounds, one QP solve per time step (soft output rows as explicit slack
+variables s ≥ 0, the form of (2.41)), Kalman update on batch differences, plant
+update — is plain Python/NumPy. The plant's per-batch draws (disturbances and noise)
+come from ``plant.reset(key, k)`` so trajectories can be compared with ``jl.simulate``
 for the same key. Only ``jl.LinearPlant`` is supported (``x+ = A x + B(u + w^u) +
 x_add``, ``y = C x + y_dist + v``).
+
+:class:`ReferenceLoop` is that loop with the QP solver left open (``setup_solvers``,
+``solve_qp``); :class:`ReferenceILMPC` solves with OSQP, benchmarks/numpy_daqp_reference.py
+with daqp.
 """
 
 from __future__ import annotations
@@ -33,10 +37,17 @@ def _window(a, t, length):
     return pad[t:t + length].reshape(-1)
 
 
-class ReferenceILMPC:
-    """NumPy/OSQP implementation of the online ILMPC step; one OSQP object per t."""
+class ReferenceLoop:
+    """NumPy implementation of the online ILMPC step; the QP solver is the subclass's.
 
-    def __init__(self, ctrl, *, eps: float = 1e-10):
+    A subclass builds its solvers in ``setup_solvers()`` (called once, when the
+    controller is constrained; ``self.hard`` marks the hard rows, ``self.ns`` counts
+    the soft ones, each with one slack) and solves step t's QP in
+    ``solve_qp(t, f, lo, hi) -> z`` (f: linear term (n_z,), lo/hi: row bounds (n_rows,),
+    ±inf where a row is off).
+    """
+
+    def __init__(self, ctrl):
         if not isinstance(ctrl.observer, jl.KalmanObserver):
             raise ValueError("the reference implements the Kalman observer only")
         self.c = c = ctrl
@@ -45,31 +56,22 @@ class ReferenceILMPC:
         self.r = np.asarray(c.reference)
         self.lims = {n: (np.asarray(getattr(c, n + "_lo")), np.asarray(getattr(c, n + "_hi")))
                      for n in ("u", "du", "Du", "y")}
-        self.solvers = []
         if c.constrained:
-            nz = c.n_z
-            hard = ~np.isfinite(self.soft)
-            self.hard = hard
-            ns = int((~hard).sum())
-            self.ns = ns
-            for t in range(c.N):
-                At = self.Acon[t]
-                Ah, As = At[hard], At[~hard]
-                P = sp.block_diag([sp.csc_matrix(self.H[t]), sp.diags(self.soft[~hard])])
-                I = sp.eye(ns)
-                Z = sp.csc_matrix((ns, nz))
-                Abig = sp.vstack([
-                    sp.hstack([sp.csc_matrix(Ah), sp.csc_matrix((Ah.shape[0], ns))]),
-                    sp.hstack([sp.csc_matrix(As), I]),
-                    sp.hstack([sp.csc_matrix(As), -I]),
-                    sp.hstack([Z, I]),
-                ]).tocsc()
-                m = Abig.shape[0]
-                prob = osqp.OSQP()
-                prob.setup(sp.triu(P).tocsc(), np.zeros(nz + ns), Abig, -np.inf * np.ones(m),
-                           np.inf * np.ones(m), eps_abs=eps, eps_rel=eps, polishing=True,
-                           max_iter=200000, verbose=False, warm_starting=True)
-                self.solvers.append(prob)
+            self.hard = ~np.isfinite(self.soft)
+            self.ns = int((~self.hard).sum())
+            self.setup_solvers()
+
+    def rows(self, t):
+        """Step t's hard rows A_h, soft rows A_s, and the soft rows' slack weights E."""
+        At = self.Acon[t]
+        return At[self.hard], At[~self.hard], self.soft[~self.hard]
+
+    def setup_solvers(self):
+        raise NotImplementedError
+
+    def solve_qp(self, t, f, lo, hi):
+        raise NotImplementedError
+
 
     def _bounds(self, M, vec, yprev):
         c = self.c
@@ -92,17 +94,6 @@ class ReferenceILMPC:
             los.append(np.where(mk, lo, -np.inf))
             his.append(np.where(mk, hi, np.inf))
         return np.concatenate(los), np.concatenate(his)
-
-    def _solve(self, t, f, lo, hi):
-        h = self.hard
-        l = np.concatenate([lo[h], lo[~h], np.full(self.ns, -np.inf), np.zeros(self.ns)])
-        u = np.concatenate([hi[h], np.full(self.ns, np.inf), hi[~h], np.full(self.ns, np.inf)])
-        prob = self.solvers[t]
-        prob.update(q=np.concatenate([f, np.zeros(self.ns)]), l=l, u=u)
-        res = prob.solve()
-        if res.info.status_val not in (1, 2):  # solved / solved inaccurate
-            raise RuntimeError(f"OSQP failed at t={t}: {res.info.status}")
-        return res.x[: self.c.n_z]
 
     def run(self, plant, n_batches: int, key) -> dict:
         """Closed loop over ``n_batches`` batches (batch 0 = zero input, as jl.simulate)."""
@@ -153,7 +144,7 @@ class ReferenceILMPC:
                     M = {n: a[t] for n, a in self.mats.items()}
                     f = sum(M[n] @ vec[n] for n in ("e", "x", "du", "um", "ul", "d"))
                     lo, hi = self._bounds(M, vec, _window(mem_y[1:], t, p0))
-                    du = self._solve(t, f, lo, hi)[:nu]
+                    du = self.solve_qp(t, f, lo, hi)[:nu]
                 u = mem_u[t] + du
                 bu[t] = u
                 du2, du1, u_last = du1, du, u
@@ -168,3 +159,44 @@ class ReferenceILMPC:
         e = self.r[None] - y[:, 1:]
         return {"y": y, "u": np.stack(out_u), "e": e,
                 "error_norm": np.linalg.norm(e.reshape(n_batches, -1), axis=1)}
+
+
+class ReferenceILMPC(ReferenceLoop):
+    """:class:`ReferenceLoop` with OSQP (eps 1e-10, polished, warm-started): one OSQP
+    object per t, variables (z, s)."""
+
+    def __init__(self, ctrl, *, eps: float = 1e-10):
+        self.eps = eps
+        super().__init__(ctrl)
+
+    def setup_solvers(self):
+        nz, ns = self.c.n_z, self.ns
+        self.solvers = []
+        for t in range(self.c.N):
+            Ah, As, E = self.rows(t)
+            P = sp.block_diag([sp.csc_matrix(self.H[t]), sp.diags(E)])
+            I = sp.eye(ns)
+            Z = sp.csc_matrix((ns, nz))
+            Abig = sp.vstack([
+                sp.hstack([sp.csc_matrix(Ah), sp.csc_matrix((Ah.shape[0], ns))]),
+                sp.hstack([sp.csc_matrix(As), I]),
+                sp.hstack([sp.csc_matrix(As), -I]),
+                sp.hstack([Z, I]),
+            ]).tocsc()
+            m = Abig.shape[0]
+            prob = osqp.OSQP()
+            prob.setup(sp.triu(P).tocsc(), np.zeros(nz + ns), Abig, -np.inf * np.ones(m),
+                       np.inf * np.ones(m), eps_abs=self.eps, eps_rel=self.eps, polishing=True,
+                       max_iter=200000, verbose=False, warm_starting=True)
+            self.solvers.append(prob)
+
+    def solve_qp(self, t, f, lo, hi):
+        h = self.hard
+        l = np.concatenate([lo[h], lo[~h], np.full(self.ns, -np.inf), np.zeros(self.ns)])
+        u = np.concatenate([hi[h], np.full(self.ns, np.inf), hi[~h], np.full(self.ns, np.inf)])
+        prob = self.solvers[t]
+        prob.update(q=np.concatenate([f, np.zeros(self.ns)]), l=l, u=u)
+        res = prob.solve()
+        if res.info.status_val not in (1, 2):  # solved / solved inaccurate
+            raise RuntimeError(f"OSQP failed at t={t}: {res.info.status}")
+        return res.x[: self.c.n_z]
