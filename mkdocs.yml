@@ -1,6 +1,7 @@
 # The API reference site: `make docs` (mkdocs build --strict into build/site). Pages under
 # docs/api render the docstrings (mkdocstrings, Google style); docs/_hooks.py adds the
-# README's API tour and the example notebooks as pages at build time.
+# README's API tour and the example notebooks as pages at build time; docs/_griffe_doctests.py
+# renders the docstrings' doctest examples as code.
 site_name: jilmpc
 site_description: Iterative learning model predictive control (ILMPC) in JAX — API reference
 docs_dir: docs
@@ -9,6 +10,7 @@ use_directory_urls: false
 strict: true
 exclude_docs: |
   _hooks.py
+  _griffe_doctests.py
 hooks:
   - docs/_hooks.py
 
@@ -32,6 +34,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/_griffe_doctests.py:FenceDoctests
             docstring_style: google
             docstring_options:
               warn_unknown_params: false
@@ -53,7 +57,6 @@ markdown_extensions:
       permalink: true
   - pymdownx.highlight
   - pymdownx.superfences
-  - pymdownx.arithmatex
 
 validation:
   nav:

@@ -7,13 +7,11 @@
   site shows the same text as the README.
 * ``notebooks/NAME.md``: each examples/NAME.ipynb converted with nbformat: Markdown cells
   as they are, code cells as Python blocks, stored outputs (text, PNG) below them.
-* Sphinx-style roles in docstrings (``:func:`x```) render as the code span alone.
 """
 
 from __future__ import annotations
 
 import base64
-import re
 from pathlib import Path
 
 import nbformat
@@ -37,7 +35,6 @@ API_PAGES = (
     ("cli", "Command line and experiments", ("jilmpc.cli", "jilmpc_experiments.registry")),
 )
 _SOURCE = {"jilmpc": ROOT / "jilmpc", "jilmpc_experiments": ROOT / "experiments"}
-_ROLE = re.compile(r":(?:py:)?(?:func|class|meth|mod|attr|data|obj|exc|const):(?=<code>)")
 
 
 def _path(dotted: str) -> Path:
@@ -128,8 +125,3 @@ def on_files(files, config):
         files.append(File.generated(config, f"notebooks/{name}.md",
                                     content=notebook_markdown(ROOT / "examples" / f"{name}.ipynb")))
     return files
-
-
-def on_page_content(html, page, config, files):
-    """``:func:`x``` in a docstring becomes the code span ``x``."""
-    return _ROLE.sub("", html)

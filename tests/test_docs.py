@@ -17,9 +17,18 @@ from mkdocs.plugins import BasePlugin
 from mkdocs.structure.files import File
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("jilmpc_docs_hooks", ROOT / "docs" / "_hooks.py")
-hooks = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(hooks)
+
+
+def _load(name: str):
+    """A site-source module of docs/ (not a package) by its file."""
+    spec = importlib.util.spec_from_file_location(f"jilmpc_docs_{name}", ROOT / "docs" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+hooks = _load("_hooks")
+griffe_ext = _load("_griffe_doctests")
 
 
 def _config(site_dir: Path):
@@ -39,11 +48,15 @@ def test_strict_build_has_every_page(site):
     expected = {f"api/{page}.html" for page, _, _ in hooks.API_PAGES}
     expected |= {"index.html", "tour.html"} | {f"notebooks/{n}.html" for n in hooks.NOTEBOOKS}
     assert expected <= pages, expected - pages
-    # the docstrings were rendered, not only the page titles: a signature and an example
+    # the docstrings were rendered, not only the page titles: a signature and an example,
+    # the example as highlighted Python (the ">>>" prompt), not as Markdown quotes
     lifted = (site / "api" / "lifted.html").read_text()
-    assert 'id="jilmpc.lifted.block_toeplitz"' in lifted and "Example" in lifted
-    # Sphinx roles are stripped to their code span
-    assert ":class:<code>" not in (site / "api" / "estimation.html").read_text()
+    assert 'id="jilmpc.lifted.block_toeplitz"' in lifted
+    assert '<span class="gp">&gt;&gt;&gt; </span><span class="n">block_toeplitz</span>' in lifted
+    for page, _, _ in hooks.API_PAGES:
+        html = (site / "api" / f"{page}.html").read_text()
+        assert "<blockquote>" not in html, page            # a doctest read as Markdown
+        assert not re.search(r":(func|class|meth|mod|attr):", _text(html)), page  # Sphinx roles
 
 
 def test_every_public_module_has_a_page():
@@ -101,6 +114,19 @@ def test_tour_and_notebooks_are_rendered(site):
     page = _text((site / "notebooks" / "quickstart.html").read_text())
     code = [c.source for c in nb.cells if c.cell_type == "code"]
     assert code and all(line.strip() in page for src in code for line in src.splitlines()[:2])
+
+
+def test_doctest_fencing_and_roles():
+    """The griffe extension's text rewriting, on a docstring written for it."""
+    doc = ("Sum of :func:`~jilmpc.lifted.block_toeplitz` rows.\n\nExample (two rows):\n"
+           "    >>> [1] + [2]\n    [1, 2]\n\n    Text after.\nTail with >>> inside.")
+    out = griffe_ext.strip_roles(griffe_ext.fence_doctests(doc))
+    assert out == ("Sum of `block_toeplitz` rows.\n\nExample:\n    two rows:\n\n"
+                   "    ```pycon\n    >>> [1] + [2]\n    [1, 2]\n    ```\n\n    Text after.\n"
+                   "Tail with >>> inside.")
+    assert griffe_ext.fence_doctests("Example:\n    >>> 1\n    1") == \
+        "Example:\n    ```pycon\n    >>> 1\n    1\n    ```"     # no blank line after a header
+    assert griffe_ext.strip_roles(":class:`a.B` and :meth:`C.d`") == "`a.B` and `C.d`"
 
 
 class _BrokenPage(BasePlugin):
