@@ -181,6 +181,74 @@ def max_open_loop_yield(plant=None, *, T_weight=0.0, Q0=1.5, Tj0=300.0, maxiter=
                 Q=res.x[:nq].tolist(), Tj=res.x[nq:].tolist(), iterations=int(res.nit))
 
 
+def selectivity_ratio(T, plant=None):
+    """κ(T) = k₂(T)/k₁(T) = (k₂₀/k₁₀)·exp(−(E₂ − E₁)/(R T)) of the reactions of (4.78).
+
+    ``T`` in K (scalar or array); ``plant``: a :func:`~jilmpc.plants.SemiBatchReactor`
+    (default: the printed parameters), whose k10, k20, E1_R, E2_R (E/R in K) are used.
+    """
+    p = (SemiBatchReactor() if plant is None else plant).params
+    return (float(p["k20"]) / float(p["k10"])
+            * np.exp(-(float(p["E2_R"]) - float(p["E1_R"])) / np.asarray(T, float)))
+
+
+def yield_bound(plant=None, *, Tj_min=293.15) -> dict:
+    """Upper bound on the yield n_C = V·C_C of (4.78) at any time, for any input with
+    Q_feed ≥ 0 and T_j ≥ ``Tj_min`` (so for every input (4.80) admits).
+
+    Derivation. With n_A = V C_A, n_C = V C_C and dV/dt = Q_feed, (4.78) gives
+    dn_A/dt = −V r₁ and dn_C/dt = V (r₁ − r₂) (the feed carries B only), r₁ = k₁ C_A C_B,
+    r₂ = k₂ C_B C_C. Wherever C_B > 0 the trajectory moves along n_A (decreasing) with
+
+        d n_C / d n_A = −1 + κ(T) · n_C / n_A,    κ = k₂/k₁ (:func:`selectivity_ratio`),
+
+    which depends on T only: not on the feed, the volume or C_B (where C_B = 0 nothing
+    moves). Temperature: the reactions are exothermic (ΔH/ρC_p < 0) and dT/dt =
+    Q/V (T_feed − T) − UA/(ρC_p V) (T − T_j) + heat, so T cannot fall below
+    T_min = min(T(0), T_feed, Tj_min) = 293.15 K; E₂ > E₁ makes κ increase with T, so
+    κ(T) ≥ κ_min = κ(T_min). Comparison: let c̄(n_A) solve the ratio ODE with κ ≡ κ_min
+    from c̄(n_A0) = 0. Along any trajectory w = n_C − c̄(n_A) has
+    dw/dt = (−dn_A/dt)(κ_min c̄ − κ n_C)/n_A ≤ −(−dn_A/dt) κ_min w / n_A (n_C ≥ 0, κ ≥ κ_min),
+    w(0) = 0, so w ≤ 0: n_C(t) ≤ c̄(n_A(t)). The linear ODE dc̄/dn_A − κ c̄/n_A = −1 has
+    c̄(a) = (a^κ n_A0^{1−κ} − a)/(1 − κ), maximal at a = n_A0 κ^{1/(1−κ)}, where
+
+        n_C ≤ n_A0 · κ_min^{κ_min/(1−κ_min)}        (κ_min ≠ 1; n_C(0) = 0).
+
+    At the printed parameters κ_min = 0.0884 and n_A0 = C_A(0) V(0) = 50 mol: ≈ 39.52 mol
+    for any input whatsoever, below the thesis's 42.000. (At T = 308.15 K, the
+    reference, the same formula gives 38.26 mol.)
+
+    Args:
+        plant: a :func:`~jilmpc.plants.SemiBatchReactor` (default: the printed parameters
+            and initial state x0 = [298 K, 1, 0, 0 mol/L, 50 L]); its C_C(0) must be 0.
+        Tj_min: the lowest jacket temperature the inputs may take (K), (4.80).
+
+    Returns:
+        dict(bound_mol, kappa_min, T_min (K), n_A0 (mol)).
+
+    Example:
+        >>> b = yield_bound()
+        >>> print(f"{b['bound_mol']:.2f} mol, kappa_min = {b['kappa_min']:.4f}")
+        39.52 mol, kappa_min = 0.0884
+    """
+    plant = SemiBatchReactor() if plant is None else plant
+    p = {k: float(v) for k, v in plant.params.items()}
+    T0, CA0, _, CC0, V0 = (float(v) for v in np.asarray(plant.x0))
+    if CC0 != 0.0:
+        raise ValueError(f"x0 must start without product (C_C(0) = 0), got C_C(0) = {CC0}")
+    if p["dH1_rhoCp"] > 0 or p["dH2_rhoCp"] > 0 or p["E2_R"] < p["E1_R"]:
+        raise ValueError("yield_bound needs exothermic reactions (dH1_rhoCp, dH2_rhoCp ≤ 0) "
+                         "and E2_R ≥ E1_R (κ increasing in T)")
+    T_min = min(T0, p["T_feed"], float(Tj_min))
+    kappa = float(selectivity_ratio(T_min, plant))
+    if abs(kappa - 1.0) < 1e-12:
+        raise ValueError("κ_min = 1: the closed form n_A0 κ^{κ/(1−κ)} tends to n_A0/e; "
+                         "not implemented")
+    nA0 = CA0 * V0
+    return dict(bound_mol=nA0 * kappa ** (kappa / (1.0 - kappa)), kappa_min=kappa,
+                T_min=T_min, n_A0=nA0)
+
+
 def _summ(rec):
     Y = np.asarray(rec.y)
     return {
@@ -213,6 +281,7 @@ def run(**cfg):
     res["terminal_yield"] = res["constrained"]["terminal_yield"]
     res["error_max"] = res["constrained"]["error_max"]
     res["upper_bound_yield"], _ = best_constant_feed_yield()
+    res["yield_bound"] = yield_bound()
     cmp = compare_models(linearised_model(), thesis_model(augmented=True), n=10)
     res["linearisation"] = cmp
     res["_records"] = {"constrained": rec}
@@ -276,7 +345,14 @@ EXPERIMENT = register(
                     "unreachable in (4.78) as printed: an open-loop L-BFGS-B optimisation of "
                     "the input within (4.80) gives at most 38.30 mol with T free (two starts) "
                     "and 38.01 mol with T on the points (max_open_loop_yield, "
-                    "tests/test_experiments_ch4.py)"),
+                    "tests/test_experiments_ch4.py); no input at all exceeds the bound "
+                    "n_A0·κ^{κ/(1−κ)} ≈ 39.52 mol (yield_bound)"),
+        ThesisValue("bound on the yield for any input with T_j ≥ 293.15 K (mol)", "—",
+                    "yield_bound.bound_mol",
+                    "d n_C/d n_A = −1 + κ(T) n_C/n_A, κ = k₂/k₁ independent of feed, volume "
+                    "and C_B; T ≥ 293.15 K, so κ ≥ κ(293.15 K) = 0.0884 and n_C ≤ "
+                    "n_A0·κ^{κ/(1−κ)} with n_A0 = 50 mol (yield_bound); the thesis's "
+                    "iteration-1 38.366 already exceeds the open-loop optimum 38.30"),
         ThesisValue("peak T under the soft bound 311.15 K", "311.9 K", "constrained.T_max_overall",
                     "ours ≈ 308.4 K: heating does not raise the yield of our reactor, so the "
                     "controller never approaches the bound"),

@@ -74,6 +74,8 @@ def test_example4(out):
     assert abs(y[-1] - r["upper_bound_yield"]) < 0.5
     # the thesis's 42 mol is above that bound for the reactor as printed
     assert r["upper_bound_yield"] < 40.0
+    # every iteration's yield stays below the bound for any input (yield_bound, 39.52 mol)
+    assert np.all(y < r["yield_bound"]["bound_mol"]) and r["yield_bound"]["bound_mol"] < 42.0
     assert r["linearisation"]["minimal_order"] == 3
     assert r["ilo_lifted_norm"] < 0.05  # the thesis's ILO on (4.79) contracts y^e (4.38)
 
@@ -98,8 +100,46 @@ def test_example4_admissible_yield(best_yield):
     assert min(opt["Q"][-20:]) > 1.49  # the feed sits at its bound: more feed, more yield
 
 
+def test_example4_yield_bound_closed_form():
+    """yield_bound is n_A0·κ^{κ/(1−κ)} at κ = (k₂₀/k₁₀)e^{−(E₂−E₁)/(R·293.15 K)} of the printed
+    parameters, and the maximum over n_A of a direct numerical integration of the ratio ODE
+    d n_C/d n_A = −1 + κ n_C/n_A (κ held at its T-extreme, scipy Radau at rtol 1e-11) agrees
+    to 1e-8 relative (the integrator's tolerance, with margin)."""
+    from scipy.integrate import solve_ivp
+
+    from jilmpc_experiments.ch4_example4 import yield_bound
+
+    b = yield_bound()
+    kappa = 2.2391e17 / 5.0969e16 * np.exp(-(13450.0 - 12305.0) / 293.15)  # printed k_i0, E_i/R
+    assert b["T_min"] == 293.15 and b["n_A0"] == 50.0  # jacket bound; C_A(0) V(0) = 1 · 50
+    assert abs(b["kappa_min"] - kappa) < 1e-14 * kappa
+    closed = 50.0 * kappa ** (kappa / (1.0 - kappa))
+    assert abs(b["bound_mol"] - closed) < 1e-12 * closed
+    sol = solve_ivp(lambda a, c: -1.0 + kappa * c / a, (50.0, 1e-6), [0.0], method="Radau",
+                    rtol=1e-11, atol=1e-12, dense_output=True)
+    a = np.linspace(50.0, 1e-3, 200001)
+    c = sol.sol(a)[0]
+    assert abs(c.max() - closed) < 1e-8 * closed
+    # the maximiser of the closed form: n_A = n_A0 κ^{1/(1−κ)} (grid step 2.5e-4 mol)
+    assert abs(a[c.argmax()] - 50.0 * kappa ** (1.0 / (1.0 - kappa))) < 1e-3
+    assert 39.5 < closed < 39.55 < 42.0  # the issue's ≈ 39.5 mol; below the thesis's 42
+
+
+def test_example4_yield_bound_vs_optimum(best_yield):
+    """The open-loop optimum (≈ 38.30 mol, L-BFGS-B through diffrax) and the constant-feed
+    probe respect the bound: no input can beat n_A0·κ_min^{κ_min/(1−κ_min)}."""
+    from jilmpc_experiments.ch4_example4 import yield_bound
+
+    opt, probe = best_yield
+    b = yield_bound()["bound_mol"]
+    assert probe <= opt["yield_mol"] + 1e-3 < b
+    assert b - opt["yield_mol"] < 1.5  # the bound is not vacuous: within 1.5 mol of the optimum
+
+
 @pytest.mark.xfail(reason="thesis: yield 42.000 mol at iteration 50; the reactor (4.78) with the "
                           "printed parameters and (4.80) cannot exceed ≈ 38.3 mol (open-loop "
-                          "optimum, see report)", strict=True)
+                          "optimum, see report), and no input whatsoever can exceed "
+                          "n_A0·κ^{κ/(1−κ)} ≈ 39.52 mol: d n_C/d n_A = −1 + κ(T) n_C/n_A with "
+                          "κ = k₂/k₁ ≥ κ(293.15 K), T ≥ 293.15 K (yield_bound)", strict=True)
 def test_example4_thesis_yield(best_yield):
     assert best_yield[0]["yield_mol"] > 42.0 - 0.01
