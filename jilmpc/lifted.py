@@ -262,6 +262,11 @@ class ReferencePoints(NamedTuple):
         rows: (n_pts,) int NumPy; lifted row indices (t−1)·n_y + i of the points, in
             lifted (time-major) order.
         r_tilde: (n_pts,) NumPy; r̃ of (4.5), the values in the order of ``rows``.
+
+    Example:
+        >>> rp = parse_points([[(2, 1.0), (4, 0.5)]], n_y=1, N=4)
+        >>> rp.times, rp.rows.tolist(), rp.r_tilde.tolist(), rp.mask[:, 0].tolist()
+        (((2, 4),), [1, 3], [1.0, 0.5], [0.0, 1.0, 0.0, 1.0])
     """
 
     times: tuple[tuple[int, ...], ...]

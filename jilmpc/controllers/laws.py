@@ -47,6 +47,13 @@ class ILCLaw(NamedTuple):
 
     init(u1) -> ILCState, with u1 the (N n_u,) lifted input of batch 1;
     update(e_k, state) -> (u_{k+1}, state), with e_k the (N n_y,) lifted error of batch k.
+
+    Example:
+        >>> law = pid_law(Phi=1.0)                        # any law: an (init, update) pair
+        >>> state = law.init(jnp.zeros(2))
+        >>> u2, state = law.update(jnp.array([0.5, 0.25]), state)
+        >>> u2, int(state.k)
+        (Array([0.5 , 0.25], dtype=float64), 1)
     """
 
     init: Callable

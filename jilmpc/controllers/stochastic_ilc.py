@@ -145,7 +145,14 @@ def filter_matrices(A, B, C, K, N: int):
 class RLS(eqx.Module):
     """Identification accumulated over batches (:func:`jilmpc.identification.ili.rls_update`):
     (5.15) with H_k^M = U_kᵀS_k^†, S_0 = ``prior``·I, forgetting ``forget`` ∈ (0, 1].
-    The string "pinv" instead is U_k^† as printed ((5.21)/(5.48): each batch alone)."""
+    The string "pinv" instead is U_k^† as printed ((5.21)/(5.48): each batch alone).
+
+    Example:
+        >>> RLS(prior=10.0, forget=0.95)
+        RLS(prior=10.0, forget=0.95)
+        >>> ILI(50, gain=RLS()).rls                 # ILI and OKID take it as their gain
+        RLS()
+    """
 
     prior: float = eqx.field(static=True, default=0.0)
     forget: float = eqx.field(static=True, default=1.0)

@@ -22,6 +22,12 @@ class ARXModel(NamedTuple):
     num = (b1, b2), den = (1, a1, a2) in powers of z; dt the sampling interval; sys its
     :class:`~jilmpc.systems.StateSpace` in controller canonical form
     (A = [[−a1, −a2], [1, 0]], B = [1, 0]ᵀ, C = [b1, b2]); rms the fit's residual RMS.
+
+    Example:
+        >>> sys = jl.StateSpace([[1.2, -0.35], [1.0, 0.0]], [[1.0], [0.0]], [[0.1, 0.05]])
+        >>> m = ARXModel(num=(0.1, 0.05), den=(1.0, -1.2, 0.35), dt=1.0, sys=sys, rms=0.0)
+        >>> round(m.gain, 6)                        # (b1 + b2)/(1 + a1 + a2) = 0.15/0.15
+        1.0
     """
 
     num: tuple
