@@ -223,10 +223,11 @@ class ILMPCReference:
         return out
 
     # ---- one step
-    def step(self, t, dx, y_prev, u_prev, d_prev, u_cur, d_cur):
+    def step(self, t, dx, y_prev, u_prev, d_prev, u_cur, d_cur, *, moves=False):
         """u_k(t) and the max slack at time t of batch k: dx = Δx̂_k(t|t); y_prev, u_prev,
         d_prev the previous batch's (N+1, n_y), (N, n_u), (N+1, n_d); u_cur the current
-        batch's inputs (row τ < t used), d_cur (N+1, n_d) (row t used)."""
+        batch's inputs (row τ < t used), d_cur (N+1, n_d) (row t used). ``moves=True``
+        also returns the whole optimal Δu^m (m_t, n_u)."""
         N, nu, ny = self.N, self.nu, self.ny
         pt, mt = min(self.p, N - t), min(self.m, N - t)
         u_last = u_cur[t - 1] if t >= 1 else np.zeros(nu)               # u_k(t−1)
@@ -234,11 +235,11 @@ class ILMPCReference:
         ysoft = "y" in self.bounds
         nz = mt * nu + (pt * ny if ysoft else 0)
 
-        def moves(x):
+        def dus(x):
             return x[:mt * nu].reshape(mt, nu)                            # Δu(t..t+m_t−1)
 
         def predict(x):
-            Du = moves(x)
+            Du = dus(x)
             s, prev, ys = dx.copy(), Du_last, []
             for j in range(pt):
                 ddu = Du[j] - prev if j < mt else np.zeros(nu)
@@ -250,14 +251,14 @@ class ILMPCReference:
             return np.array(ys)                                           # (p_t, n_y)
 
         def u_m(x):
-            return u_prev[t:t + mt] + moves(x)
+            return u_prev[t:t + mt] + dus(x)
 
         def du_m(x):
             um = u_m(x)
             return np.diff(np.vstack([u_last, um]), axis=0)
 
         def Ddu_m(x):
-            return np.diff(np.vstack([Du_last, moves(x)]), axis=0)
+            return np.diff(np.vstack([Du_last, dus(x)]), axis=0)
 
         H, f = np.zeros((nz, nz)), np.zeros(nz)
 
@@ -271,7 +272,7 @@ class ILMPCReference:
         add(lambda x: self.r[t:t + pt] - predict(x), np.kron(np.eye(pt), self.Q) * np.outer(z, z))
         add(u_m, np.kron(np.eye(mt), self.S))
         add(du_m, np.kron(np.eye(mt), self.R))
-        add(moves, np.kron(np.eye(mt), self.P))
+        add(dus, np.kron(np.eye(mt), self.P))
         add(Ddu_m, np.kron(np.eye(mt), self.W))
         if ysoft:
             add(lambda x: x[mt * nu:], np.diag(np.tile(self.E, pt)))
@@ -283,7 +284,7 @@ class ILMPCReference:
             lo.append(np.tile(lb, reps) - a)
             hi.append(np.tile(ub, reps) - a)
 
-        for name, fun in (("u", u_m), ("du", du_m), ("Du", moves)):
+        for name, fun in (("u", u_m), ("du", du_m), ("Du", dus)):
             if name in self.bounds:
                 con(fun, *self.bounds[name], mt)
         if ysoft:
@@ -298,6 +299,8 @@ class ILMPCReference:
         else:
             x = -np.linalg.solve(H, f)
         slack = float(np.max(x[mt * nu:])) if ysoft else 0.0
+        if moves:
+            return u_prev[t] + x[:nu], slack, dus(x)
         return u_prev[t] + x[:nu], slack
 
     def run(self, Y, U, D=None):

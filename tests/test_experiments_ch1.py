@@ -5,6 +5,9 @@ import json
 import numpy as np
 
 from jilmpc_experiments import REGISTRY, run_experiment
+from jilmpc_experiments import ch1_example_1_1 as ch1
+
+from helpers import lifted_np
 
 
 def test_example_1_1_quick(tmp_path):
@@ -15,8 +18,20 @@ def test_example_1_1_quick(tmp_path):
     for row in REGISTRY["ch1-example-1-1"].thesis:
         key = row.key.split(".")[1]
         assert f"{res['norms'][key]:.4f}" == row.thesis
-    # lifted step-response matrices would not reproduce the third value
+    # lifted step-response matrices would not reproduce the third value: 2.5090 is pinned
+    # from the code's own output (the thesis prints no such number); numpy backs it and the
+    # three norms (1.24), ‖I − G_m⁺ G_p‖₂ and ‖I − (G_m I_L)⁺ G_p I_L‖₂ with loop-built
+    # lifted matrices (rtol 1e-10: two SVDs of the same matrices)
     assert f"{res['step_response_variant_norms']['model3']:.4f}" == "2.5090"
+    N = summary["config"]["N"]
+    Gp = lifted_np(ch1.plant(), N)[0]
+    IL = np.tril(np.ones((N, N)))
+    for name, model in ch1.models().items():
+        Gm = lifted_np(model, N)[0]
+        n2 = np.linalg.norm(np.eye(N) - np.linalg.pinv(Gm) @ Gp, 2)
+        ns = np.linalg.norm(np.eye(N) - np.linalg.pinv(Gm @ IL) @ Gp @ IL, 2)
+        np.testing.assert_allclose(res["norms"][name], n2, rtol=1e-10)
+        np.testing.assert_allclose(res["step_response_variant_norms"][name], ns, rtol=1e-10)
     K = summary["config"]["n_batches"]
     err = {k: np.asarray(v) for k, v in res["error_norms"].items()}
     assert all(v.shape == (K,) for v in err.values())

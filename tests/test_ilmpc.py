@@ -13,9 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import osqp
 import pytest
-import scipy.sparse as sp
 
 import jilmpc as jl
 import jilmpc.estimation
@@ -23,7 +21,7 @@ from jilmpc.controllers import ILMPC, ILMPCBatch, ILMPCMemory
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
 
-from helpers import LinearTestPlant, augment, kalman, random_model
+from helpers import LinearTestPlant, augment, kalman, osqp_solve, random_model
 
 
 def loops_GF(Aa, Ba, Ca, p, m):
@@ -163,15 +161,6 @@ def test_points_everywhere_equal_full_reference():
         np.testing.assert_array_equal(np.asarray(u1), np.asarray(u2))
 
 
-def _osqp(P, q, A, lo, hi):
-    prob = osqp.OSQP()
-    prob.setup(sp.csc_matrix(P), q, sp.csc_matrix(A), lo, hi, eps_abs=1e-11, eps_rel=1e-11,
-               max_iter=200000, polishing=True, verbose=False)
-    res = prob.solve()
-    assert res.info.status == "solved"
-    return res.x
-
-
 def test_constrained_equals_explicit_slack_qp():
     """(c): our soft-row QP in Δu = (2.41)–(2.43) in (Δδu, ε) with cumulative I_L, by OSQP."""
     rng = np.random.default_rng(11)
@@ -211,7 +200,7 @@ def test_constrained_equals_explicit_slack_qp():
             -dub[0] + dprev, dub[1] - dprev,
             -Dub[0] + Im[:, 0] * dup, Dub[1] - Im[:, 0] * dup,
             -yb[0] + ypr + F @ dx, yb[1] - ypr - F @ dx, np.zeros(p)])
-        x = _osqp(Hq, q, Ecal, -np.inf * np.ones_like(Mk), Mk)
+        x = osqp_solve(Hq, q, Ecal, -np.inf * np.ones_like(Mk), Mk)[0]
         du_ref = dup + x[0]  # Δu(t) = Δu(t−1) + Δδu(t)
         np.testing.assert_allclose(float(u[0]), up[t] + du_ref, rtol=0, atol=1e-5)
         slack_ref = np.max(x[m:])
@@ -355,6 +344,6 @@ def test_box_path_equals_osqp():
         Acon = np.vstack([np.eye(m), np.eye(m)])
         lo = np.concatenate([ub[0] - um, np.full(m, Dub[0])])
         hi = np.concatenate([ub[1] - um, np.full(m, Dub[1])])
-        x = _osqp(H, f, Acon, lo, hi)
+        x = osqp_solve(H, f, Acon, lo, hi)[0]
         np.testing.assert_allclose(float(u[0]), um[0] + x[0], atol=1e-6)
         assert ub[0] - 1e-9 <= float(u[0]) <= ub[1] + 1e-9

@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 import jilmpc as jl
 from jilmpc.analysis import ptp_converged_error, ptp_converged_error_lifted
@@ -24,7 +23,7 @@ from jilmpc.simulate import run_batch
 from jilmpc.systems import StateSpace, polymul, tf2ss
 from jilmpc_experiments._ch4_common import POINTS, siso
 
-from helpers import augment, difference_np, extraction_np, lifted_np
+from helpers import augment, difference_np, extraction_np, lifted_np, osqp_solve
 
 
 def _random_pair(seed, n_x, n_u, n_y, mismatch=0.15):
@@ -252,8 +251,6 @@ def test_ptp_ilc_constrained_under_simulate_reports_its_update():
 def test_ptp_ilc_constrained_update_matches_osqp():
     """One constrained update (hard u, δu bounds; soft y bounds, weight E) vs OSQP on the
     explicit-slack QP of (4.24)–(4.29) (t = 0, p = m = N). Tolerance 1e-5 (OSQP, polished)."""
-    osqp = pytest.importorskip("osqp")
-
     N = 12
     plant, model = _random_pair(13, 2, 1, 1)
     pts = [[(4, 2.0), (8, -2.0), (12, 0.0)]]
@@ -273,17 +270,14 @@ def test_ptp_ilc_constrained_update_matches_osqp():
     H = G[rows].T @ G[rows] + 1e-3 * np.eye(N)
     f = -G[rows].T @ e
     IL = np.asarray(difference_np(N, 1))
-    Hz = sp.csc_matrix(np.block([[H, np.zeros((N, N))], [np.zeros((N, N)), E * np.eye(N)]]))
+    Hz = np.block([[H, np.zeros((N, N))], [np.zeros((N, N)), E * np.eye(N)]])
     fz = np.concatenate([f, np.zeros(N)])
     I, O = np.eye(N), np.zeros((N, N))
     A = np.block([[I, O], [IL, O], [G, -I], [G, I], [O, I]])
     du_k = IL @ u_k
     lo = np.concatenate([-3 - u_k, -1.5 - du_k, np.full(N, -np.inf), -1.2 - y_k, np.zeros(N)])
     hi = np.concatenate([3 - u_k, 1.5 - du_k, 1.5 - y_k, np.full(N, np.inf), np.full(N, np.inf)])
-    prob = osqp.OSQP()
-    prob.setup(Hz, fz, sp.csc_matrix(A), lo, hi, eps_abs=1e-10, eps_rel=1e-10, polishing=True,
-               verbose=False, max_iter=200000)
-    ref = prob.solve().x[:N]
+    ref = osqp_solve(Hz, fz, A, lo, hi)[0][:N]
     np.testing.assert_allclose(np.asarray(new.u)[:, 0], u_k + ref, atol=1e-5)
     # the unconstrained step would have violated the bounds (the test is not vacuous)
     free = ptp_ilc(model, pts, N=N, P=1e-3).update(state, jnp.asarray(y_k[:, None]))

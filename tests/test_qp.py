@@ -9,12 +9,12 @@ relative against central differences (step 1e-6, truncation error ~1e-10).
 import jax
 import jax.numpy as jnp
 import numpy as np
-import osqp
 import pytest
 import quadprog
-import scipy.sparse as sp
 
 from jilmpc import qp
+
+from helpers import osqp_solve
 
 # ---------------------------------------------------------------- problem generators
 
@@ -58,13 +58,6 @@ def quadprog_ref(H, f, A, lo, hi):
         return np.linalg.solve(H, -f)
     x = quadprog.solve_qp(H, -f, C.T, b, int(eq.sum()))[0]
     return x
-
-
-def osqp_ref(H, f, A, lo, hi):
-    s = osqp.OSQP()
-    s.setup(sp.csc_matrix(np.triu(H)), f, sp.csc_matrix(A), lo, hi, eps_abs=1e-10,
-            eps_rel=1e-10, polish=True, verbose=False, max_iter=200000)
-    return s.solve().x
 
 
 def pad(H, f, A, lo, hi, n_pad, m_pad):
@@ -176,7 +169,7 @@ def test_matches_osqp_reference_and_box_path():
     for n, m in [(12, 40)]:
         prob = random_qp(rng, n, m, cond=1e4)
         sol = qp.solve(*prob)
-        xr = osqp_ref(*prob)
+        xr = osqp_solve(*prob)[0]
         assert int(sol.status) == qp.SOLVED
         np.testing.assert_allclose(sol.x, xr, rtol=0, atol=1e-7 * max(1, np.max(np.abs(xr))))
     # box-only: A=None and A=I take the FISTA path; compare with quadprog
@@ -222,7 +215,7 @@ def test_soft_rows_equal_explicit_slack():
     Aall = np.concatenate([Ah, A_lo, A_hi, np.concatenate([np.zeros((k, n)), np.eye(k)], 1)])
     lall = np.concatenate([lo[5:], lo[:5], np.full(k, -np.inf), np.zeros(k)])
     hall = np.concatenate([hi[5:], np.full(k, np.inf), hi[:5], np.full(k, np.inf)])
-    xr = osqp_ref(Hs, fs, Aall, lall, hall)[:n]
+    xr = osqp_solve(Hs, fs, Aall, lall, hall)[0][:n]
     xq = quadprog_ref(Hs + 1e-14 * np.eye(n + k), fs, Aall, lall, hall)[:n]
     np.testing.assert_allclose(xq, xr, atol=1e-6)
     np.testing.assert_allclose(sol.x, xq, rtol=0, atol=1e-7 * max(1, np.max(np.abs(xq))))
