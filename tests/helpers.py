@@ -12,6 +12,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 import jilmpc as jl
+from jilmpc_experiments import REGISTRY, fmt_value, thesis_rows
 
 
 class LinearTestPlant(jl.AbstractPlant):
@@ -370,3 +371,13 @@ def ilmpc_closed_loop(ref, A, B, C, n_batches):
             U[k, t] = ref.step(t, dx, Y[k - 1], U[k - 1], D[k - 1], U[k], D[k])[0]
             x = A @ x + B @ U[k, t]
     return Y, U
+
+
+def assert_thesis_rows_resolve(name, results, absent=()):
+    """Every registered thesis number of experiment ``name`` has a value in ``results`` (its
+    report row is not the missing marker), except rows whose quantity is in ``absent`` (what
+    a quick configuration does not compute); returns the number of rows."""
+    rows = thesis_rows(REGISTRY[name], results)
+    missing = {q for q, _, v, _ in rows if v == fmt_value(None)}
+    assert missing <= set(absent), f"{name}: no value for {sorted(missing - set(absent))}"
+    return len(rows)

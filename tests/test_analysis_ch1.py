@@ -6,10 +6,11 @@ import pytest
 
 from jilmpc import analysis
 from jilmpc.controllers import ILCController, general_law
-from jilmpc.lifted import lifted
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
+
+from helpers import lifted_np
 
 PLANT = StateSpace([[-0.8, -0.2], [1.0, 0.0]], [0.5, 1.0], [1.0, 0.5])  # (1.19)
 MODEL1 = StateSpace([[-0.7, -0.1], [0.9, 0.0]], [0.4, 0.9], [0.9, 0.4])  # (1.20)
@@ -31,8 +32,8 @@ def test_induced_norms_match_numpy():
 def test_spectral_radius_triangular_uses_diagonal():
     # lower-triangular Toeplitz with a repeated diagonal: eigvals would be off by ~eps^(1/N)
     N = 60
-    G = np.asarray(lifted(PLANT, N)[0])
-    Gm = np.asarray(lifted(MODEL1, N)[0])
+    G = lifted_np(PLANT, N)[0]
+    Gm = lifted_np(MODEL1, N)[0]
     M = np.eye(N) - np.linalg.solve(Gm, G)
     exact = abs(1 - 1.0 / 0.72)  # 1 − CB_p / CB_m, CB_p = 1.0, CB_m = 0.9·0.4 + 0.4·0.9 = 0.72
     np.testing.assert_allclose(analysis.spectral_radius(M), exact, rtol=1e-10)
@@ -46,8 +47,8 @@ def test_spectral_radius_triangular_uses_diagonal():
 def test_error_map_and_converged_error_vs_simulation():
     rng = np.random.default_rng(1)
     N = 10
-    G = np.asarray(lifted(PLANT, N)[0])
-    Gm = np.asarray(lifted(MODEL1, N)[0])
+    G = lifted_np(PLANT, N)[0]
+    Gm = lifted_np(MODEL1, N)[0]
     r = np.sin(0.3 * np.arange(1, N + 1))
     d = 0.05 * rng.normal(size=N)
     T_e = 0.8 * np.linalg.pinv(Gm)

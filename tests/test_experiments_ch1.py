@@ -7,12 +7,13 @@ import numpy as np
 from jilmpc_experiments import REGISTRY, run_experiment
 from jilmpc_experiments import ch1_example_1_1 as ch1
 
-from helpers import lifted_np
+from helpers import assert_thesis_rows_resolve, lifted_np
 
 
 def test_example_1_1_quick(tmp_path):
     summary = run_experiment("ch1-example-1-1", tmp_path, quick=True, figures=True)
     res = summary["results"]
+    assert assert_thesis_rows_resolve("ch1-example-1-1", res) == 3
     # (1.24), printed to 4 decimals in the thesis
     assert res["norms_printed"] == {"model1": "0.5745", "model2": "0.9977", "model3": "2.7664"}
     for row in REGISTRY["ch1-example-1-1"].thesis:

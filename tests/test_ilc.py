@@ -20,17 +20,18 @@ from jilmpc.controllers import (
     tao_matrices,
     togai_yamano_law,
 )
-from jilmpc.lifted import lifted
 from jilmpc.plants import Disturbance, LinearPlant
 from jilmpc.simulate import simulate
 from jilmpc.systems import StateSpace
+
+from helpers import lifted_np
 
 PLANT = StateSpace([[-0.8, -0.2], [1.0, 0.0]], [0.5, 1.0], [1.0, 0.5])  # (1.19)
 N = 12
 
 
 def _G(sys=PLANT, n=N):
-    return np.asarray(lifted(sys, n)[0])
+    return lifted_np(sys, n)[0]
 
 
 def _ref(n=N, n_y=1):
@@ -163,7 +164,7 @@ def test_togai_yamano_three_gains_C_identity():
     B = np.array([[1.0, 0.2], [0.1, 0.8]])
     sys = StateSpace(A, B, np.eye(2))
     n = 8
-    G = np.asarray(lifted(sys, n)[0])
+    G = lifted_np(sys, n)[0]
     r = rng.normal(size=2 * n)
     for method, kw in (("steepest", {"K": 0.8}), ("newton", {}), ("gauss_newton", {})):
         rec = _run(togai_yamano_law(B, method=method, **kw), r, 120, sys=sys)

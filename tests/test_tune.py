@@ -93,7 +93,10 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
     w0 = {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
     res = tune(loss, w0, key=key, steps=3, optimizer=optax.adam(0.3))
     assert res.loss[-1] < res.loss[0]  # a run lowers the training loss
-    assert np.all(np.asarray(res.weights_history["W"]) > 0)
+    # Adam's first step in θ = log W is −lr·sign(∂loss/∂θ) exactly (bias-corrected m̂/√v̂ = ±1)
+    g0 = float(res.grads["W"][0])
+    np.testing.assert_allclose(float(res.weights_history["W"][1]), 0.1 * np.exp(-0.3 * np.sign(g0)),
+                               rtol=1e-6)
 
     # the same loss written out by hand (vmap over the two realisations), plus max |u|
     @jax.jit
