@@ -5,7 +5,7 @@ numerics are float64: call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
 from . import analysis, controllers, estimation, identification, plants, qp, status, systems
-from ._misc import after
+from ._misc import Float32Warning, after
 from .controllers import (
     ILI,
     ILMPC,
@@ -78,7 +78,7 @@ from .plants import (
     step_test,
     stochastic_plant,
 )
-from .simulate import Record, run_batch, simulate
+from .simulate import Failure, Record, run_batch, simulate
 from .sweep import SweepStats, grid, sweep, sweep_stats
 from .systems import (
     StateSpace,

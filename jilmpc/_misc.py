@@ -8,6 +8,10 @@ traced values (validated when concrete, else only shape-checked).
 
 from __future__ import annotations
 
+import os
+import sys
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -57,7 +61,11 @@ def as_weight(value, n: int, name: str, *, definite: bool = False, tol: float = 
     if not np.allclose(mat, mat.T, atol=tol * scale, rtol=0.0):
         raise ValueError(f"{name} must be symmetric; pass (M + M.T) / 2")
     if n:
-        eig_min = float(np.min(np.linalg.eigvalsh(0.5 * (mat + mat.T))))
+        try:
+            eig_min = float(np.min(np.linalg.eigvalsh(0.5 * (mat + mat.T))))
+        except np.linalg.LinAlgError as exc:  # e.g. entries near the float64 overflow
+            raise ValueError(f"{name}: its eigenvalues cannot be computed (entries up to "
+                             f"{scale:.3g}); scale it to a moderate size") from exc
         if definite and eig_min <= tol * scale:
             raise ValueError(f"{name} must be positive definite (smallest eigenvalue {eig_min:.3g})")
         if eig_min < -tol * scale:
@@ -107,7 +115,11 @@ def lifted_weight(value, n: int, N: int, name: str, definite: bool = False) -> j
     """
     n = as_positive_int(n, "n")
     N = as_positive_int(N, "N")
-    if N > 1 and np.ndim(value) == 2 and np.shape(value) == (N * n, N * n):
+    try:
+        shape = np.shape(value)
+    except ValueError:  # a ragged list: ``weight`` names it
+        shape = None
+    if N > 1 and shape == (N * n, N * n):
         return weight(value, N * n, name, definite)
     return jnp.kron(jnp.eye(N), weight(value, n, name, definite))
 
@@ -160,16 +172,83 @@ def as_bounds(bounds, n: int, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def as_positive_int(value, name: str, *, minimum: int = 1) -> int:
-    """A Python int ≥ ``minimum`` (bools rejected)."""
+    """The one integer rule for counts and sizes: a Python ``int`` or NumPy integer ≥
+    ``minimum``, returned as ``int``.
+
+    Rejected with a TypeError naming ``name``: ``bool`` (``True`` is not a count) and
+    every float, also an integral one such as ``2.0`` (a float count is usually a
+    computed value that was meant to be rounded, which the caller should do explicitly).
+
+    Example:
+        >>> as_positive_int(np.int64(3), "n")
+        3
+    """
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+        hint = "; round it explicitly, e.g. round(x)" if isinstance(value, (float, np.floating)) else ""
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}{hint}")
     if value < minimum:
         raise ValueError(f"{name} must be ≥ {minimum}, got {value}")
     return int(value)
 
 
+def as_key(key, name: str = "key"):
+    """A PRNG key: ``jax.random.key(...)`` or legacy ``jax.random.PRNGKey(...)`` keys pass
+    unchanged (also traced ones); a Python or NumPy integer seed becomes
+    ``jax.random.key(seed)`` (the same random stream as ``PRNGKey(seed)``). Anything else
+    (a float, bool, string, an array of several keys) is a TypeError naming ``name``.
+
+    Example:
+        >>> as_key(0).dtype
+        key<fry>
+    """
+    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        return jax.random.key(int(key))
+    if isinstance(key, np.ndarray):
+        key = jnp.asarray(key)
+    if isinstance(key, (jax.Array, jax.core.Tracer)):
+        dtype = key.dtype
+        if jnp.issubdtype(dtype, jax.dtypes.prng_key) and key.shape == ():
+            return key
+        if dtype == jnp.uint32 and key.shape == (2,):
+            return key
+    raise TypeError(f"{name} must be a PRNG key (jax.random.key(seed)) or an integer seed, got "
+                    f"{type(key).__name__}{' of shape ' + str(key.shape) if hasattr(key, 'shape') else ''}")
+
+
+class Float32Warning(UserWarning):
+    """jilmpc used with ``jax_enable_x64`` off: arrays are float32 and the QP degrades."""
+
+
+_X64_WARNED = []
+
+
+def check_x64() -> None:
+    """Warn once per process (:class:`Float32Warning`) when JAX's x64 mode is off.
+
+    Called by the entry points (simulate, tune, the plant constructors); the numerics are
+    written for float64 (QP tolerances, Riccati solutions, lifted matrices).
+    """
+    if jax.config.jax_enable_x64 or _X64_WARNED:
+        return
+    _X64_WARNED.append(True)
+    # point the warning at the user's line: skip the frames of jilmpc, equinox and jax
+    internal = tuple(os.path.dirname(sys.modules[m].__file__) + os.sep
+                     for m in ("jilmpc", "equinox", "jax") if m in sys.modules)
+    level, frame = 1, sys._getframe(1)
+    while frame is not None and frame.f_code.co_filename.startswith(internal):
+        level, frame = level + 1, frame.f_back
+    warnings.warn("jilmpc runs in float32 because JAX's x64 mode is off; the QP and the "
+                  "estimators lose accuracy (e.g. QP steps end at MAX_ITER). Call "
+                  'jax.config.update("jax_enable_x64", True) before creating any array.',
+                  Float32Warning, stacklevel=level + 1)
+
+
 def concrete(*xs):
-    """NumPy copies of ``xs`` if every one is concrete, else ``None`` (inside a trace)."""
+    """NumPy copies of ``xs`` if every one is concrete, else ``None`` (inside a trace).
+
+    A value that is not numeric (a string, a ragged list) is passed through unconverted,
+    so that the validator the caller runs next raises its TypeError naming the argument.
+    """
     out = []
     for x in xs:
         if isinstance(x, jax.core.Tracer):
@@ -178,6 +257,8 @@ def concrete(*xs):
             out.append(np.asarray(x, dtype=np.float64))
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
             return None
+        except (TypeError, ValueError):
+            out.append(x)
     return out
 
 
@@ -205,8 +286,11 @@ def after(x, dep):
     are returned untied.
 
     Example:
+        >>> M, M2 = 2.0 * jnp.eye(2), jnp.diag(jnp.array([1.0, 3.0]))
         >>> L = jnp.linalg.cholesky(M)
         >>> w = jnp.linalg.eigvalsh(after(M2, L))      # eigh starts after the Cholesky
+        >>> np.round(w, 6)
+        Array([1., 3.], dtype=float64)
     """
     leaves = [jnp.ravel(a)[:1] for a in jax.tree.leaves(dep)]
     s = jnp.sum(jnp.concatenate(leaves)) if leaves else jnp.zeros(())

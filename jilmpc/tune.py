@@ -37,7 +37,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from ._misc import positive_vector, weight
+from ._misc import as_key, as_positive_int, check_x64, concrete, positive_vector, weight
 from .simulate import simulate as jl_simulate  # closed_loop_loss has a simulate= argument
 
 __all__ = [
@@ -158,8 +158,8 @@ def tune(
         init: initial weights (pytree of positive scalars / arrays).
         optimizer: an ``optax.GradientTransformation`` acting on θ
             (default ``optax.adam(0.05)``, i.e. ≈ 5 % relative steps under LOG).
-        steps: number of optimiser updates.
-        key: PRNG key passed to ``loss``. With ``resample=False`` (default) the
+        steps: number of optimiser updates (an ``int`` ≥ 0; floats are a TypeError).
+        key: PRNG key passed to ``loss`` (an integer seed s means ``jax.random.key(s)``). With ``resample=False`` (default) the
             same key is used every step: a fixed set of training realisations,
             so the loss is deterministic. With ``resample=True`` step s uses
             ``jax.random.fold_in(key, s)`` (stochastic gradient descent).
@@ -170,16 +170,18 @@ def tune(
         callback: ``callback(step, weights, loss_value)`` after each step, on host.
 
     Returns:
-        TuneResult (losses, weights history, gradient norms).
+        TuneResult (losses, weights history, gradient norms). A non-finite loss or
+        gradient at step s is a ``FloatingPointError`` naming step s.
 
     Example:
         >>> res = tune(lambda w: (w["q"] - 2.0) ** 2, {"q": 1.0}, steps=200,
         ...            optimizer=optax.adam(0.1))
-        >>> float(res.weights["q"])   # ≈ 2.0
+        >>> round(float(res.weights["q"]), 3)
+        2.0
     """
-    steps = int(steps)
-    if steps < 0:
-        raise ValueError(f"tune: steps must be >= 0, got {steps}")
+    check_x64()
+    steps = as_positive_int(steps, "tune: steps", minimum=0)
+    key = None if key is None else as_key(key, "tune: key")
     init = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(float)), init)
     _check_init(init, transform)
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
@@ -212,12 +214,17 @@ def tune(
     bar = tqdm(range(steps), disable=not progress, desc="tune")
     for s in bar:
         theta, opt_state, val, gn, g = step_fn(theta, opt_state, key_at(s))
-        val = float(val)
+        val, gn = float(val), float(gn)
         if not np.isfinite(val):
             raise FloatingPointError(f"tune: loss is {val} at step {s}; lower the learning rate "
                                      "or check the closed loop (QP status) at these weights")
+        if not np.isfinite(gn):  # the loss at step s is finite but its gradient is not
+            raise FloatingPointError(
+                f"tune: the gradient is non-finite (norm {gn}) at step {s} (loss {val:.6g}, "
+                f"weights {jax.tree.map(np.asarray, from_unconstrained(hist[-1], transform))}); "
+                "check the closed loop (QP status, rec.first_failure) at these weights")
         losses.append(val)
-        gnorms.append(float(gn))
+        gnorms.append(gn)
         grads.append(g)
         hist.append(theta)
         if progress:
@@ -242,23 +249,55 @@ def tune(
 _WEIGHT_SIZE = {"Q": "n_y", "S": "n_u", "R": "n_u", "P": "n_u", "W": "n_u", "E": "n_y"}
 
 
+def _checked_traced(w, name: str, strict: bool):
+    """A traced weight guarded by ``eqx.error_if``: NaN/inf or a negative (``strict``:
+    non-positive) scalar, vector entry or matrix diagonal raises at run time, naming it.
+    (A negative diagonal entry is sufficient, not necessary, for a matrix not to be PSD; the
+    full eigenvalue test runs on concrete weights only.)"""
+    arr = jnp.asarray(w)
+    diag = jnp.diagonal(arr) if arr.ndim == 2 else arr
+    sign_bad = jnp.any(diag <= 0) if strict else jnp.any(diag < 0)
+    bad = jnp.logical_not(jnp.all(jnp.isfinite(arr))) | sign_bad
+    need = "> 0" if strict else ">= 0 (PSD)"
+    return eqx.error_if(arr, bad, f"with_weights: {name} is NaN, inf or not {need} (a traced "
+                        "weight, checked at run time); keep the weights positive, e.g. tune's LOG "
+                        "transform")
+
+
 def with_weights(ctrl, **weights):
     """Copy of an ``jl.ILMPC`` with weights replaced (traceable).
 
     Each of Q, S, R, P, W may be a scalar (× I), a vector (diagonal) or a
     matrix, as in ``jl.ILMPC``; E a scalar or an (n_y,) vector. They are normalised
     as ``jl.ILMPC`` does it (``weight``, ``positive_vector`` of ``jilmpc._misc``: traced
-    values are shape-checked only). Use inside a loss: the controller's offline design
-    runs in JAX when it is simulated, so gradients reach the weights.
+    values are shape-checked). Concrete weights are validated in Python (NaN, inf, a
+    negative or indefinite weight, a wrong shape: ValueError naming it). Traced weights
+    (inside jit/grad) are guarded by ``eqx.error_if``: NaN/inf or a negative scalar, entry
+    or diagonal (E: non-positive) raises when the compiled function runs, naming the weight,
+    so such a weight cannot pass silently. Use inside a loss: the controller's offline
+    design runs in JAX when it is simulated, so gradients reach the weights.
 
     Example:
-        >>> loss = lambda w: jnp.sum(jl.simulate(plant, with_weights(ctrl, W=w["W"]), 5, key).e ** 2)
+        >>> sys = jl.StateSpace([[0.9]], [[1.0]], [[1.0]], dt=1.0)
+        >>> ctrl = jl.ILMPC(sys, reference=np.ones((10, 1)), p=5, m=3,
+        ...                 noise=jl.Noise(Qx=1e-2, Qu=1e-2, Rn=1e-2))
+        >>> np.round(with_weights(ctrl, W=0.5, E=10.0).W, 6)
+        Array([[0.5]], dtype=float64)
+        >>> plant = jl.LinearPlant(sys, N=10)
+        >>> loss = lambda w: jnp.sum(jl.simulate(plant, with_weights(ctrl, W=w), 3, 0).e ** 2)
+        >>> bool(jnp.isfinite(jax.grad(loss)(0.5)))
+        True
+        >>> with_weights(ctrl, W=-1.0)
+        Traceback (most recent call last):
+        ValueError: with_weights: W must be positive semidefinite (smallest eigenvalue -1)
     """
     names, vals = [], []
     for name, w in weights.items():
         if name not in _WEIGHT_SIZE:
             raise ValueError(f"with_weights: unknown weight {name!r}; valid: {sorted(_WEIGHT_SIZE)}")
         n = getattr(ctrl, _WEIGHT_SIZE[name])
+        if concrete(w) is None:
+            w = _checked_traced(w, name, strict=name == "E")
         if name == "E":
             vals.append(positive_vector(w, n, "with_weights: E"))
         else:

@@ -489,7 +489,10 @@ class ILCController(AbstractController):
     def __init__(self, law: ILCLaw, reference, *, n_u: int | None = None, u1=None):
         if not isinstance(law, ILCLaw):
             raise TypeError(f"law must be an ILCLaw (e.g. jl.lee_law(G)), got {type(law).__name__}")
-        r = _f64(reference)
+        try:
+            r = _f64(reference)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"reference must be an (N, n_y) array of numbers, got {type(reference).__name__}") from exc
         if r.ndim == 1:
             r = r[:, None]
         if r.ndim != 2 or r.shape[0] < 1:
@@ -498,7 +501,10 @@ class ILCController(AbstractController):
             raise ValueError("reference contains NaN or inf")
         N, n_y = r.shape
         if u1 is not None:
-            u = _f64(u1)
+            try:
+                u = _f64(u1)
+            except (TypeError, ValueError) as exc:
+                raise TypeError(f"u1 must be an (N, n_u) array of numbers, got {type(u1).__name__}") from exc
             if n_u is None:  # from u1's shape: (N, n_u) or (N n_u,); a scalar fits n_u = n_y
                 n_u = u.shape[1] if u.ndim == 2 else (max(u.shape[0] // N, 1) if u.ndim == 1 else n_y)
             if u.ndim == 0:

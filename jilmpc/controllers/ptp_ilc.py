@@ -203,6 +203,8 @@ def ptp_ilc(model, points, *, N: int, Q=1.0, S=0.0, P=0.0, u_bounds=None, du_bou
     Gt = G[rows]
     H = Gt.T @ Qm @ Gt + Sm + Pm
     H = 0.5 * (H + H.T)
+    if not np.all(np.isfinite(H)):
+        raise ValueError("G̃ᵀQ̃G̃ + S + P overflows float64: scale Q, S and P to moderate sizes")
     if np.min(np.linalg.eigvalsh(H)) <= 1e-12 * max(1.0, np.abs(H).max()):
         raise ValueError("G̃ᵀQ̃G̃ + S + P is singular: give P > 0 (or S > 0) so every input is "
                          "weighted")

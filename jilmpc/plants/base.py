@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from equinox import AbstractVar
 from jax import lax
 
+from ..status import NONFINITE, SOLVED
 from .exogenous import Exogenous, PlantState
 
 __all__ = ["AbstractPlant", "ExogenousPlant", "open_loop"]
@@ -32,6 +33,11 @@ class AbstractPlant(eqx.Module):
         output(state, t) -> (y_meas, y_true): (n_y,) each, t in 0..N.
         measured_disturbance(state, t) -> (n_d,) (default: no measured disturbance).
         step(state, u, t) -> state: advance t → t+1 with u (n_u,) held (ZOH).
+        status(state) -> int32 scalar: the ``jilmpc.status`` code of the step that made
+            ``state`` (default ``SOLVED``). A plant that cannot advance (an integrator out
+            of steps) returns a finite state (e.g. the previous one held) and reports
+            ``PLANT_FAILED`` here; :func:`jilmpc.simulate` records it at that step. It must
+            not raise inside jit.
     """
 
     N: AbstractVar[int]
@@ -57,6 +63,11 @@ class AbstractPlant(eqx.Module):
         del state, t
         return jnp.zeros((self.n_d,))
 
+    def status(self, state) -> jax.Array:
+        """Status code (int32) of the step that produced ``state``; plants that can fail override."""
+        del state
+        return jnp.int32(SOLVED)
+
 
 class ExogenousPlant(AbstractPlant):
     """A plant whose disturbances and noise are an :class:`~jilmpc.plants.Exogenous` drawn
@@ -77,6 +88,11 @@ class ExogenousPlant(AbstractPlant):
     @abc.abstractmethod
     def advance(self, x, u, t) -> jax.Array:
         """x(t+1) from x(t) under u (n_u,) held over [t, t+1)·dt (no state noise)."""
+
+    def advance_status(self, x, u, t):
+        """(x(t+1), status code): :meth:`advance` and ``SOLVED``; plants that can fail
+        to advance override this (returning a finite x and ``PLANT_FAILED``)."""
+        return self.advance(x, u, t), jnp.int32(SOLVED)
 
     @property
     def n_x(self) -> int:
@@ -106,8 +122,13 @@ class ExogenousPlant(AbstractPlant):
     def step(self, state: PlantState, u, t) -> PlantState:
         """Advance t → t+1 with u(t) (n_u,) plus input noise held; state noise added after."""
         u = jnp.reshape(jnp.asarray(u, dtype=self.x0.dtype), (self.n_u,)) + state.u_noise[t]
-        x = self.advance(state.x, u, t) + state.x_add[t]
-        return eqx.tree_at(lambda s: s.x, state, x)
+        x, code = self.advance_status(state.x, u, t)
+        return eqx.tree_at(lambda s: (s.x, s.status), state, (x + state.x_add[t], code))
+
+    def status(self, state: PlantState) -> jax.Array:
+        """The status of the last step: ``NONFINITE`` if x is not finite, ``PLANT_FAILED`` if
+        the plant could not advance, else ``SOLVED``."""
+        return jnp.where(jnp.all(jnp.isfinite(state.x)), state.status, jnp.int32(NONFINITE))
 
 
 def open_loop(plant: AbstractPlant, u, key, k):
@@ -117,7 +138,10 @@ def open_loop(plant: AbstractPlant, u, key, k):
         (y_meas, y_true, d): (N+1, n_y), (N+1, n_y), (N+1, n_d) at t = 0..N.
 
     Example:
-        >>> ym, yt, d = open_loop(plant, jnp.zeros((plant.N, plant.n_u)), jax.random.key(0), 1)
+        >>> plant = jl.LinearPlant(jl.StateSpace([[0.5]], [[1.0]], [[1.0]], dt=1.0), N=3)
+        >>> ym, yt, d = open_loop(plant, jnp.ones((plant.N, plant.n_u)), jax.random.key(0), 1)
+        >>> np.round(yt[:, 0], 6), d.shape
+        (Array([0.  , 1.  , 1.5 , 1.75], dtype=float64), (4, 0))
     """
     N = plant.N
     state = plant.reset(key, k)

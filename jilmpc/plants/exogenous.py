@@ -16,6 +16,7 @@ import numpy as np
 
 from .._misc import as_matrix, as_positive_int, concrete, psd_sqrt
 from ..estimation import Noise
+from ..status import SOLVED
 from ..systems import tf2ss
 
 __all__ = ["Disturbance", "Exogenous", "PlantState", "from_batch"]
@@ -117,7 +118,11 @@ class Disturbance(eqx.Module):
 
     def __init__(self, signal=1.0, *, at: int = 0, through=None, channel: str = "output",
                  direction=None, batches=None, measured: bool = False):
-        sig = jnp.asarray(signal, dtype=float)
+        try:
+            sig = jnp.asarray(signal, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise TypeError("signal must be a number (a step size) or a 1-D (N+1,) array of "
+                            f"numbers, got {type(signal).__name__}") from exc
         if sig.ndim > 1:
             raise ValueError(f"signal must be a scalar step size or a 1-D (N+1,) profile, got shape {sig.shape}")
         conc = concrete(sig)
@@ -239,7 +244,8 @@ class PlantState(eqx.Module):
     x (n_x,): plant state at the current t. y_dist (N+1, n_y): output disturbances;
     y_noise (N+1, n_y): measurement noise; x_add (N, n_x): state disturbances plus state
     noise entering x(t+1); u_noise (N, n_u): input noise; d_meas (N+1, n_d): measured
-    disturbances; k: the batch number.
+    disturbances; k: the batch number; status: the ``jilmpc.status`` code of the last step
+    (``SOLVED``, or ``PLANT_FAILED`` when the plant could not advance).
     """
 
     x: jax.Array
@@ -249,6 +255,7 @@ class PlantState(eqx.Module):
     u_noise: jax.Array
     d_meas: jax.Array
     k: jax.Array
+    status: jax.Array
 
 
 class Exogenous(eqx.Module):
@@ -310,4 +317,4 @@ class Exogenous(eqx.Module):
             d_meas = jnp.zeros((N + 1, 0))
         return PlantState(x=x0, y_dist=_mix(self.out_rules, self.out_resp, k), y_noise=vn,
                                 x_add=_mix(self.state_rules, self.state_resp, k) + wx, u_noise=wu,
-                                d_meas=d_meas, k=k)
+                                d_meas=d_meas, k=k, status=jnp.int32(SOLVED))

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._misc import as_matrix, as_positive_int, concrete
+from .._misc import as_matrix, as_positive_int, check_x64, concrete
 from ..estimation import Noise
 from ..systems import StateSpace, tf2ss
 from .base import ExogenousPlant
@@ -59,10 +59,12 @@ class LinearPlant(ExogenousPlant):
     Example:
         >>> den = [15.0, 8.0, 1.0]                                         # (5s+1)(3s+1)
         >>> plant = LinearPlant(([0.8], den, 0.25), N=160, disturbances=(
-        ...     Disturbance(1.0, through=([0.2], [2, 1])),                # d¹, every batch
-        ...     Disturbance(1.0, at=40, through=([0.2], [3, 1]), batches=11)))   # d², batch 11
+        ...     jl.Disturbance(1.0, through=([0.2], [2, 1])),             # d¹, every batch
+        ...     jl.Disturbance(1.0, at=40, through=([0.2], [3, 1]), batches=11)))  # d², batch 11
         >>> s = plant.reset(jax.random.key(0), 1)
         >>> y_meas, y_true = plant.output(s, 0)
+        >>> y_meas.shape, plant.n_x
+        ((1,), 2)
     """
 
     A: jax.Array
@@ -75,6 +77,7 @@ class LinearPlant(ExogenousPlant):
     dt: float = eqx.field(static=True)
 
     def __init__(self, sys, N: int, *, x0=None, disturbances=(), noise: Noise | None = None, dt=None):
+        check_x64()
         sys = _as_plant_system(sys, dt)
         self.N = as_positive_int(N, "N")
         self.dt = float(sys.dt)

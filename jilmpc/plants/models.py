@@ -98,7 +98,8 @@ def step_test(plant, step: float = 1.0, *, u0=0.0, n_samples: int = 40, hold: st
 
     Example:
         >>> arx = step_test(jl.BatchReactor(u_offset=25.0, y_offset=25.0), 1.0, hold="foh")
-        >>> arx.num, arx.den          # (2.74): (0.0436, 0.0425), (1, −0.9153, 0.0013)
+        >>> np.round(arx.num, 4), np.round(arx.den, 4)
+        (array([0.0444, 0.0445]), array([ 1.    , -0.8978, -0.013 ]))
     """
     if not isinstance(plant, (ODEPlant, MapPlant)):
         raise TypeError(f"plant must be a jilmpc ODEPlant or MapPlant, got {type(plant).__name__}")

@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import as_matrix, as_positive_int, concrete
+from .._misc import as_matrix, as_positive_int, check_x64, concrete
 from ..estimation import Noise
+from ..status import PLANT_FAILED, SOLVED
 from .base import ExogenousPlant
 from .exogenous import Exogenous
 
@@ -89,6 +90,7 @@ class _NonlinearPlant(ExogenousPlant):
     def _setup(self, name, function, x0, *, n_u, N, dt, output, params, gate, u_offset, y_offset,
                disturbances, noise, t_probe):
         """Validate and store the shared fields (called from the subclasses' __init__)."""
+        check_x64()
         if not callable(function):
             raise TypeError(f"{name} must be a callable f(t, x, u, params), got {type(function).__name__}")
         if gate is not None and not callable(gate):
@@ -150,9 +152,17 @@ class _NonlinearPlant(ExogenousPlant):
     def transition(self, x, u, t):
         """x(t+1) from x(t) under the applied input u (n_u,) on interval t (no noise)."""
 
+    def transition_status(self, x, u, t):
+        """(x(t+1), status code) under the applied input u: :meth:`transition` and ``SOLVED``."""
+        return self.transition(x, u, t), jnp.int32(SOLVED)
+
     def advance(self, x, u, t) -> jax.Array:
         """x(t+1) under the protocol's input u: the applied input is gate(u + u_offset, t·dt)."""
         return self.transition(x, self.applied_input(u, t), t)
+
+    def advance_status(self, x, u, t):
+        """(x(t+1), status code) under the protocol's input u (the closed loop's step)."""
+        return self.transition_status(x, self.applied_input(u, t), t)
 
     def _inputs(self, u) -> jax.Array:
         u = jnp.asarray(u, dtype=self.x0.dtype)
@@ -246,16 +256,29 @@ class ODEPlant(_NonlinearPlant):
         self.max_steps = as_positive_int(max_steps, "max_steps")
 
     def _integrate(self, x, t, field, args):
+        """(x((t+1)·dt), status): ``PLANT_FAILED`` with x held when diffrax does not reach t1.
+
+        ``throw=False``: a failed solve (``max_steps`` spent, step size underflow, a
+        non-finite field) must not raise inside jit; ``sol.result`` says whether it failed.
+        """
         t0 = jnp.asarray(t, dtype=self.x0.dtype) * self.dt
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(field), self.solver, t0=t0, t1=t0 + self.dt, dt0=self.dt0, y0=x,
             args=args, stepsize_controller=self.stepsize_controller,
-            saveat=diffrax.SaveAt(t1=True), max_steps=self.max_steps)
-        return sol.ys[-1]
+            saveat=diffrax.SaveAt(t1=True), max_steps=self.max_steps, throw=False)
+        ok = sol.result == diffrax.RESULTS.successful
+        return (jnp.where(ok, sol.ys[-1], x),
+                jnp.where(ok, jnp.int32(SOLVED), jnp.int32(PLANT_FAILED)))
+
+    def transition_status(self, x, u, t):
+        """(x(t+1), status): integrate over [t·dt, (t+1)·dt] with u (n_u,) held; on failure
+        x(t) held and ``PLANT_FAILED``."""
+        return self._integrate(x, t, lambda s, x_, u_: self.function(s, x_, u_, self.params), u)
 
     def transition(self, x, u, t):
-        """Integrate over [t·dt, (t+1)·dt] with the applied input u (n_u,) held."""
-        return self._integrate(x, t, lambda s, x_, u_: self.function(s, x_, u_, self.params), u)
+        """Integrate over [t·dt, (t+1)·dt] with the applied input u (n_u,) held (x(t) held
+        if the integration fails; :meth:`transition_status` says so)."""
+        return self.transition_status(x, u, t)[0]
 
     def advance_linear(self, x, a, b, t):
         """Integrate over [t·dt, (t+1)·dt] with the applied input moving linearly from a to b."""
@@ -264,7 +287,7 @@ class ODEPlant(_NonlinearPlant):
         def field(s, x_, ab):
             return self.function(s, x_, ab[0] + (ab[1] - ab[0]) * ((s - t0) / self.dt), self.params)
 
-        return self._integrate(x, t, field, (a, b))
+        return self._integrate(x, t, field, (a, b))[0]
 
     def response(self, u, *, hold: str = "zoh", u_before=None, x0=None) -> jax.Array:
         """Noise- and disturbance-free response y(t) − y_offset, t = 0..n, to u (n, n_u).

@@ -11,7 +11,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._misc import as_matrix, as_positive_int, as_weight, psd_sqrt
+from .._misc import as_matrix, as_positive_int, as_weight, check_x64, psd_sqrt
 from .base import AbstractPlant
 
 __all__ = ["StochasticPlant", "StochasticPlantState", "stochastic_plant"]
@@ -81,6 +81,7 @@ def stochastic_plant(A, B, C, Gamma, Qw, Rv, N: int, *, dt: float = 1.0) -> Stoc
         >>> plant = stochastic_plant([[0.9]], [[1.0]], [[1.0]], [[1.0]], 0.01, 1.5, N=50)
         >>> ym, yt, d = jl.open_loop(plant, jnp.ones((50, 1)), jax.random.key(0), 1)
     """
+    check_x64()
     A = as_matrix(A, "A")
     n = A.shape[0]
     if A.shape != (n, n):
