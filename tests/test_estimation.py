@@ -166,9 +166,9 @@ def test_incremental_kalman_gain_differentiable_in_covariances():
 
 def test_noise_resolve_and_validation():
     Qx, Qu, Rn = Noise(Qx=[0.1, 0.2], Qu=1e-4, Rn=np.eye(1) * 1e-3).resolve(2, 1, 1)
-    np.testing.assert_allclose(Qx, np.diag([0.1, 0.2]))
-    np.testing.assert_allclose(Qu, [[1e-4]])
-    np.testing.assert_allclose(Rn, [[1e-3]])
+    np.testing.assert_array_equal(Qx, np.diag([0.1, 0.2]))
+    np.testing.assert_array_equal(Qu, [[1e-4]])
+    np.testing.assert_array_equal(Rn, [[1e-3]])
     with pytest.raises(ValueError, match="semidefinite"):
         Noise(Qx=-1.0)
     with pytest.raises(ValueError, match="symmetric"):

@@ -79,7 +79,7 @@ def test_general_law_matches_explicit_loop():
     U, E = _lifted(rec)
     assert U.shape == (15, N) and E.shape == (15, N)
     np.testing.assert_allclose(rec.error_norm, _loop(G, r, T_u, T_e, 15, u1, d), rtol=1e-12)
-    np.testing.assert_allclose(U[0], u1)
+    np.testing.assert_array_equal(U[0], u1)
     np.testing.assert_allclose(E, r[None, :] - np.asarray(rec.y)[:, 1:, 0], atol=1e-14)
     # the applied inputs are the loop's u_k
     u = u1

@@ -121,9 +121,9 @@ def test_two_I_L_and_I_a_I_m():
     u = u_prev + np.cumsum(du, axis=0)
     np.testing.assert_allclose(Im @ u_prev + IL @ du.reshape(-1), u.reshape(-1), atol=1e-14)  # (2.35)
     np.testing.assert_allclose(D @ u.reshape(-1) - Ia @ u_prev, du.reshape(-1), atol=1e-14)  # (4.22)
-    np.testing.assert_allclose(Ia[:2], np.eye(2))
-    np.testing.assert_allclose(Ia[2:], 0.0)
-    np.testing.assert_allclose(D[2:4, 0:2], -np.eye(2))
+    np.testing.assert_array_equal(Ia[:2], np.eye(2))
+    np.testing.assert_array_equal(Ia[2:], 0.0)
+    np.testing.assert_array_equal(D[2:4, 0:2], -np.eye(2))
 
 
 def test_example_4_1_exact():

@@ -166,7 +166,8 @@ def test_noise_statistics_and_vmap_over_keys():
     # one step of the state recursion with all noises, explicitly
     u = jnp.array([0.7])
     x1 = plant.step(s1, u, 0).x
-    np.testing.assert_allclose(x1, A @ np.zeros(2) + np.asarray(sys.B) @ (u + s1.u_noise[0]) + s1.x_add[0])
+    np.testing.assert_allclose(x1, A @ np.zeros(2) + np.asarray(sys.B) @ (u + s1.u_noise[0]) + s1.x_add[0],
+                               rtol=0, atol=1e-15)
 
 
 def test_protocol_under_jit_vmap_traced_batch():

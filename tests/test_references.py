@@ -6,8 +6,8 @@ history: measured-disturbance feedforward (2.60)–(2.62) with p_d ∈ {1, 3}; a
 (4.31)–(4.33) under constraints; and the ILO's one-step law written out.
 
 Tolerances: 1e-9 on unconstrained steps (a linear solve each side); 1e-6 on constrained
-steps (jl.qp's polished active-set answer vs OSQP polished at 1e-11: both exact up to the
-conditioning of the QPs here, measured differences ≤ 1e-8)."""
+steps (jl.qp's polished active-set answer vs OSQP polished at 1e-11: both exact on the
+active set up to the conditioning of these small QPs)."""
 
 import jax
 import jax.numpy as jnp

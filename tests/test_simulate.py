@@ -136,7 +136,7 @@ def test_shifted_warm_start_is_exact_on_a_perfect_model():
     rec = jl.simulate(plant, ctrl, 3, jax.random.key(0))
     assert np.all(np.asarray(rec.status) == 0)
     du = np.abs(np.asarray(rec.du))
-    assert np.isclose(du.max(), 0.3, atol=1e-9)           # the δu bound is active
+    assert np.isclose(du.max(), 0.3, rtol=0, atol=1e-9)   # the δu bound is active
     assert float(np.max(rec.slack)) > 1e-4                 # and the soft output bound
     it = np.asarray(rec.iterations)
     check = ctrl.qp_settings.check_every

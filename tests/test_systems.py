@@ -240,8 +240,8 @@ def test_incremental_and_velocity_reproduce_outputs():
     assert (vel.n_x, vel.n_u, vel.n_y, vel.n_d) == (5, 2, 2, 1)
     # velocity form: state [δx(t); y(t)], from rest; input δu and δd
     np.testing.assert_allclose(_simulate(vel, du, dd), y, atol=1e-12)
-    np.testing.assert_allclose(inc.A[:3, 3:], sys.B)
-    np.testing.assert_allclose(vel.A[3:, :3], sys.C @ sys.A)
+    np.testing.assert_array_equal(inc.A[:3, 3:], sys.B)
+    np.testing.assert_allclose(vel.A[3:, :3], sys.C @ sys.A, rtol=0, atol=1e-15)
 
 
 def _hautus_observable(A, C):
