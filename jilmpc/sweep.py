@@ -62,7 +62,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as PS
 from tqdm.auto import tqdm
 
-from ._misc import as_positive_int
+from ._misc import as_key, as_positive_int
 
 __all__ = ["grid", "sweep", "sweep_stats", "SweepStats", "config_hash"]
 
@@ -522,7 +522,7 @@ def sweep(
         n_set = 1
     total = n_set * n
 
-    keys = _typed_keys(key, n)
+    keys = _typed_keys(as_key(key, "sweep: key"), n)
     impl = jax.random.key_impl(keys)
     key_data = np.asarray(jax.random.key_data(keys))
 

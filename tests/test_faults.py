@@ -292,3 +292,13 @@ def test_float32_warns_once_with_the_fix(tmp_path):
                          timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["1", "True", "True"]
+
+
+def test_sweep_takes_an_integer_seed():
+    def fn(k, p):
+        return jax.random.normal(k)
+
+    a = jl.sweep(fn, 0, 4)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(jl.sweep(fn, jax.random.key(0), 4)))
+    with pytest.raises(TypeError, match="sweep: key must be a PRNG key"):
+        jl.sweep(fn, 1.5, 4)
