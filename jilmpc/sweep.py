@@ -116,10 +116,10 @@ def _is_grid_spec(params) -> bool:
 
 
 def _typed_keys(key, n: int):
+    """``split(key, n)`` as typed keys; ``key`` comes from ``as_key`` (a legacy uint32 key
+    is wrapped first)."""
     if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
-    if key.shape != ():
-        raise ValueError(f"sweep: key must be a single PRNG key, got shape {key.shape}")
+        key = jax.random.wrap_key_data(key)
     return jax.random.split(key, n)
 
 
@@ -462,7 +462,8 @@ def sweep(
             setting (``params`` is ``None`` when no grid is given), e.g.
             ``lambda k, p: jl.simulate(plant, ctrl, 20, k).error_norm``. Must be
             jit/vmap-able.
-        key: a PRNG key; realisation i uses ``jax.random.split(key, n)[i]``.
+        key: a PRNG key or an integer seed (``jax.random.key(seed)``); realisation
+            i uses ``jax.random.split(key, n)[i]``.
         n: number of realisations per setting (an integer ≥ 1).
         params: ``None``; a pytree whose leaves share a leading axis of P
             settings; or a dict of lists, expanded to their cartesian product by

@@ -150,6 +150,11 @@ def test_bad_arguments():
         sweep(toy, jax.random.key(0), 4, chunk_size=2.5, progress=False)
     out = sweep(toy, jax.random.key(0), np.int64(3), chunk_size=np.int32(2), progress=False)
     assert out["norm"].shape == (3, 5)
+    for bad in (0.5, "0", jax.random.split(jax.random.key(0), 2)):
+        with pytest.raises(TypeError, match="sweep: key"):
+            sweep(toy, bad, 3, progress=False)
+    legacy = sweep(toy, jax.random.PRNGKey(0), 3, chunk_size=2, progress=False)
+    np.testing.assert_array_equal(legacy["norm"], out["norm"])  # the same stream as key(0)
 
 
 def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
