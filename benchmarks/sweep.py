@@ -1,22 +1,34 @@
-"""Monte-Carlo closed-loop throughput of jl.sweep vs a NumPy + OSQP per-step loop.
+"""Monte-Carlo closed-loop speed of jl.sweep against NumPy per-step loops, and its floor.
 
 For two configurations — ``ch2-case2`` (constrained MIMO, (2.68)-(2.71)) and
 ``ch4-example1`` (PTP ILMPC, (4.69)-(4.72) with output bounds) — this prints:
 
-* batch simulations per second (realisations × batches / wall time) of
-  ``jl.sweep(simulate)`` with 1, 64, 256 and 1024 realisations (jl.sweep's
-  automatic chunks, all devices), and of the NumPy + OSQP reference (benchmarks/numpy_osqp_reference.py,
-  same controller; its rate does not depend on the number of realisations, it
-  loops), median of repeats, with the ratio; also per CPU-second of the process
-  (robust to other processes sharing the cores);
-* compile time of the jitted sweep (first call minus a warm call), separately;
-* the cost of one tuning gradient (value_and_grad of the mean tracking loss over
-  8 realisations w.r.t. the weights) relative to one forward evaluation, and with
-  tune's per-batch ``jax.checkpoint`` (time, XLA temp memory, gradient difference);
-* the maximum trajectory difference between jl.simulate and the reference.
+* batch simulations per second (realisations × batches / wall time) and the lane-step
+  time (one realisation, one time step) of ``jl.sweep(simulate)`` at 1, 64, 256 and
+  1024 realisations (jl.sweep's automatic chunks, all devices), against two NumPy
+  per-step loops of the same controller: NumPy + daqp (benchmarks/numpy_daqp_reference.py,
+  the reference) and NumPy + OSQP (benchmarks/numpy_osqp_reference.py); both loop, so
+  their rates do not depend on the number of realisations; compile time separately;
+* the daqp loop's time split: daqp's own solve time (C) against the rest of the loop,
+  and jl's lane-step time over daqp's solve time of the same QP;
+* a floor per case: the FLOPs of the minimal per-lane-step work (forming f from the
+  design maps, one solve with a precomputed H_t⁻¹, one product A_t z) over the float64
+  GEMM rate measured in this run, and the measured lane-step time over it;
+* a profile per phase: the same sweep with the QP removed (the controller without
+  bounds) and with the plant alone (open-loop batches), as lane-step times;
+* the cost of one tuning gradient (value_and_grad of jl.closed_loop_loss, 8
+  realisations, w.r.t. one weight) relative to one forward evaluation, and with the
+  per-batch ``jax.checkpoint`` (time, XLA temp memory, gradient difference);
+* a weight sweep: 64 settings (R × P, 8 × 8) × 4 realisations of ch4-example1 by
+  ``jl.sweep`` over a ``jl.grid`` (each lane its own H), against the daqp loop over
+  the same settings (its per-setting design and solver set-up included);
+* the lane-step time of ch4-example4 (the nonlinear reactor, diffrax in the loop) at
+  1, 64 and 256 realisations;
+* the maximum trajectory difference between jl.simulate and each reference.
 
-Usage: ``python benchmarks/sweep.py [--quick]``; the full table is also written to
-``benchmarks/results_sweep.txt`` (``--quick`` only prints, unless ``--out`` is given).
+Usage: ``python benchmarks/sweep.py [--quick]``; the full output is also written to
+``benchmarks/results_sweep.txt`` (``--quick``: tiny sizes, a smoke run of every part,
+only printed unless ``--out`` is given). Times are medians of repeats in one process.
 """
 
 from __future__ import annotations
@@ -30,20 +42,23 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+from numpy_daqp_reference import DaqpReference
+from numpy_osqp_reference import ReferenceILMPC
+
+import jilmpc as jl
+from jilmpc.plants import SemiBatchReactor, open_loop
+from jilmpc_experiments import ch4_example4 as ex4
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from numpy_osqp_reference import ReferenceILMPC  # noqa: E402
+def ch2_case2(bounds: bool = True):
+    """(2.68)-(2.71): MIMO, -15 ≤ u ≤ 15, |δu| ≤ 5, p = 60, m = 8, W = 0.005; d in batch 11.
 
-import jilmpc as jl  # noqa: E402
-
-
-def ch2_case2():
-    """(2.68)-(2.71): MIMO, -15 ≤ u ≤ 15, |δu| ≤ 5, p = 60, m = 8, W = 0.005; d in batch 11."""
+    ``bounds=False``: the same controller without constraints (no QP; the phase profile).
+    """
     N = 100
     num = [[[1.9], [1.4]], [[1.2], [2.3]]]
     den = [[[240, 31, 1], [130, 23, 1]], [[180, 28, 1], [96, 20, 1]]]
@@ -54,22 +69,26 @@ def ch2_case2():
                      [[[300, 35, 1], [110, 21, 1]], [[225, 30, 1], [117, 22, 1]]], 1.0)
     t = np.arange(1, N + 1)
     r = np.stack([1.0 - np.exp(-t / 10.0), 0.5 * (1.0 - np.exp(-t / 15.0))], axis=1)
-    ctrl = jl.ILMPC(model, reference=r, p=60, m=8, Q=1.0, W=0.005, u_bounds=(-15.0, 15.0),
-                    du_bounds=(-5.0, 5.0), noise=jl.Noise(Qx=0.01, Qu=0.01, Rn=1e-4))
+    lims = dict(u_bounds=(-15.0, 15.0), du_bounds=(-5.0, 5.0)) if bounds else {}
+    ctrl = jl.ILMPC(model, reference=r, p=60, m=8, Q=1.0, W=0.005,
+                    noise=jl.Noise(Qx=0.01, Qu=0.01, Rn=1e-4), **lims)
     return plant, ctrl, "W"
 
 
-def ch4_example1():
-    """(4.69)-(4.72): PTP ILMPC, points (20, 0) … (100, 0), p0 = 100, m0 = 20, output bounds."""
+def ch4_example1(bounds: bool = True):
+    """(4.69)-(4.72): PTP ILMPC, points (20, 0) … (100, 0), p0 = 100, m0 = 20, output bounds.
+
+    ``bounds=False``: the same controller without constraints (no QP; the phase profile).
+    """
     N = 100
     plant = jl.LinearPlant(([2.5], [300.0, 35.0, 1.0], 1.0), N=N, disturbances=(
         jl.Disturbance(5.0, at=35, through=([1.0], [5.0, 1.0]), batches=[14, 15]),),
         noise=jl.Noise(Qx=1e-6, Rn=1e-4))
     model = jl.tf2ss([1.5], [270.0, 33.0, 1.0], 1.0)
     pts = [[(20, 0.0), (40, 5.0), (60, -3.0), (70, -3.0), (80, 3.0), (100, 0.0)]]
+    lims = dict(u_bounds=(-20.0, 20.0), y_bounds=(-3.5, 5.5)) if bounds else {}
     ctrl = jl.ILMPC(model, points=pts, N=N, p=100, m=20, Q=1.0, S=1e-6, R=1e-4, P=1e-4, E=1e4,
-                    u_bounds=(-20.0, 20.0), y_bounds=(-3.5, 5.5),
-                    noise=jl.Noise(Qx=[0.1, 0.1], Qu=1e-3, Rn=1e-3))
+                    noise=jl.Noise(Qx=[0.1, 0.1], Qu=1e-3, Rn=1e-3), **lims)
     return plant, ctrl, "R"
 
 
@@ -100,59 +119,139 @@ def _median_time(fn, repeats: int, cpu: bool = False):
     return (statistics.median(ts), statistics.median(cs)) if cpu else statistics.median(ts)
 
 
-def bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=True):
-    plant, ctrl, wname = build()
-    key = jax.random.key(0)
+def gemm_rate(m: int, k: int, n: int, repeats: int = 5) -> float:
+    """float64 FLOP/s of a dense (m × k)(k × n) product: the best of NumPy (BLAS) and a
+    jitted jnp.dot, each the median of ``repeats`` timings of a loop of products."""
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((m, k)), rng.standard_normal((k, n))
+    reps = max(1, int(2e8 / (2 * m * k * n)))
+    dot = jax.jit(lambda a, b: a @ b)
+    ja, jb = jnp.asarray(a), jnp.asarray(b)
+    jax.block_until_ready(dot(ja, jb))
 
-    # agreement with the reference, same keys
-    ref = ReferenceILMPC(ctrl)
-    rec = jl.simulate(plant, ctrl, K, key)
-    with _quiet_stdout():
-        out = ref.run(plant, K, key)
-    dy = float(np.max(np.abs(np.asarray(rec.y) - out["y"])))
-    du = float(np.max(np.abs(np.asarray(rec.u) - out["u"])))
-    u_scale = float(np.max(np.abs(out["u"])))
+    def loop(f, x, y):
+        def run():
+            for _ in range(reps):
+                out = f(x, y)
+            return out
+        return run
 
-    # reference throughput (loops: rate independent of the number of realisations)
-    keys = jax.random.split(jax.random.key(1), ref_real)
-    t_ref, c_ref = [], []
+    t = min(_median_time(loop(np.dot, a, b), repeats), _median_time(loop(dot, ja, jb), repeats))
+    return 2.0 * m * k * n * reps / t
+
+
+def floor_flops(ctrl) -> dict:
+    """FLOPs of the minimal per-lane-step work at the widest t: f = Σ_n M_n v_n over the
+    design maps, z = H_t⁻¹ f with H_t⁻¹ precomputed, A_t z."""
+    _, mats, _, Acon, _ = ctrl.design()
+    nz = ctrl.n_z
+    n_in = sum(int(np.asarray(mats[n]).shape[2]) for n in ("e", "x", "du", "um", "ul", "d"))
+    m = int(np.asarray(Acon).shape[1]) if ctrl.constrained else 0
+    return {"f": 2 * nz * n_in, "solve": 2 * nz * nz, "Az": 2 * m * nz, "n_in": n_in,
+            "total": 2 * nz * n_in + 2 * nz * nz + 2 * m * nz}
+
+
+def _sweep_rates(fn, sizes, repeats, steps, key=2):
+    """[(n, batch sims/s, per CPU-s, compile s, lane-step s)] of jl.sweep(fn) at each n, and
+    the output of the first call; ``steps``: (batches, N) of one realisation."""
+    K, N = steps
+    rows, out0 = [], None
+    for n in sizes:
+        call = lambda n=n: jl.sweep(fn, jax.random.key(key), n, progress=False)
+        t0 = time.perf_counter()
+        out = call()
+        first = time.perf_counter() - t0
+        out0 = out if out0 is None else out0
+        warm, cpu = _median_time(call, repeats if n <= 64 else 1, cpu=True)
+        rows.append((n, n * K / warm, n * K / cpu, first - warm, warm / (n * K * N)))
+    return rows, out0
+
+
+def _ref_rate(ref, plant, K, n_real, repeats):
+    """Median batch sims/s of a reference loop over ``n_real`` realisations (and, for daqp,
+    the fraction of its wall time in daqp's own solve and in the solve call)."""
+    keys = jax.random.split(jax.random.key(1), n_real)
+    ts, split = [], []
     for _ in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
+        if isinstance(ref, DaqpReference):
+            ref.reset_timers()
+        t0 = time.perf_counter()
         with _quiet_stdout():
             for k in keys:
                 ref.run(plant, K, k)
-        t_ref.append(time.perf_counter() - t0)
-        c_ref.append(time.process_time() - c0)
-    ref_rate = ref_real * K / statistics.median(t_ref)
-    ref_cpu_rate = ref_real * K / statistics.median(c_ref)
+        ts.append(time.perf_counter() - t0)
+        if isinstance(ref, DaqpReference):
+            split.append((ref.solve_time / ts[-1], ref.qp_wall / ts[-1],
+                          ref.solve_time / max(ref.n_qp, 1), ref.iterations / max(ref.n_qp, 1)))
+    i = int(np.argsort(ts)[len(ts) // 2])
+    return n_real * K / ts[i], (split[i] if split else None)
 
-    fn = lambda k, p: jl.simulate(plant, ctrl, K, k).error_norm
-    rows = []
-    for n in sizes:
-        # jl.sweep's automatic chunks (memory budget; at most 256 realisations per CPU chunk)
-        call = lambda n=n: jl.sweep(fn, jax.random.key(2), n, progress=False)
-        t0 = time.perf_counter()
-        call()
-        first = time.perf_counter() - t0
-        warm, cpu = _median_time(call, repeats if n <= 256 else 1, cpu=True)
-        rows.append((n, n * K / warm, n * K / cpu, first - warm))
+
+def _check(y, u, out):
+    """max |Δy|, max |Δu| of one realisation against a reference's run."""
+    return float(np.max(np.abs(y - out["y"]))), float(np.max(np.abs(u - out["u"])))
+
+
+def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, profile_n=256,
+          rate=None):
+    plant, ctrl, wname = build()
+    key = jax.random.key(0)
+    N = ctrl.N
+
+    def fn(k, p):
+        rec = jl.simulate(plant, ctrl, K, k)
+        return rec.y, rec.u
+
+    rows, (ys, us) = _sweep_rates(fn, sizes, repeats, (K, N))
+
+    # agreement of the sweep's realisation 0 with both references, same key
+    k0 = jax.random.split(jax.random.key(2), sizes[0])[0]
+    daqp_ref, osqp_ref = DaqpReference(ctrl), ReferenceILMPC(ctrl)
+    d_dy, d_du = _check(ys[0], us[0], daqp_ref.run(plant, K, k0))
+    with _quiet_stdout():
+        o_dy, o_du = _check(ys[0], us[0], osqp_ref.run(plant, K, k0))
+    u_scale = float(np.max(np.abs(us[0])))
+
+    daqp_rate, (f_solve, f_call, t_qp, it_qp) = _ref_rate(daqp_ref, plant, K, ref_real, repeats)
+    osqp_rate, _ = _ref_rate(osqp_ref, plant, K, ref_real, repeats)
+
+    # floor: minimal per-lane-step FLOPs over the GEMM rate of the lane-batched f product
+    fl = floor_flops(ctrl)
+    g_rate = gemm_rate(256, fl["n_in"], ctrl.n_z) if rate is None else rate
+    floor_s = fl["total"] / g_rate
+
+    # phase profile: without the QP (no bounds), the plant alone (open-loop batches)
+    prof = None
+    if profile_n:
+        _, ctrl_free, _ = build(bounds=False)
+        fn_free = lambda k, p: jl.simulate(plant, ctrl_free, K, k).error_norm
+        u0 = jnp.zeros((N, plant.n_u))
+
+        def fn_plant(k, p):
+            ks = jax.random.split(k, K + 1)
+            return jnp.stack([open_loop(plant, u0, ks[b], b)[0][-1, 0] for b in range(1, K + 1)])
+
+        prof = [_sweep_rates(f, (profile_n,), repeats, (K, N))[0][0][4]
+                for f in (fn, fn_free, fn_plant)]
 
     # tuning gradient vs forward (8 realisations)
-    loss = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
-                               n_realisations=8)
-    w0 = jnp.asarray(float(np.asarray(getattr(ctrl, wname))[0, 0]) or 1e-3)
-    f = jax.jit(loss)
-    g = jax.jit(jax.value_and_grad(loss))
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(w0, key))
-    cf = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(g(w0, key))
-    cg = time.perf_counter() - t0
-    tf = _median_time(lambda: f(w0, key), repeats)
-    tg = _median_time(lambda: g(w0, key), repeats)
+    tg = tf = None
     remat_line = None
-    if full_grad:  # tune's memory-bounded loss: jax.checkpoint per batch (simulate(remat=True))
+    if full_grad:
+        loss = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
+                                   n_realisations=8)
+        w0 = jnp.asarray(float(np.asarray(getattr(ctrl, wname))[0, 0]) or 1e-3)
+        f = jax.jit(loss)
+        g = jax.jit(jax.value_and_grad(loss))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(w0, key))
+        cf = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.block_until_ready(g(w0, key))
+        cg = time.perf_counter() - t0
+        tf = _median_time(lambda: f(w0, key), repeats)
+        tg = _median_time(lambda: g(w0, key), repeats)
+        # tune's memory-bounded loss: jax.checkpoint per batch (simulate(remat=True))
         loss_r = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
                                      n_realisations=8, remat="batch")
         cg_r = jax.jit(jax.value_and_grad(loss_r)).lower(w0, key).compile()
@@ -160,65 +259,178 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=True):
         tr = _median_time(lambda: cg_r(w0, key), repeats)
         vr, gr = cg_r(w0, key)
         v0, g0 = g(w0, key)
-        remat_line = (f"  with remat='batch': value_and_grad {tr * 1e3:.1f} ms → ratio {tr / tf:.2f}; "
-                      f"XLA temp memory {cg_r.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB "
-                      f"vs {cg_0.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB without; "
+        remat_line = (f"  with remat='batch': value_and_grad {tr * 1e3:.1f} ms → ratio "
+                      f"{tr / tf:.2f}; XLA temp memory "
+                      f"{cg_r.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB vs "
+                      f"{cg_0.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB without; "
                       f"|Δgrad|/|grad| = {abs(float(gr) - float(g0)) / abs(float(g0)):.1e}")
 
-    lines.append(f"\n## {name}: N = {ctrl.N}, K = {K} batches per realisation, n_z = {ctrl.n_z}, "
+    at = [r for r in rows if r[0] <= 256][-1]  # the goal's row: 256 realisations (or fewer)
+    lane = at[4]
+    lines.append(f"\n## {name}: N = {N}, K = {K} batches per realisation, n_z = {ctrl.n_z}, "
                  f"{ctrl.n_rows} constraint rows, blocks {ctrl.blocks}")
-    lines.append(f"max |y_jl − y_ref| = {dy:.2e}, max |u_jl − u_ref| = {du:.2e} "
-                 f"(relative to max |u| = {u_scale:.3g}: {du / u_scale:.1e}; K = {K}, key 0)")
-    lines.append(f"NumPy + OSQP reference: {ref_rate:10.1f} batch sims/s, {ref_cpu_rate:.1f} per "
-                 f"CPU-second (median of {repeats} runs of {ref_real} realisations)")
-    lines.append("| realisations | jl.sweep batch sims/s | × reference | sims per CPU-s | "
-                 "× reference (CPU) | compile (s) |")
-    lines.append("|---:|---:|---:|---:|---:|---:|")
-    for n, rate, crate, comp in rows:
-        lines.append(f"| {n} | {rate:,.1f} | {rate / ref_rate:,.1f} | {crate:,.1f} | "
-                     f"{crate / ref_cpu_rate:,.1f} | {comp:.1f} |")
-    lines.append(f"tuning gradient ({wname}, 8 realisations): value_and_grad {tg * 1e3:.1f} ms vs "
-                 f"forward {tf * 1e3:.1f} ms → ratio {tg / tf:.2f}; compile {cg:.1f} s vs {cf:.1f} s")
-    if remat_line:
+    lines.append(f"trajectories vs jl.sweep's realisation 0 (K = {K}; max |u| = {u_scale:.3g}): "
+                 f"NumPy + daqp max |Δy| = {d_dy:.1e}, |Δu| = {d_du:.1e}; "
+                 f"NumPy + OSQP |Δy| = {o_dy:.1e}, |Δu| = {o_du:.1e}")
+    lines.append(f"NumPy + daqp reference: {daqp_rate:10.1f} batch sims/s (median of {repeats} runs "
+                 f"of {ref_real} realisations); daqp's own solve {100 * f_solve:.1f} % of its wall "
+                 f"time, the solve call (update + solve + Python) {100 * f_call:.1f} %, the rest of "
+                 f"the loop {100 * (1 - f_call):.1f} %; daqp solve {t_qp * 1e6:.2f} µs per QP "
+                 f"({it_qp:.1f} iterations, warm from the previous active set at that t)")
+    lines.append(f"NumPy + OSQP loop:      {osqp_rate:10.1f} batch sims/s (eps 1e-10, polished)")
+    lines.append("| realisations | jl.sweep batch sims/s | × daqp loop | × OSQP loop | "
+                 "sims per CPU-s | lane-step (µs) | compile (s) |")
+    lines.append("|---:|---:|---:|---:|---:|---:|---:|")
+    for n, r, cr, comp, ls in rows:
+        lines.append(f"| {n} | {r:,.1f} | {r / daqp_rate:,.1f} | {r / osqp_rate:,.1f} | "
+                     f"{cr:,.1f} | {ls * 1e6:.2f} | {comp:.1f} |")
+    lines.append(f"lane-step at {at[0]} realisations / daqp's solve of the same QP: "
+                 f"{lane / t_qp:.2f} (goal ≤ {0.25 if 'ch2' in name else 0.02})")
+    lines.append(f"floor: {fl['total']:,} FLOPs per lane-step (f: {fl['f']:,}, H⁻¹ solve: "
+                 f"{fl['solve']:,}, A z: {fl['Az']:,}) / {g_rate / 1e9:.2f} GFLOP/s "
+                 f"(float64 GEMM 256 × {fl['n_in']} × {ctrl.n_z}, this run) = "
+                 f"{floor_s * 1e6:.3f} µs; lane-step / floor = {lane / floor_s:.0f} (goal ≤ 10)")
+    if prof:
+        full, free, plant_only = prof
+        lines.append(f"phase profile ({profile_n} realisations, lane-step µs; variants of the "
+                     f"same sweep): whole loop {full * 1e6:.2f}; without the QP (same controller, "
+                     f"no bounds: forming f by the unconstrained gains, estimation, plant) "
+                     f"{free * 1e6:.2f}; plant alone (open-loop batches) {plant_only * 1e6:.2f} → "
+                     f"QP and its bounds {(full - free) * 1e6:.2f} ({100 * (full - free) / full:.0f} %), "
+                     f"step forming + estimation {(free - plant_only) * 1e6:.2f} "
+                     f"({100 * (free - plant_only) / full:.0f} %), plant + loop "
+                     f"{plant_only * 1e6:.2f} ({100 * plant_only / full:.0f} %)")
+    if full_grad:
+        lines.append(f"tuning gradient ({wname}, 8 realisations): value_and_grad {tg * 1e3:.1f} ms "
+                     f"vs forward {tf * 1e3:.1f} ms → ratio {tg / tf:.2f} (goal ≤ 3); compile "
+                     f"{cg:.1f} s vs {cf:.1f} s")
         lines.append(remat_line)
-    return {"dy": dy, "du": du, "ref_rate": ref_rate, "rows": rows, "grad_ratio": tg / tf}
+    return {"daqp_rate": daqp_rate, "osqp_rate": osqp_rate, "rows": rows, "lane": lane,
+            "lane_over_qp": lane / t_qp, "floor_ratio": lane / floor_s,
+            "grad_ratio": tg / tf if full_grad else None,
+            "at": at[0], "rate": g_rate}
+
+
+def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
+    """ch4-example1 over an (R, P) grid: jl.sweep over jl.grid against the daqp loop."""
+    plant, ctrl, _ = ch4_example1()
+    side = int(round(n_w ** 0.5))
+    Rs, Ps = np.logspace(-5, -3, side).tolist(), np.logspace(-5, -3, side).tolist()
+    grid = jl.grid({"R": Rs, "P": Ps})
+    fn = lambda k, p: jl.simulate(plant, jl.with_weights(ctrl, R=p["R"], P=p["P"]), K, k).y
+    call = lambda: jl.sweep(fn, jax.random.key(3), n_real, params=grid, progress=False)
+    t0 = time.perf_counter()
+    y = call()
+    first = time.perf_counter() - t0
+    warm = _median_time(call, repeats)
+    rate = side * side * n_real * K / warm
+    # the daqp loop over the first settings: design + solver set-up per setting, then the loops
+    keys = jax.random.split(jax.random.key(3), n_real)
+    t0 = time.perf_counter()
+    dev = 0.0
+    for i in range(ref_settings):
+        ref = DaqpReference(jl.with_weights(ctrl, R=grid["R"][i], P=grid["P"][i]))
+        for j, k in enumerate(keys):
+            out = ref.run(plant, K, k)
+            dev = max(dev, float(np.max(np.abs(out["y"] - np.asarray(y)[i, j]))))
+    ref_t = time.perf_counter() - t0
+    ref_rate = ref_settings * n_real * K / ref_t
+    lines.append(f"\n## weight sweep: ch4-example1, {side} × {side} settings of (R, P) in "
+                 f"[1e-5, 1e-3] × {n_real} realisations, K = {K}")
+    lines.append(f"jl.sweep over jl.grid (each lane its own H): {rate:,.1f} batch sims/s "
+                 f"(compile {first - warm:.1f} s); NumPy + daqp loop over {ref_settings} of the "
+                 f"settings (design and set-up included): {ref_rate:,.2f} batch sims/s → "
+                 f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
+    return {"ratio": rate / ref_rate}
+
+
+def example4_lane_steps(sizes, K, repeats, lines):
+    """ch4-example4 (diffrax reactor, thesis model (4.79), ILO): lane-step time of jl.sweep."""
+    plant = SemiBatchReactor(u_offset=ex4.U_S, y_offset=(ex4.T_S, 0.0))
+    ctrl = ex4.design(ex4.thesis_model(), qp_max_iter=300)
+    fn = lambda k, p: jl.simulate(plant, ctrl, K, k).error_norm
+    rows, _ = _sweep_rates(fn, sizes, repeats, (K, ctrl.N), key=4)
+    lines.append(f"\n## ch4-example4 (nonlinear reactor, diffrax Tsit5 in the loop; model (4.79), "
+                 f"ILO, qp_max_iter 300 as its quick run): N = {ctrl.N}, K = {K}, n_z = {ctrl.n_z}, "
+                 f"{ctrl.n_rows} rows")
+    lines.append("| realisations | batch sims/s | lane-step (µs) | compile (s) |")
+    lines.append("|---:|---:|---:|---:|")
+    for n, r, _, comp, ls in rows:
+        lines.append(f"| {n} | {r:,.2f} | {ls * 1e6:,.1f} | {comp:.1f} |")
+    return rows
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
-                    help="sizes 1, 64; K = 2, fewer repeats, no remat gradient (a few minutes)")
+                    help="smoke run at tiny sizes (2 realisations, 1 batch, 2 × 2 weights; no "
+                         "gradient, phase profile or ch4-example4 unless --only names it)")
     ap.add_argument("--out", default=None,
                     help="results file (default benchmarks/results_sweep.txt; none with --quick)")
-    ap.add_argument("--only", nargs="+", choices=["ch2-case2", "ch4-example1"])
+    ap.add_argument("--only", nargs="+",
+                    choices=["ch2-case2", "ch4-example1", "weights", "ch4-example4"])
     ap.add_argument("--sizes", nargs="+", type=int, help="realisation counts (default 1 64 256 1024)")
     ap.add_argument("--append", action="store_true", help="append to --out instead of replacing it")
     args = ap.parse_args(argv)
-    sizes = (1, 64) if args.quick else (1, 64, 256, 1024)
-    if args.sizes:
-        sizes = tuple(args.sizes)
-    K = 2 if args.quick else 3
-    repeats = 2 if args.quick else 3
-    ref_real = 1 if args.quick else 2
+    q = args.quick
+    sizes = tuple(args.sizes) if args.sizes else ((2,) if q else (1, 64, 256, 1024))
+    K = 1 if q else 3
+    repeats = 1 if q else 3
     dev = jax.devices()
-    lines = [f"# benchmarks/sweep.py{' --quick' if args.quick else ''}",
-             f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
-             f"jax {jax.__version__} on {dev[0].platform} × {len(dev)} ({dev[0].device_kind})",
+    peak = gemm_rate(512, 512, 512)
+    lines = [f"# benchmarks/sweep.py{' --quick' if q else ''}  ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",
+             f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores "
+             f"({platform.platform()}), jax {jax.__version__} on {dev[0].platform} × {len(dev)} "
+             f"({dev[0].device_kind}); float64 GEMM 512³ {peak / 1e9:.2f} GFLOP/s",
              "batch sims/s = realisations × batches / wall time (median of warm calls; one warm "
-             "call at 1024 realisations); per CPU-s: / process CPU time (all threads); "
-             "jl.sweep's automatic chunks (≤ 256 realisations per CPU chunk); "
-             "compile = first call − warm call"]
-    cases = {"ch2-case2": ch2_case2, "ch4-example1": ch4_example1}
-    if args.out is None and not args.quick:
+             "call at 1024 realisations); lane-step = wall time / (realisations × batches × N); "
+             "per CPU-s: / process CPU time (all threads); jl.sweep's automatic chunks; "
+             "compile = first call − warm call; references loop in Python (median of runs)"]
+    if args.out is None and not q:
         args.out = str(Path(__file__).with_name("results_sweep.txt"))
     prev = (Path(args.out).read_text() if args.out and args.append and Path(args.out).exists()
             else "")
-    for name, build in cases.items():
-        if args.only and name not in args.only:
-            continue
-        bench(name, build, sizes, K, ref_real, repeats, lines, full_grad=not args.quick)
+    want = lambda n: not args.only or n in args.only
+    res = {}
+
+    def flush():
         if args.out:
             Path(args.out).write_text(prev + "\n".join(lines) + "\n")  # partial results survive
+
+    for name, build in (("ch2-case2", ch2_case2), ("ch4-example1", ch4_example1)):
+        if want(name):
+            res[name] = bench(name, build, sizes, K, 1 if q else 2, repeats, lines,
+                              full_grad=not q, profile_n=0 if q else 256)
+            flush()
+    if want("weights"):
+        res["weights"] = weight_sweep(4 if q else 64, 1 if q else 4, K, 1 if q else 2, repeats,
+                                      lines)
+        flush()
+    if (not q or args.only) and want("ch4-example4"):
+        example4_lane_steps((1,) if q else (1, 64, 256), 1, repeats, lines)
+        flush()
+    lines.append("\n## goals (issue #15), this run")
+    lines.append("| measure | measured | goal |")
+    lines.append("|---|---:|---|")
+    for name, goal in (("ch2-case2", "≥ 40"), ("ch4-example1", "≥ 100")):
+        if name in res:
+            r = res[name]
+            at = [x for x in r["rows"] if x[0] == r["at"]][0]
+            lines.append(f"| {name}, {r['at']} realisations, × NumPy + daqp loop | "
+                         f"{at[1] / r['daqp_rate']:.1f} | {goal} |")
+    for name, goal in (("ch2-case2", "≤ 0.25"), ("ch4-example1", "≤ 0.02")):
+        if name in res:
+            lines.append(f"| {name}: lane-step / daqp's QP solve | {res[name]['lane_over_qp']:.2f} "
+                         f"| {goal} |")
+    for name in ("ch2-case2", "ch4-example1"):
+        if name in res:
+            lines.append(f"| {name}: lane-step / floor | {res[name]['floor_ratio']:.0f} | ≤ 10 |")
+    if "weights" in res:
+        lines.append(f"| weight sweep, × NumPy + daqp loop | {res['weights']['ratio']:.1f} | ≥ 30 |")
+    for name in ("ch2-case2", "ch4-example1"):
+        if res.get(name, {}).get("grad_ratio"):
+            lines.append(f"| {name}: tuning gradient / forward | {res[name]['grad_ratio']:.2f} | ≤ 3 |")
+    flush()
     print("\n".join(lines))
 
 
