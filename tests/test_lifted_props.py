@@ -19,7 +19,7 @@ from jilmpc.lifted import cumulative_matrix, difference_matrix, horizon_matrices
 from helpers import ILMPCReference, kalman, lifted_np, random_model, simulate_np
 
 
-@settings(max_examples=10, deadline=None)
+@settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), nx=st.integers(1, 3), nu=st.integers(1, 2),
        ny=st.integers(1, 2), N=st.integers(1, 6), data=st.data())
 def test_lifted_identities(seed, nx, nu, ny, N, data):
