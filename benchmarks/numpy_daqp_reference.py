@@ -13,7 +13,9 @@ One ``daqp.Model`` per t is set up once (H_t and A_t never change); every solve 
 updates f and the bounds, and daqp starts from the active set of its previous solve at
 that t (the previous batch's, or the previous realisation's), its warm start. The loop
 counts daqp's own solve time (``info["solve_time"]``, C only) and the wall time of the
-Python call around it (``qp_wall``), so a run can be split into solver and the rest.
+Python call around it (``qp_wall``), so a run can be split into solver and the rest; with
+``cold=True`` it also solves every QP a second time from scratch (``daqp.solve``, no warm
+start) and counts that solve time (``cold_time``) apart.
 """
 
 from __future__ import annotations
@@ -30,22 +32,22 @@ class DaqpReference(ReferenceLoop):
 
     Attributes after ``run``: ``solve_time`` (s, daqp's C solve time summed),
     ``qp_wall`` (s, wall time of the ``solve_qp`` calls: update + solve + Python),
-    ``n_qp`` (QPs solved), ``iterations`` (daqp iterations summed). ``reset_timers()``
-    zeroes them.
+    ``n_qp`` (QPs solved), ``iterations`` (daqp iterations summed), ``cold_time`` (s, the
+    cold solves' time summed, with ``cold``). ``reset_timers()`` zeroes them.
     """
 
-    def __init__(self, ctrl, *, primal_tol: float = 1e-10):
-        self.primal_tol = primal_tol
+    def __init__(self, ctrl, *, primal_tol: float = 1e-10, cold: bool = False):
+        self.primal_tol, self.cold = primal_tol, cold
         self.reset_timers()
         super().__init__(ctrl)
 
     def reset_timers(self):
-        self.solve_time = self.qp_wall = 0.0
+        self.solve_time = self.qp_wall = self.cold_time = 0.0
         self.n_qp = self.iterations = 0
 
     def setup_solvers(self):
         nz, ns = self.c.n_z, self.ns
-        self.models = []
+        self.models, self.matrices = [], []
         for t in range(self.c.N):
             Ah, As, E = self.rows(t)
             Hb = np.zeros((ns + nz, ns + nz))
@@ -61,6 +63,7 @@ class DaqpReference(ReferenceLoop):
                 raise RuntimeError(f"daqp setup failed at t={t}: exit flag {flag}")
             model.settings = {"primal_tol": self.primal_tol}
             self.models.append(model)
+            self.matrices.append((Hb, Ab))
 
     def solve_qp(self, t, f, lo, hi):
         w0 = time.perf_counter()
@@ -76,4 +79,11 @@ class DaqpReference(ReferenceLoop):
         self.iterations += info["iterations"]
         self.n_qp += 1
         self.qp_wall += time.perf_counter() - w0
+        if self.cold:
+            Hb, Ab = self.matrices[t]
+            _, _, flag, info = daqp.solve(Hb, np.concatenate([np.zeros(ns), f]), Ab, up, low,
+                                          primal_tol=self.primal_tol)
+            if flag < 1:
+                raise RuntimeError(f"daqp (cold) failed at t={t}: exit flag {flag}")
+            self.cold_time += info["solve_time"]
         return x[ns:]

@@ -206,8 +206,10 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
 
     # agreement of the sweep's realisation 0 with both references, same key
     k0 = jax.random.split(jax.random.key(2), sizes[0])[0]
-    daqp_ref, osqp_ref = DaqpReference(ctrl), ReferenceILMPC(ctrl)
+    daqp_ref, osqp_ref = DaqpReference(ctrl, cold=True), ReferenceILMPC(ctrl)
     d_dy, d_du = _check(ys[0], us[0], daqp_ref.run(plant, K, k0))
+    t_cold = daqp_ref.cold_time / daqp_ref.n_qp  # the same QPs solved from scratch
+    daqp_ref.cold = False
     with _quiet_stdout():
         o_dy, o_du = _check(ys[0], us[0], osqp_ref.run(plant, K, k0))
     u_scale = float(np.max(np.abs(us[0])))
@@ -231,7 +233,9 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
             ks = jax.random.split(k, K + 1)
             return jnp.stack([open_loop(plant, u0, ks[b], b)[0][-1, 0] for b in range(1, K + 1)])
 
-        prof = [_sweep_rates(f, (profile_n,), repeats, (K, N))[0][0][4]
+        known = {r[0]: r[4] for r in rows}
+        prof = [known[profile_n] if f is fn and profile_n in known
+                else _sweep_rates(f, (profile_n,), repeats, (K, N))[0][0][4]
                 for f in (fn, fn_free, fn_plant)]
 
     # tuning gradient vs forward (8 realisations)
@@ -276,7 +280,8 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                  f"of {ref_real} realisations); daqp's own solve {100 * f_solve:.1f} % of its wall "
                  f"time, the solve call (update + solve + Python) {100 * f_call:.1f} %, the rest of "
                  f"the loop {100 * (1 - f_call):.1f} %; daqp solve {t_qp * 1e6:.2f} µs per QP "
-                 f"({it_qp:.1f} iterations, warm from the previous active set at that t)")
+                 f"({it_qp:.1f} iterations, warm from the previous active set at that t); the same QPs "
+                 f"from scratch (daqp.solve): {t_cold * 1e6:.2f} µs")
     lines.append(f"NumPy + OSQP loop:      {osqp_rate:10.1f} batch sims/s (eps 1e-10, polished)")
     lines.append("| realisations | jl.sweep batch sims/s | × daqp loop | × OSQP loop | "
                  "sims per CPU-s | lane-step (µs) | compile (s) |")
@@ -285,7 +290,8 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         lines.append(f"| {n} | {r:,.1f} | {r / daqp_rate:,.1f} | {r / osqp_rate:,.1f} | "
                      f"{cr:,.1f} | {ls * 1e6:.2f} | {comp:.1f} |")
     lines.append(f"lane-step at {at[0]} realisations / daqp's solve of the same QP: "
-                 f"{lane / t_qp:.2f} (goal ≤ {0.25 if 'ch2' in name else 0.02})")
+                 f"{lane / t_qp:.2f} warm, {lane / t_cold:.2f} from scratch "
+                 f"(goal ≤ {0.25 if 'ch2' in name else 0.02})")
     lines.append(f"floor: {fl['total']:,} FLOPs per lane-step (f: {fl['f']:,}, H⁻¹ solve: "
                  f"{fl['solve']:,}, A z: {fl['Az']:,}) / {g_rate / 1e9:.2f} GFLOP/s "
                  f"(float64 GEMM 256 × {fl['n_in']} × {ctrl.n_z}, this run) = "
@@ -306,7 +312,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                      f"{cg:.1f} s vs {cf:.1f} s")
         lines.append(remat_line)
     return {"daqp_rate": daqp_rate, "osqp_rate": osqp_rate, "rows": rows, "lane": lane,
-            "lane_over_qp": lane / t_qp, "floor_ratio": lane / floor_s,
+            "lane_over_qp": lane / t_qp, "lane_over_cold": lane / t_cold, "floor_ratio": lane / floor_s,
             "grad_ratio": tg / tf if full_grad else None,
             "at": at[0], "rate": g_rate}
 
@@ -420,7 +426,8 @@ def main(argv=None):
                          f"{at[1] / r['daqp_rate']:.1f} | {goal} |")
     for name, goal in (("ch2-case2", "≤ 0.25"), ("ch4-example1", "≤ 0.02")):
         if name in res:
-            lines.append(f"| {name}: lane-step / daqp's QP solve | {res[name]['lane_over_qp']:.2f} "
+            lines.append(f"| {name}: lane-step / daqp's QP solve (warm; from scratch) | "
+                         f"{res[name]['lane_over_qp']:.2f}; {res[name]['lane_over_cold']:.2f} "
                          f"| {goal} |")
     for name in ("ch2-case2", "ch4-example1"):
         if name in res:
