@@ -5,10 +5,13 @@ import pytest
 
 from jilmpc_experiments import run_experiment
 
+from helpers import assert_thesis_rows_resolve
+
 
 def run_with_figures(name, out, n_figures):
     """The quick configuration with its figures: the results, after checking the files."""
     s = run_experiment(name, out, quick=True, figures=True)
+    assert_thesis_rows_resolve(name, s["results"])
     assert len(s["figures"]) == n_figures
     assert all((out / name / f).is_file() for f in s["figures"])
     return s["results"]
