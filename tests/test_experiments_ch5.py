@@ -26,6 +26,8 @@ from jilmpc_experiments import run_experiment
 from jilmpc_experiments.ch5_example1 import A1, C1, GAMMA1
 from jilmpc_experiments.ch5_example2 import DT, QC, RV, reactor_continuous
 
+from helpers import assert_thesis_rows_resolve
+
 
 def test_noise_floors_against_thesis():
     nf1 = float(analysis.noise_floor(A1, C1, GAMMA1, 0.01, 1.5, 500))
@@ -57,6 +59,7 @@ def ex1(tmp_path_factory):
 
 def test_example1_quick_claims(ex1):
     r = ex1["results"]
+    assert_thesis_rows_resolve("ch5-example1", r)
     assert r["n_real"] >= 32
     _check_claims(r, 12)
     assert r["qilc_final"]["10.0"] > r["qilc_final"]["0.0"]
@@ -71,6 +74,7 @@ def test_example2_quick_claims(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads((tmp_path / "ch5-example2" / "summary.json").read_text())
     r = s["results"]
+    assert_thesis_rows_resolve("ch5-example2", r)
     assert r["n_real"] >= 32
     assert abs(r["noise_floor"] - 7.57) < 0.01
     _check_claims(r, 7)

@@ -24,7 +24,7 @@ from jilmpc.tune import (
 )
 from jilmpc_experiments import run_experiment
 
-from helpers import LinearTestPlant
+from helpers import LinearTestPlant, assert_thesis_rows_resolve
 
 
 def test_transforms_round_trip_and_positive():
@@ -149,6 +149,7 @@ def test_per_batch_remat_same_gradient_less_memory():
 def test_experiment_tune_ch2_case1_quick(tmp_path):
     s = run_experiment("tune-ch2-case1", tmp_path, quick=True, figures=True)
     r, cfg = s["results"], s["config"]
+    assert assert_thesis_rows_resolve("tune-ch2-case1", r) == 3
     W, per = r["weights_history"]["W"], r["train_loss"]["per_step"]
     assert len(W) == len(per) == cfg["steps"] + 1 and W[0] == pytest.approx(cfg["W0"], rel=1e-14)
     # Adam's first step in log W has length lr exactly (bias-corrected m̂/√v̂ = ±1 up to its
