@@ -151,9 +151,10 @@ def floor_flops(ctrl) -> dict:
             "total": 2 * nz * n_in + 2 * nz * nz + 2 * m * nz}
 
 
-def _sweep_rates(fn, sizes, repeats, steps, key=2):
+def _sweep_rates(fn, sizes, repeats, steps, key=2, repeat_up_to=256):
     """[(n, batch sims/s, per CPU-s, compile s, lane-step s)] of jl.sweep(fn) at each n, and
-    the output of the first call; ``steps``: (batches, N) of one realisation."""
+    the output of the first call; ``steps``: (batches, N) of one realisation; one warm call
+    (not the median of ``repeats``) above ``repeat_up_to`` realisations."""
     K, N = steps
     rows, out0 = [], None
     for n in sizes:
@@ -162,7 +163,7 @@ def _sweep_rates(fn, sizes, repeats, steps, key=2):
         out = call()
         first = time.perf_counter() - t0
         out0 = out if out0 is None else out0
-        warm, cpu = _median_time(call, repeats if n <= 64 else 1, cpu=True)
+        warm, cpu = _median_time(call, repeats if n <= repeat_up_to else 1, cpu=True)
         rows.append((n, n * K / warm, n * K / cpu, first - warm, warm / (n * K * N)))
     return rows, out0
 
@@ -355,10 +356,11 @@ def example4_lane_steps(sizes, K, repeats, lines):
     plant = SemiBatchReactor(u_offset=ex4.U_S, y_offset=(ex4.T_S, 0.0))
     ctrl = ex4.design(ex4.thesis_model(), qp_max_iter=300)
     fn = lambda k, p: jl.simulate(plant, ctrl, K, k).error_norm
-    rows, _ = _sweep_rates(fn, sizes, repeats, (K, ctrl.N), key=4)
+    rows, _ = _sweep_rates(fn, sizes, repeats, (K, ctrl.N), key=4, repeat_up_to=1)
     lines.append(f"\n## ch4-example4 (nonlinear reactor, diffrax Tsit5 in the loop; model (4.79), "
                  f"ILO, qp_max_iter 300 as its quick run): N = {ctrl.N}, K = {K}, n_z = {ctrl.n_z}, "
                  f"{ctrl.n_rows} rows")
+    lines.append("one warm call above 1 realisation")
     lines.append("| realisations | batch sims/s | lane-step (µs) | compile (s) |")
     lines.append("|---:|---:|---:|---:|")
     for n, r, _, comp, ls in rows:
