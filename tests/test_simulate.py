@@ -132,7 +132,7 @@ def test_shifted_warm_start_is_exact_on_a_perfect_model():
     ref = np.ones((N, 1))
     ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=ref, p=N, m=N, W=0.01, S=1e-4,
                     u_bounds=(-3.0, 0.9), du_bounds=(-0.3, 0.3), y_bounds=(-1.0, 0.95), E=100.0,
-                    K=kalman(A, B, C))
+                    K=kalman(A, B, C), qp_method="general")
     rec = jl.simulate(plant, ctrl, 3, jax.random.key(0))
     assert np.all(np.asarray(rec.status) == 0)
     du = np.abs(np.asarray(rec.du))

@@ -25,8 +25,12 @@ horizon-clipped matrices of the shrinking horizons (2.25), p_t = min(p0, N−t),
 m_t = min(m0, N−t), kept at the fixed sizes p0, m0 by masking (masked variables get
 an identity Hessian block and no coupling, masked rows get ±inf bounds and no
 weight), the Hessian, the QP preparation ``jax.vmap(qp.prepare)`` and the
-unconstrained gain, stacked along t. Online (``step``): the linear term, the QP (or
-the precomputed gain when there are no constraints), the first move, and the
+unconstrained gain, stacked along t, and for ``qp_method="dual"`` the factors of
+:mod:`jilmpc.qp.dual` (H_t⁻¹, A_t H_t⁻¹, A_t H_t⁻¹ A_tᵀ + E), which every realisation
+shares. Online (``step``): the linear term, the QP (dual active-set solve warm-started
+from the shifted previous multipliers, falling back to ``jl.qp.solve_prepared`` where
+it does not converge; or the precomputed gain when there are no constraints), the
+first move (the safe input of :class:`ILMPC` when the QP is not SOLVED), and the
 batch-difference filter (2.34) (or the iterative learning observer (4.31)–(4.33)).
 
 Observer (``observer=``): :class:`KalmanObserver` (alias ``"kalman"``) runs
@@ -67,11 +71,14 @@ from .. import qp
 from .._misc import as_bounds, as_matrix, as_positive_int, positive_vector, weight
 from ..estimation import ILO, KalmanFilter, incremental_kalman_gain
 from ..lifted import disturbance_matrix, horizon_matrices, parse_points
+from ..qp.dual import prepare_dual, solve_dual
+from ..qp.implicit import implicit_xy
 from ..systems import StateSpace, incremental, incremental_observable
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
 
 __all__ = ["ILMPC", "ILMPCRunner", "ILMPCMemory", "ILMPCBatch", "KalmanObserver",
            "LearningObserver"]
+
 
 
 # --------------------------------------------------------------------------- helpers
@@ -213,9 +220,23 @@ class ILMPC(AbstractController):
         qp_settings: ``jl.qp.QPSettings`` for the constrained QP (default
             ``QPSettings(admm_eps=1e-3, polish_after=30, refine_iter=1)`` with output
             rows; ``polish_after=0`` (polish the shifted warm start first) without).
+        qp_method: ``"dual"`` (default): each step's QP is solved by the dual active-set
+            method of :mod:`jilmpc.qp.dual` over factors of H_t, A_t computed once offline
+            and shared by every realisation, warm-started from the shifted previous
+            multipliers and accepted only at the polish's tight KKT test; a step where it
+            does not converge falls back to ``jl.qp.solve_prepared`` (``qp_settings``).
+            ``"general"``: always ``jl.qp.solve_prepared`` (ADMM or box FISTA + polish).
         Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
     Shapes: n_x here is the incremental state size n̄_x + n_u.
+
+    Safe input: when a step's QP is not SOLVED (PRIMAL_INFEASIBLE, MAX_ITER, NON_CONVEX,
+    …) the applied input is the QP's best iterate u = u_{k−1}(t) + Δu(t) projected, per
+    input, onto the hard bounds in priority order: the interval of the u bounds, narrowed
+    to its intersection with the δu interval [u(t−1) + δu_lo, u(t−1) + δu_hi] when they
+    intersect, then to the intersection with the Δu interval [u_{k−1}(t) + Δu_lo,
+    u_{k−1}(t) + Δu_hi] when that intersects (u bounds win over δu over Δu). The status
+    stays in the record (``Record.status``).
 
     Example:
         >>> ctrl = ILMPC(model, reference=r, p=80, m=10, W=0.1,
@@ -250,6 +271,7 @@ class ILMPC(AbstractController):
     y_lo: jax.Array
     y_hi: jax.Array
     qp_settings: object
+    qp_method: str = eqx.field(static=True)
     N: int = eqx.field(static=True)
     p: int = eqx.field(static=True)
     m: int = eqx.field(static=True)
@@ -264,7 +286,7 @@ class ILMPC(AbstractController):
     def __init__(self, model, reference=None, *, points=None, N=None, p=None, m=None,
                  Q=1.0, R=0.0, S=0.0, P=0.0, W=0.0, E=100.0, u_bounds=None, du_bounds=None,
                  Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", Bd=None,
-                 pd=1, qp_settings=None, Gamma_bar=None):
+                 pd=1, qp_settings=None, qp_method="dual", Gamma_bar=None):
         Ab, Bb, Cb, Bdb, dt = _model_arrays(model)
         nxb, nu, ny = Ab.shape[0], Bb.shape[1], Cb.shape[0]
         if Bd is not None:
@@ -302,6 +324,8 @@ class ILMPC(AbstractController):
         if m > p:
             raise ValueError(f"m={m} exceeds p={p}; the control horizon must satisfy m ≤ p")
         pd = as_positive_int(pd, "pd")
+        if qp_method not in ("dual", "general"):
+            raise ValueError(f"qp_method must be 'dual' or 'general', got {qp_method!r}")
         if pd > p:
             raise ValueError(f"pd={pd} exceeds p={p}")
         # incremental model (2.2)
@@ -362,6 +386,7 @@ class ILMPC(AbstractController):
         self.Du_lo, self.Du_hi = f(bnds["Du"][0]), f(bnds["Du"][1])
         self.y_lo, self.y_hi = f(bnds["y"][0]), f(bnds["y"][1])
         self.qp_settings = qp_settings
+        self.qp_method = qp_method
         self.N, self.p, self.m, self.n_u, self.n_y, self.n_x, self.n_d = N, p, m, nu, ny, nx, nd
         self.pd, self.blocks, self.dt = pd, tuple(blocks), dt
         # design-time check: every per-step Hessian positive definite
@@ -423,8 +448,15 @@ def _prepare(c: ILMPC) -> ILMPCRunner:
             prep = jax.vmap(lambda h: qp.prepare(h, None, settings=settings))(H)
         else:
             prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
+        if c.qp_method == "dual" and not settings.unroll:
+            dual = jax.vmap(lambda h, a: prepare_dual(h, None if c.box else a,
+                                                      None if c.box else soft))(H, Acon)
+        else:
+            dual = None
+    else:
+        dual = None
     estimator = c.observer.build(c.A, c.B, c.C, c.K, c.Bd)
-    return ILMPCRunner(c, mats, gains, Acon, prep, estimator)
+    return ILMPCRunner(c, mats, gains, Acon, prep, estimator, dual)
 
 
 def _masks(N, p0, m0, ny, nu):
@@ -520,6 +552,7 @@ class ILMPCRunner(AbstractRunner):
     Acon: jax.Array
     prep: object
     estimator: KalmanFilter | ILO
+    dual: object = None
 
     def target(self, mem):
         """The fixed reference r(1..N) and mask (all ones, or the points of (4.6))."""
@@ -602,17 +635,60 @@ class ILMPCRunner(AbstractRunner):
             tp = jnp.maximum(t - 1, 0)
             x0 = jnp.where(t == 0, mem.qx[0], self._shift(bs.qx[tp], rows=False))
             y0 = jnp.where(t == 0, mem.qy[0], self._shift(bs.qy[tp], rows=True))
-            sol = qp.solve_prepared(prep, f, lo, hi, x0=x0, y0=y0)
-            du = sol.x[:nu]
-            Ax = sol.x if c.box else self.Acon[t] @ sol.x
+            qx_t, qy_t, status, iters = self._solve(t, prep, f, lo, hi, x0, y0)
+            du = qx_t[:nu]
+            Ax = qx_t if c.box else self.Acon[t] @ qx_t
             dist = jnp.maximum(lo - Ax, 0.0) + jnp.maximum(Ax - hi, 0.0)
             slack = jnp.max(jnp.where(ysl, dist, 0.0)) if c.n_rows else jnp.zeros(())
-            info = StepInfo(slack, jnp.asarray(sol.status, jnp.int32), jnp.asarray(sol.iterations, jnp.int32))
-            qx, qy = bs.qx.at[t].set(sol.x), bs.qy.at[t].set(sol.y)
+            info = StepInfo(slack, status, iters)
+            qx, qy = bs.qx.at[t].set(qx_t), bs.qy.at[t].set(qy_t)
         u = mem.u[t] + du
+        if c.constrained and set(c.blocks) & {"u", "du", "Du"}:
+            u = jnp.where(info.status == qp.SOLVED, u, self._safe_input(mem.u[t], bs.u_last, u))
+            du = u - mem.u[t]
         bs = ILMPCBatch(y=bs.y, u=bs.u.at[t].set(u), d=bs.d, dx=dx, du1=du, du2=bs.du1, u_last=u,
                         qx=qx, qy=qy, xh=xh)
         return bs, u, info
+
+    def _solve(self, t, prep, f, lo, hi, x0, y0):
+        """The step's QP: (x, y, status, iterations). With ``qp_method="dual"`` the dual
+        active-set solve on the shared factors; lanes it does not solve run
+        ``jl.qp.solve_prepared`` inside a ``lax.while_loop`` whose predicate is that need
+        (under vmap no lane pays for it when none needs it). Gradients: the implicit
+        function VJP at the returned (x, y)."""
+        c = self.ctrl
+        if self.dual is None:
+            sol = qp.solve_prepared(prep, f, lo, hi, x0=x0, y0=y0)
+            return sol.x, sol.y, jnp.asarray(sol.status, jnp.int32), jnp.asarray(sol.iterations, jnp.int32)
+        sg = lax.stop_gradient
+        fac = jax.tree.map(lambda a: a[t], self.dual)
+        settings = c.qp_settings
+        k_max = min(c.n_rows, c.n_z)
+        # a cold start adds each active row once and may drop a few: 2 k_max + 8 changes
+        budget = max(1, min(2 * k_max + 8, settings.max_iter))
+        x, y, ok, it = solve_dual(fac, f, lo, hi, y0, k_max=k_max, max_iter=budget)
+        spp, sf, slo, shi = sg(prep), sg(f), sg(lo), sg(hi)
+
+        def fallback(carry):
+            sol = qp.solve_prepared(spp, sf, slo, shi, x0=sg(x0), y0=sg(y0))
+            return (sol.x, sol.y, jnp.asarray(sol.status, jnp.int32),
+                    jnp.asarray(sol.iterations, jnp.int32), jnp.asarray(False))
+
+        carry = (x, y, jnp.asarray(qp.SOLVED, jnp.int32), it, ~ok)
+        x, y, status, it, _ = lax.while_loop(lambda cr: cr[4], fallback, carry)
+        x, y = implicit_xy(prep.H, prep.A, prep.soft, f, lo, hi, sg(x), sg(y))
+        return x, y, status, it
+
+    def _safe_input(self, u_prev_batch, u_last, u):
+        """u projected onto the hard u / δu / Δu intervals in that priority (class docstring)."""
+        c = self.ctrl
+        lo, hi = c.u_lo, c.u_hi
+        for blo, bhi in ((u_last + c.du_lo, u_last + c.du_hi),
+                         (u_prev_batch + c.Du_lo, u_prev_batch + c.Du_hi)):
+            nlo, nhi = jnp.maximum(lo, blo), jnp.minimum(hi, bhi)
+            meet = nlo <= nhi
+            lo, hi = jnp.where(meet, nlo, lo), jnp.where(meet, nhi, hi)
+        return jnp.clip(u, lo, hi)
 
     def _shift(self, v, rows: bool):
         """Shift a QP solution at t−1 to a guess at t: Δu^m (n_z,) drops Δu(t−1) and appends

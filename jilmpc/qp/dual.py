@@ -1,0 +1,297 @@
+"""Dual active-set solve over factors shared by every right-hand side (one H, one A).
+
+minimise ½xᵀHx + fᵀx  s.t.  lo ≤ A x ≤ hi  (soft rows: ½·w·dist(a_iᵀx, [lo_i, hi_i])²),
+for many (f, lo, hi) with the same H ≻ 0, A and soft weights, as in a closed loop where
+every realisation solves the same step's QP. :func:`prepare_dual` factorises once:
+
+    H⁻¹ (from the Cholesky factor L, H = L Lᵀ),   G = A H⁻¹,   M = A H⁻¹ Aᵀ + E,
+
+E = diag(1/w) on soft rows (0 on hard rows: the soft penalty regularises the dual by 1/w).
+On a working set S (row i at bound b_i, the upper one when y_i > 0) the KKT system of
+:mod:`jilmpc.qp.kkt` reduces to the dual system
+
+    (M_SS) y_S = A_S x_u − b_S,   x = x_u − G_Sᵀ y_S,   x_u = −H⁻¹ f,
+
+so :func:`solve_dual` costs, per right-hand side, two products with H⁻¹-sized matrices,
+one with A, and a small elimination on the gathered M_SS (fixed capacity ``k_max``,
+masked). The working set is updated by the primal–dual active-set rule (rows with
+wrong-sign multipliers leave, violated rows enter; Hintermüller, Ito & Kunisch 2002)
+from a warm start (the signs of a previous y), until it repeats. A result is accepted
+only at the tight KKT test of the polish (relative 1e-12 on the unscaled residuals,
+:func:`jilmpc.qp.kkt.kkt_ok`); otherwise ``ok`` is False (budget, capacity or a
+singular M_SS) and the caller falls back to :func:`jilmpc.qp.solve_prepared`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import kkt
+
+__all__ = ["DualFactors", "prepare_dual", "solve_dual"]
+
+_TIGHT = 1e-12   # the polish's acceptance test (kkt.polish)
+_SET_TOL = 1e-14  # relative margin below which a row neither enters nor leaves
+_GAMMA_TOL = 1e-12  # a row whose Schur complement is below this (relative) is dependent
+
+
+class DualFactors(eqx.Module):
+    """The factors of one (H, A, soft) shared by every right-hand side (module docstring).
+
+    Attributes:
+        H, A, soft: (n, n), (m, n), (m,) the problem data (soft: inf on hard rows).
+        Hinv: (n, n) H⁻¹. G: (m, n) A H⁻¹. M: (m, m) A H⁻¹ Aᵀ + diag(e). e: (m,) 1/w
+            on soft rows, 0 on hard rows.
+        box: A = I (row values are x itself; no product with A).
+    """
+
+    H: jax.Array
+    A: jax.Array
+    soft: jax.Array
+    Hinv: jax.Array
+    G: jax.Array
+    M: jax.Array
+    e: jax.Array
+    box: bool = eqx.field(static=True)
+
+
+def prepare_dual(H, A=None, soft=None) -> DualFactors:
+    """Factorise (H, A, soft) for :func:`solve_dual`; pure JAX (vmap it over time steps).
+
+    Args:
+        H: (n, n) symmetric positive definite (a singular or indefinite H gives non-finite
+            factors, and every :func:`solve_dual` then reports ``ok = False``).
+        A: (m, n) constraint matrix, or None for box constraints on x (A = I).
+        soft: None or (m,) weights (inf: hard row), as in :func:`jilmpc.qp.prepare`.
+
+    Returns:
+        :class:`DualFactors`.
+
+    Example:
+        >>> from jilmpc.qp.dual import prepare_dual
+        >>> fac = prepare_dual(jnp.eye(2), jnp.ones((1, 2)))
+        >>> print(np.round(np.asarray(fac.M), 6))
+        [[2.]]
+    """
+    H = jnp.asarray(H, dtype=jnp.result_type(float))
+    n = H.shape[0]
+    box = A is None
+    A = jnp.eye(n, dtype=H.dtype) if box else jnp.asarray(A, H.dtype)
+    m = A.shape[0]
+    soft = jnp.full((m,), jnp.inf, H.dtype) if soft is None else jnp.asarray(soft, H.dtype)
+    fin = jnp.isfinite(soft)
+    e = jnp.where(fin, 1.0 / jnp.where(fin, soft, 1.0), 0.0)
+    sg = lax.stop_gradient
+    Hs, As = sg(H), sg(A)
+    L = jnp.linalg.cholesky(Hs)
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=H.dtype), lower=True)
+    Hinv = Linv.T @ Linv
+    B = As @ Linv.T                      # A L⁻ᵀ
+    M = B @ B.T
+    M = 0.5 * (M + M.T) + jnp.diag(sg(e))
+    G = B @ Linv                         # A H⁻¹
+    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, M=M, e=sg(e), box=box)
+
+
+def _add(M, Ninv, rows_k, p, tol):
+    """Bordered update of Ninv = (M_SS)⁻¹ (slot coordinates, identity on empty slots)
+    for row p entering the first free slot. Returns (Ninv, rows_k, ok, full, w): ok False
+    when there is no free slot (full) or p is (numerically) dependent on the set; w =
+    Ninv M_Sp are p's coefficients on the set."""
+    k = rows_k.shape[0]
+    valid = rows_k >= 0
+    s = jnp.argmin(valid)
+    u = jnp.where(valid, M[jnp.maximum(rows_k, 0), p], 0.0)
+    w = Ninv @ u
+    mpp = M[p, p]
+    gam = mpp - u @ w
+    ok = (gam > tol * jnp.abs(mpp)) & ~jnp.all(valid) & jnp.isfinite(gam)
+    g = jnp.where(ok, gam, 1.0)
+    es = jnp.arange(k) == s
+    Nn = Ninv + jnp.outer(w, w) / g
+    Nn = jnp.where(es[:, None], (-w / g)[None, :], Nn)
+    Nn = jnp.where(es[None, :], (-w / g)[:, None], Nn)
+    Nn = jnp.where(es[:, None] & es[None, :], 1.0 / g, Nn)
+    return jnp.where(ok, Nn, Ninv), jnp.where(ok & es, p, rows_k), ok, jnp.all(valid), w
+
+
+def _drop(Ninv, rows_k, slot):
+    """Ninv with the slot's row removed (Schur complement), the slot emptied."""
+    k = rows_k.shape[0]
+    es = jnp.arange(k) == slot
+    col = Ninv[:, slot]
+    piv = jnp.where(col[slot] != 0, col[slot], 1.0)
+    Nn = Ninv - jnp.outer(col, col) / piv
+    eye = jnp.eye(k, dtype=Ninv.dtype)
+    Nn = jnp.where(es[:, None] | es[None, :], eye, Nn)
+    return Nn, jnp.where(es, -1, rows_k)
+
+
+def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: int):
+    """Dual active-set solve of one right-hand side (module docstring); jit/vmap-able.
+
+    The working set S starts from the warm start and its inverse (M_SS)⁻¹ is built by
+    bordered updates; then each iteration (Goldfarb–Idnani) either drops a wrong-sign row
+    (only while the warm set is not dual feasible), adds the most violated row p, or
+    moves along the segment to the solution on S ∪ {p}, dropping the first row whose
+    multiplier reaches zero; a row p dependent on hard rows of S first takes a pure dual
+    step (x fixed) that frees one of them. Each change is a rank-one update of (M_SS)⁻¹.
+
+    Args:
+        fac: from :func:`prepare_dual`.
+        f: (n,) linear term; lo, hi: (m,) bounds (±inf allowed, both infinite: inactive).
+        y0: (m,) warm start; the signs of its entries give the first working set (rows
+            with a finite bound on that side only). None: start from the empty set.
+        k_max: capacity of the working set (static); a larger set gives ``ok = False``.
+        max_iter: most iterations after the warm set is built (static).
+
+    Returns:
+        (x (n,), y (m,), ok, iterations): y > 0 at an upper bound (H x + f + Aᵀy = 0);
+        ``ok`` is the tight KKT test (relative 1e-12). Not differentiable: wrap the
+        result with :func:`jilmpc.qp.implicit.implicit_xy`.
+
+    Example:
+        >>> from jilmpc.qp.dual import prepare_dual, solve_dual
+        >>> fac = prepare_dual(jnp.eye(2), jnp.ones((1, 2)))
+        >>> x, y, ok, it = solve_dual(fac, jnp.array([-1.0, -1.0]), jnp.array([-jnp.inf]),
+        ...                           jnp.array([1.0]), k_max=1, max_iter=5)
+        >>> print(np.round(np.asarray(x), 6), np.round(np.asarray(y), 6), bool(ok), int(it))
+        [0.5 0.5] [0.5] True 3
+    """
+    sg = lax.stop_gradient
+    Hinv, G, M, e, A = sg(fac.Hinv), sg(fac.G), sg(fac.M), fac.e, sg(fac.A)
+    dt = Hinv.dtype
+    f, lo, hi = sg(jnp.asarray(f, dt)), sg(jnp.asarray(lo, dt)), sg(jnp.asarray(hi, dt))
+    m = A.shape[0]
+    k = max(1, min(int(k_max), m))
+    hard = e == 0
+    eq = hard & (lo == hi) & jnp.isfinite(lo)
+    fin_hi, fin_lo = jnp.isfinite(hi), jnp.isfinite(lo)
+    bhi, blo = jnp.where(fin_hi, hi, 0.0), jnp.where(fin_lo, lo, 0.0)
+
+    def rows(x):
+        return x if fac.box else A @ x
+
+    xu = -(Hinv @ f)
+    v = rows(xu)
+    y0 = jnp.zeros((m,), dt) if y0 is None else sg(jnp.asarray(y0, dt))
+    wup = ((y0 > 0) & fin_hi) | eq
+    wact = wup | ((y0 < 0) & fin_lo)
+    n_warm = jnp.minimum(jnp.sum(wact, dtype=jnp.int32), k)
+    pos = jnp.cumsum(wact, dtype=jnp.int32) - 1
+    warm = jnp.zeros((k,), jnp.int32).at[jnp.where(wact, pos, k)].set(
+        jnp.arange(m, dtype=jnp.int32), mode="drop")
+    rows0 = jnp.full((k,), -1, jnp.int32)
+    N0 = jnp.eye(k, dtype=dt)
+
+    def build(c):
+        i, Ninv, rows_k = c
+        Nn, rn, _, _, _ = _add(M, Ninv, rows_k, warm[i], _GAMMA_TOL)   # a dependent row is skipped
+        return i + 1, Nn, rn
+
+    _, N0, rows0 = lax.while_loop(lambda c: c[0] < n_warm, build,
+                                  (jnp.asarray(0, jnp.int32), N0, rows0))
+    up0 = wup   # side of each row while in the set
+
+    def solve_set(Ninv, rows_k, up):
+        valid = rows_k >= 0
+        ri = jnp.maximum(rows_k, 0)
+        b = jnp.where(up[ri], bhi[ri], blo[ri])
+        yk = Ninv @ jnp.where(valid, v[ri] - b, 0.0)
+        yk = jnp.where(valid, yk, 0.0)
+        xk = xu - G[ri].T @ yk
+        return yk, xk, rows(xk)
+
+    def body(c):
+        Ninv, rows_k, up, yc, x, r, p, done, bad, it = c
+        valid = rows_k >= 0
+        ri = jnp.maximum(rows_k, 0)
+        sup, seq = up[ri], eq[ri]
+        yt, xt, rt = solve_set(Ninv, rows_k, up)
+        ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(yt), initial=0.0))
+        tr = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(rt), initial=0.0))
+        has_p = p >= 0
+        # no pending row: S's own solution; drop its worst wrong-sign row, else add the
+        # most violated row (or stop: optimal)
+        wrong = valid & ~seq & ((sup & (yt < -ty)) | (~sup & (yt > ty)))
+        any_wrong = jnp.any(wrong)
+        jw = jnp.argmax(jnp.where(wrong, jnp.abs(yt), -1.0))
+        ins = jnp.zeros((m,), bool).at[ri].max(valid)
+        viol = jnp.where(ins, 0.0, jnp.maximum(rt - hi, lo - rt))
+        q = jnp.argmax(viol).astype(jnp.int32)
+        optimal = ~has_p & ~any_wrong & (viol[q] <= tr)
+        adding = ~has_p & ~any_wrong & ~optimal
+        # pending row p: step towards the solution on S ∪ {p}; the first multiplier of S
+        # that reaches zero blocks (its row leaves)
+        blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
+        ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
+        jb = jnp.argmin(ratio)
+        step = jnp.clip(ratio[jb], 0.0, 1.0)
+        partial = has_p & (step < 1.0)
+        # the one change of this iteration
+        drop_slot = jnp.where(has_p, jb, jw)
+        dropping = partial | (~has_p & any_wrong)
+        Nd, rd = _drop(Ninv, rows_k, drop_slot)
+        Na, ra, ok_add, full, w = _add(M, Ninv, rows_k, q, _GAMMA_TOL)
+        # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
+        # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
+        dependent = adding & ~ok_add & ~full
+        sig = jnp.where(rt[q] > hi[q], 1.0, -1.0)
+        sw = sig * w
+        tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
+        jd = jnp.argmin(tdep)
+        tstar = tdep[jd]
+        N2, r2 = _drop(Ninv, rows_k, jd)
+        N2, r2, ok2, _, _ = _add(M, N2, r2, q, _GAMMA_TOL)
+        ydep = jnp.where(jnp.arange(k) == jd, 0.0, yt - tstar * sw)
+        ydep = jnp.where(r2 == q, sig * tstar, ydep)
+        dep_fail = dependent & (~jnp.isfinite(tstar) | ~ok2)
+        Ninv = jnp.where(dropping, Nd, jnp.where(adding, jnp.where(dependent, N2, Na), Ninv))
+        rows_n = jnp.where(dropping, rd, jnp.where(adding, jnp.where(dependent, r2, ra), rows_k))
+        up = jnp.where(adding, up.at[q].set(rt[q] > hi[q]), up)
+        # the iterate: S's solution (no pending row, or a full step), or the partial step
+        yp = yc + step * (yt - yc)
+        yp = jnp.where(jnp.arange(k) == jb, 0.0, yp)
+        new_y = jnp.where(partial, yp, yt)
+        new_x = jnp.where(partial, x + step * (xt - x), xt)
+        new_r = jnp.where(partial, r + step * (rt - r), rt)
+        # a new row keeps its slot's multiplier at 0 until the next step moves it
+        new_y = jnp.where(adding, jnp.where(rows_n == q, 0.0, new_y), new_y)
+        new_y = jnp.where(dependent, ydep, new_y)
+        new_p = jnp.where(adding, q, jnp.where(has_p & ~partial, -1, p))
+        return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, optimal,
+                bad | (adding & full) | dep_fail, it + 1)
+
+    def cond(c):
+        return ~c[7] & ~c[8] & (c[9] < max_iter)
+
+    # the warm set's own solution: when it is optimal (the common case in a closed loop)
+    # no lane enters the loop
+    y1, x1, r1 = solve_set(N0, rows0, up0)
+    ri0 = jnp.maximum(rows0, 0)
+    ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(y1), initial=0.0))
+    tr = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(r1), initial=0.0))
+    sup = up0[ri0]
+    wrong1 = (rows0 >= 0) & ~eq[ri0] & ((sup & (y1 < -ty)) | (~sup & (y1 > ty)))
+    ins1 = jnp.zeros((m,), bool).at[ri0].max(rows0 >= 0)
+    viol1 = jnp.where(ins1, 0.0, jnp.maximum(r1 - hi, lo - r1))
+    done1 = ~jnp.any(wrong1) & (jnp.max(viol1, initial=0.0) <= tr)
+    c0 = (N0, rows0, up0, y1, x1, r1, jnp.asarray(-1, jnp.int32),
+          done1, jnp.asarray(False), done1.astype(jnp.int32))
+    Ninv, rows_k, up, yc, x, r, p, done, bad, it = lax.while_loop(cond, body, c0)
+    valid = rows_k >= 0
+    # one refinement step on the final set's system (the updates' rounding)
+    ri = jnp.maximum(rows_k, 0)
+    Mss = jnp.where(valid[:, None] & valid[None, :], M[ri[:, None], ri[None, :]], 0.0)
+    rhs = jnp.where(valid, v[ri] - jnp.where(up[ri], bhi[ri], blo[ri]), 0.0)
+    yc = jnp.where(valid, yc + Ninv @ (rhs - Mss @ yc), 0.0)
+    x = xu - G[ri].T @ yc
+    y = jnp.zeros((m,), dt).at[jnp.maximum(rows_k, 0)].add(jnp.where(valid, yc, 0.0))
+    # multipliers within the set margin of the wrong sign are zero (weakly active rows)
+    y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
+    res = kkt.residuals(sg(fac.H), f, A, lo, hi, sg(fac.soft), x, y)
+    ok = done & ~bad & kkt.kkt_ok(res, _TIGHT, _TIGHT)
+    return x, y, ok, it

@@ -1,0 +1,150 @@
+"""jilmpc.qp.dual: the dual active-set solve over shared factors, against Clarabel.
+
+Clarabel solves the same problems with the soft rows as explicit slacks (cost ½w s²,
+lo − s ≤ a x ≤ hi + s) to 1e-11; the strictly convex problems have one solution, so x
+must agree to 1e-8 (Clarabel's interior-point accuracy, far above the dual solve's
+rounding).
+"""
+
+import clarabel
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from jilmpc.qp.dual import prepare_dual, solve_dual
+
+
+def clarabel_qp(H, f, A, lo, hi, soft):
+    """min ½xᵀHx + fᵀx (+ ½Σ w s²) s.t. lo ≤ A x ≤ hi (soft rows: ± s), equalities exact."""
+    n, m = H.shape[0], A.shape[0]
+    sidx = [i for i in range(m) if np.isfinite(soft[i])]
+    ns = len(sidx)
+    P = np.zeros((n + ns, n + ns))
+    P[:n, :n] = H
+    for j, i in enumerate(sidx):
+        P[n + j, n + j] = soft[i]
+    q = np.concatenate([f, np.zeros(ns)])
+    eq_rows, eq_b, in_rows, in_b = [], [], [], []
+    for i in range(m):
+        row = np.zeros(n + ns)
+        row[:n] = A[i]
+        if i in sidx:
+            row[n + sidx.index(i)] = -1.0
+        if lo[i] == hi[i] and i not in sidx:
+            eq_rows.append(row)
+            eq_b.append(hi[i])
+            continue
+        if np.isfinite(hi[i]):
+            in_rows.append(row)
+            in_b.append(hi[i])
+        if np.isfinite(lo[i]):
+            r2 = -row.copy()
+            if i in sidx:
+                r2[n + sidx.index(i)] = -1.0
+            in_rows.append(r2)
+            in_b.append(-lo[i])
+    Ac = np.array(eq_rows + in_rows).reshape(-1, n + ns)
+    b = np.array(eq_b + in_b)
+    cones = ([clarabel.ZeroConeT(len(eq_rows))] if eq_rows else []) + [
+        clarabel.NonnegativeConeT(len(in_rows))]
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = 1e-11
+    sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(Ac), b, cones, s).solve()
+    assert str(sol.status) == "Solved"
+    return np.asarray(sol.x)[:n]
+
+
+def random_problem(rng, n=6, m=14):
+    B = rng.standard_normal((n, n))
+    H = B @ B.T + 0.1 * np.eye(n)
+    A = rng.standard_normal((m, n))
+    f = 3.0 * rng.standard_normal(n)
+    lo = -rng.uniform(0.1, 1.0, m)
+    hi = rng.uniform(0.1, 1.0, m)
+    lo[0] = hi[0] = 0.2            # an equality row
+    lo[1] = -np.inf                # one-sided
+    lo[2], hi[2] = -np.inf, np.inf  # inactive
+    soft = np.where(rng.uniform(size=m) < 0.3, 10.0, np.inf)
+    soft[0] = np.inf
+    return H, f, A, lo, hi, soft
+
+
+_solve = jax.jit(solve_dual, static_argnames=("k_max", "max_iter"))
+
+
+def test_random_qps_cold_start_match_clarabel():
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        H, f, A, lo, hi, soft = random_problem(rng)
+        x, y, ok, it = _solve(prepare_dual(H, A, soft), f, lo, hi, k_max=14, max_iter=40)
+        assert bool(ok)
+        xr = clarabel_qp(H, f, A, lo, hi, soft)
+        np.testing.assert_allclose(np.asarray(x), xr, rtol=0, atol=1e-8 * max(1.0, np.abs(xr).max()))
+        # stationarity with the returned multipliers, and their signs at the bounds
+        x, y = np.asarray(x), np.asarray(y)
+        assert np.max(np.abs(H @ x + f + A.T @ y)) < 1e-10 * max(1.0, np.abs(f).max())
+        hard = ~np.isfinite(soft)
+        assert np.all(np.abs(A @ x - hi)[hard & (y > 0)] < 1e-10)
+        assert np.all(np.abs(A @ x - lo)[hard & (y < 0)] < 1e-10)
+
+
+def test_warm_start_from_the_answer_needs_one_iteration():
+    rng = np.random.default_rng(1)
+    H, f, A, lo, hi, soft = random_problem(rng)
+    fac = prepare_dual(H, A, soft)
+    x, y, ok, _ = _solve(fac, f, lo, hi, k_max=14, max_iter=40)
+    assert bool(ok) and np.sum(np.asarray(y) != 0) >= 2
+    x2, y2, ok2, it2 = _solve(fac, f, lo, hi, y, k_max=14, max_iter=40)
+    assert bool(ok2) and int(it2) == 1
+    np.testing.assert_allclose(np.asarray(x2), np.asarray(x), atol=1e-12)
+
+
+def test_box_problem_matches_clarabel():
+    rng = np.random.default_rng(2)
+    n = 8
+    B = rng.standard_normal((n, n))
+    H = B @ B.T + 0.5 * np.eye(n)
+    f = 4.0 * rng.standard_normal(n)
+    lo, hi = -np.ones(n), 0.5 * np.ones(n)
+    x, y, ok, _ = _solve(prepare_dual(H), f, lo, hi, k_max=n, max_iter=3 * n)
+    assert bool(ok)
+    xr = clarabel_qp(H, f, np.eye(n), lo, hi, np.full(n, np.inf))
+    np.testing.assert_allclose(np.asarray(x), xr, atol=1e-8)
+
+
+def test_vmap_over_right_hand_sides_equals_single_solves():
+    rng = np.random.default_rng(3)
+    H, f, A, lo, hi, soft = random_problem(rng)
+    fac = prepare_dual(H, A, soft)
+    fs = 3.0 * rng.standard_normal((5, H.shape[0]))
+    xs, _, oks, _ = jax.vmap(lambda g: solve_dual(fac, g, lo, hi, k_max=14, max_iter=40))(fs)
+    assert bool(jnp.all(oks))
+    for g, xv in zip(fs, np.asarray(xs), strict=True):
+        x1, _, _, _ = _solve(fac, g, lo, hi, k_max=14, max_iter=40)
+        np.testing.assert_allclose(xv, np.asarray(x1), atol=1e-13)
+
+
+@pytest.mark.parametrize("case", ["capacity", "indefinite", "infeasible", "budget"])
+def test_failures_are_reported_not_ok(case):
+    rng = np.random.default_rng(4)
+    H, f, A, lo, hi, soft = random_problem(rng)
+    k_max, max_iter = 14, 40
+    if case == "capacity":       # the solution has more active rows than the capacity
+        x, y, ok, _ = _solve(prepare_dual(H, A, soft), f, lo, hi, k_max=14, max_iter=40)
+        assert bool(ok)
+        k_max = int(np.sum(np.asarray(y) != 0)) - 1
+    elif case == "indefinite":
+        H = H - 2.0 * np.max(np.linalg.eigvalsh(H)) * np.eye(H.shape[0])
+    elif case == "infeasible":   # a x ≥ 1 and a x ≤ −1 on the same hard row direction
+        A = np.vstack([A, A[3:4], A[3:4]])
+        lo = np.concatenate([lo, [1.0, -np.inf]])
+        hi = np.concatenate([hi, [np.inf, -1.0]])
+        soft = np.concatenate([soft, [np.inf, np.inf]])
+        k_max = 16
+    else:
+        max_iter = 1
+    _, _, ok, _ = _solve(prepare_dual(H, A, soft), f, lo, hi, k_max=k_max, max_iter=max_iter)
+    assert not bool(ok)
