@@ -8,8 +8,13 @@
 2. ILMPC-shaped problems (n = 16, 40, 80; 4n rows: input bounds, input-rate bounds and
    2n output rows): single solves and vmapped over 64 / 1024 right-hand sides with a
    shared preparation; median time per solve, problems/s, error vs quadprog.
+3. ``--robust``: degenerate families (random LPs with a known optimal vertex, H = BBᵀ of
+   rank n/4, duplicated and sign-flipped rows, rows scaled 1e-6…1e6, infeasible and
+   unbounded LPs): the share that ends SOLVED with the objective within 1e-8 (relative)
+   of Clarabel's, or with Clarabel's infeasibility verdict. tests/test_qp_robust.py
+   runs the same families, fewer of each.
 
-Usage:  .venv/bin/python benchmarks/qp.py [--quick]
+Usage:  .venv/bin/python benchmarks/qp.py [--quick] [--robust [COUNT]]
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import clarabel  # noqa: E402
 import daqp  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -290,12 +296,183 @@ def bench_ilmpc(quick):
             row("qpax", f"vmap {K}", t / K, err(X, K))
 
 
+# ------------------------------------------------------------------ degenerate families
+
+REL_OBJ = 1e-8      # objective agreement with Clarabel (relative, floor 1)
+
+
+def ref_clarabel(H, f, A, lo, hi):
+    """Clarabel (interior point, tolerances 1e-10) on lo ≤ A x ≤ hi.
+
+    Returns (status, objective): status a jilmpc.qp code (SOLVED, PRIMAL_INFEASIBLE,
+    DUAL_INFEASIBLE, Clarabel's "Almost…" verdicts counted as the same; MAX_ITER for
+    anything else Clarabel reports).
+    """
+    eq = np.isfinite(lo) & (lo == hi)
+    up = np.isfinite(hi) & ~eq
+    low = np.isfinite(lo) & ~eq
+    M = np.concatenate([A[eq], A[up], -A[low]], axis=0)
+    b = np.concatenate([hi[eq], hi[up], -lo[low]])
+    cones = [clarabel.ZeroConeT(int(eq.sum()))] if eq.any() else []
+    if up.any() or low.any():
+        cones.append(clarabel.NonnegativeConeT(int(up.sum() + low.sum())))
+    st = clarabel.DefaultSettings()
+    st.verbose = False
+    st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = 1e-10
+    st.max_iter = 500
+    sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(H)), f, sp.csc_matrix(M), b, cones,
+                                 st).solve()
+    code = {"Solved": qp.SOLVED, "PrimalInfeasible": qp.PRIMAL_INFEASIBLE,
+            "DualInfeasible": qp.DUAL_INFEASIBLE}.get(str(sol.status).removeprefix("Almost"),
+                                                      qp.MAX_ITER)
+    return code, float(sol.obj_val)
+
+
+def _vertex_lp(rng, n, m):
+    """LP (H = 0) with a known, nondegenerate optimal vertex: n rows active with y* ≠ 0.
+
+    x* random, n random rows tight at x* (upper or lower bound), the others with slack
+    0.5–2 on both sides, f = −A_Sᵀy* (signs matching the bounds), so x* is the unique
+    optimum (the rows are in general position).
+    """
+    A = rng.standard_normal((m, n))
+    Ax = A @ rng.standard_normal(n)
+    act = rng.choice(m, n, replace=False)
+    sign = rng.choice([-1.0, 1.0], n)
+    ys = np.zeros(m)
+    ys[act] = sign * rng.uniform(0.5, 2.0, n)
+    hi = Ax + rng.uniform(0.5, 2.0, m)
+    lo = Ax - rng.uniform(0.5, 2.0, m)
+    hi[act[sign > 0]] = Ax[act[sign > 0]]
+    lo[act[sign < 0]] = Ax[act[sign < 0]]
+    return np.zeros((n, n)), -A.T @ ys, A, lo, hi
+
+
+def fam_lp(rng):
+    """Random LP, n = 8, m = 20, known optimal vertex."""
+    return _vertex_lp(rng, 8, 20)
+
+
+def fam_low_rank(rng):
+    """H = BBᵀ of rank 4 (n = 16), box rows [−1, 1]-or-wider plus 24 random rows
+    (30 % one-sided) around a feasible point; f random: the optimum is on the bounds."""
+    n, m = 16, 24
+    B = rng.standard_normal((n, n // 4))
+    A = np.concatenate([np.eye(n), rng.standard_normal((m, n))])
+    Ax = A @ rng.uniform(-0.5, 0.5, n)
+    lo = Ax - rng.uniform(0.1, 2.0, n + m)
+    hi = Ax + rng.uniform(0.1, 2.0, n + m)
+    lo[n:][rng.uniform(size=m) < 0.3] = -np.inf
+    lo[:n], hi[:n] = np.minimum(lo[:n], -1.0), np.maximum(hi[:n], 1.0)
+    return B @ B.T, 3.0 * rng.standard_normal(n), A, lo, hi
+
+
+def fam_duplicated(rng):
+    """The vertex LP (n = 8, 16 rows; H = 0 or rank 4) with 8 rows repeated: exact copies,
+    sign-flipped copies (bounds swapped) and copies scaled by 2 or 1e-3, shuffled; the
+    active rows' multipliers are not unique."""
+    H, f, A, lo, hi = _vertex_lp(rng, 8, 16)
+    if rng.uniform() < 0.5:
+        B = rng.standard_normal((8, 4))
+        H = B @ B.T
+    idx = rng.choice(16, 8)
+    s = rng.choice([-1.0, 1.0, 2.0, 1e-3], 8)
+    lod = np.where(s > 0, lo[idx], hi[idx]) * s
+    hid = np.where(s > 0, hi[idx], lo[idx]) * s
+    p = rng.permutation(24)
+    return (H, f, np.concatenate([A, A[idx] * s[:, None]])[p], np.concatenate([lo, lod])[p],
+            np.concatenate([hi, hid])[p])
+
+
+def fam_scaled(rng):
+    """The LP or low-rank family with every row (and its bounds) scaled by 10^U(−6, 6)."""
+    H, f, A, lo, hi = (fam_lp if rng.uniform() < 0.5 else fam_low_rank)(rng)
+    s = 10.0 ** rng.uniform(-6.0, 6.0, A.shape[0])
+    return H, f, A * s[:, None], lo * s, hi * s
+
+
+def fam_infeasible(rng):
+    """The vertex LP (n = 8, m = 20) made primal infeasible (a row repeated with an interval
+    disjoint from its own) or, half of the time, unbounded but feasible: the vertex LP in
+    7 variables plus an 8th that no row holds, with f descending along it, all under a
+    random rotation."""
+    if rng.uniform() < 0.5:
+        H, f, A, lo, hi = _vertex_lp(rng, 8, 20)
+        i, j = rng.choice(20, 2, replace=False)
+        A, lo, hi = A.copy(), lo.copy(), hi.copy()
+        A[j], lo[j], hi[j] = A[i], hi[i] + 0.1, hi[i] + 1.0
+        return H, f, A, lo, hi
+    H, f, A, lo, hi = _vertex_lp(rng, 7, 20)
+    A = np.concatenate([np.zeros((20, 1)), A], axis=1)
+    f = np.concatenate([[rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 2.0)], f])
+    Q, _ = np.linalg.qr(rng.standard_normal((8, 8)))
+    return np.zeros((8, 8)), Q.T @ f, A @ Q, lo, hi
+
+
+ROBUST_FAMILIES = {"lp_vertex": fam_lp, "low_rank_H": fam_low_rank,
+                   "duplicated_rows": fam_duplicated, "scaled_rows": fam_scaled,
+                   "infeasible_or_unbounded": fam_infeasible}
+
+
+def robust_verdict(H, f, A, lo, hi, sol):
+    """(ok, ref_status, rel_obj_error) of a jilmpc.qp solution against Clarabel.
+
+    ok: Clarabel solved it and jilmpc says SOLVED with the objective within REL_OBJ, or
+    both report the same infeasibility. A MAX_ITER, a wrong verdict or an objective off
+    by more than REL_OBJ is a failure.
+    """
+    ref, obj = ref_clarabel(H, f, A, lo, hi)
+    st = int(sol.status)
+    if ref != qp.SOLVED:
+        return st == ref, ref, np.nan
+    x = np.asarray(sol.x)
+    err = abs(0.5 * x @ H @ x + f @ x - obj) / max(1.0, abs(obj))
+    return st == qp.SOLVED and err <= REL_OBJ, ref, err
+
+
+def robust_run(name, count, seed=0):
+    """Solve ``count`` problems of family ``name``; returns the list of verdicts."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        H, f, A, lo, hi = ROBUST_FAMILIES[name](rng)
+        sol = qp.solve(H, f, A, lo, hi)
+        out.append(robust_verdict(H, f, A, lo, hi, sol) + (int(sol.status), int(sol.iterations)))
+    return out
+
+
+def bench_robust(count):
+    print(f"\n## 3. Degenerate families ({count} problems each, seed 0): jilmpc.qp.solve at "
+          f"its defaults vs Clarabel (objective within {REL_OBJ:g} relative, or the same "
+          "infeasibility verdict)\n")
+    print("| family | problems | success % | jilmpc SOLVED / PRIMAL_INF / DUAL_INF / "
+          "MAX_ITER | Clarabel solved / infeasible | worst rel. objective error | "
+          "median iterations |")
+    print("|---|---|---|---|---|---|---|")
+    for name in ROBUST_FAMILIES:
+        v = robust_run(name, count)
+        ok = sum(r[0] for r in v)
+        sts = [r[3] for r in v]
+        nref = sum(r[1] == qp.SOLVED for r in v)
+        errs = [r[2] for r in v if np.isfinite(r[2])]
+        cnt = " / ".join(str(sts.count(c)) for c in (qp.SOLVED, qp.PRIMAL_INFEASIBLE,
+                                                     qp.DUAL_INFEASIBLE, qp.MAX_ITER))
+        print(f"| {name} | {count} | {100.0 * ok / count:.1f} | {cnt} | {nref} / "
+              f"{count - nref} | {max(errs, default=0.0):.1e} | "
+              f"{int(np.median([r[4] for r in v]))} |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer problems and sizes")
+    ap.add_argument("--robust", nargs="?", type=int, const=100, default=None, metavar="COUNT",
+                    help="only the degenerate families, COUNT problems each (default 100)")
     args = ap.parse_args()
     print(f"# jilmpc.qp benchmarks  ({platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPU cores, jax {jax.__version__}, {jax.devices()[0].platform})")
+    if args.robust is not None:
+        bench_robust(args.robust)
+        return
     bench_qpbenchmark(args.quick)
     bench_ilmpc(args.quick)
 

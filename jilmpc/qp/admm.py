@@ -45,9 +45,14 @@ def ruiz(H, A, iters):
 def _ruiz(H, A, iters):
     """OSQP's modified Ruiz equilibration of [[H, Aᵀ], [A, 0]] plus cost scaling.
 
-    Returns (D, E, c, P̄ = c·DHD, Ā = EAD). Depends on H and A only.
+    Returns (D, E, c, P̄ = c·DHD, Ā = EAD). Depends on H and A only. Rows whose largest
+    entry is below the passes' lower limit (1e-4, which the passes treat as zero) but not
+    zero are first divided by it: otherwise a row scaled by 1e-6 stays at 1e-6.
     """
-    n, m = H.shape[0], A.shape[0]
+    n = H.shape[0]
+    rmax = jnp.max(jnp.abs(A), axis=1, initial=0.0)
+    e0 = jnp.where((rmax > 0) & (rmax < _MIN_SCALE), 1.0 / jnp.where(rmax > 0, rmax, 1.0), 1.0)
+    A = A * e0[:, None]
 
     def body(_, st):
         D, E, c, P, As = st
@@ -60,7 +65,7 @@ def _ruiz(H, A, iters):
         gamma = 1.0 / _limit(jnp.mean(jnp.max(jnp.abs(P), axis=0)))
         return D * d, E * e, c * gamma, P * gamma, As
 
-    st = (jnp.ones(n, H.dtype), jnp.ones(m, H.dtype), jnp.asarray(1.0, H.dtype), H, A)
+    st = (jnp.ones(n, H.dtype), e0, jnp.asarray(1.0, H.dtype), H, A)
     D, E, c, P, As = lax.fori_loop(0, iters, body, st)
     return D, E, c, P, As
 
@@ -182,6 +187,10 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         xo, yo = unscale(xs, ys)
         return kkt.residuals(pp.H, f, pp.A, lo, hi, pp.soft, xo, yo)
 
+    def solved(res, xs):   # the ∞-norm KKT test and the row-wise primal test
+        return (kkt.kkt_ok(res, s.eps_abs, s.eps_rel)
+                & kkt.rows_ok(pp.A, lo, hi, pp.soft, D * xs, s.eps_abs, s.eps_rel))
+
     def merit(res):
         prim, dual, comp, _, _ = res
         m_ = jnp.maximum(jnp.maximum(prim, dual), comp)
@@ -235,7 +244,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         if s.polish:
             x, y = do_polish(x, y)
         res = full_res(x, y)
-        status = jnp.where(kkt.kkt_ok(res, s.eps_abs, s.eps_rel), SOLVED, MAX_ITER)
+        status = jnp.where(solved(res, x), SOLVED, MAX_ITER)
         xo, yo = unscale(x, y)
         return dict(x=xo, y=yo, status=status.astype(jnp.int32),
                     iterations=jnp.asarray(n_blocks * ce, jnp.int32), res=res)
@@ -252,7 +261,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         st = lax.while_loop(inner_cond, inner_body, dict(st, tol=tol, stop=stop))
         infeasible = st["infeas"] >= 0
         res_a = full_res(st["x"], st["y"])
-        ok_a = kkt.kkt_ok(res_a, s.eps_abs, s.eps_rel)
+        ok_a = solved(res_a, st["x"])
         best_x, best_y, best_m = st["bx"], st["by"], st["bm"]
         m_a = merit(res_a)
         take = m_a < best_m
@@ -272,7 +281,7 @@ def admm_solve(pp, f, lo, hi, x0, y0):
                 ys_ = jnp.where(k == 1, yi, st["y"])
                 xp, yp = do_polish(xs_, ys_)
                 res_p = full_res(xp, yp)
-                return k + 1, xp, yp, res_p, kkt.kkt_ok(res_p, s.eps_abs, s.eps_rel), xs_, ys_
+                return k + 1, xp, yp, res_p, solved(res_p, xp), xs_, ys_
 
             def stage_cond(c):
                 return (c[0] == 0) | ((c[0] == 1) & ~c[4] & use_ipm)

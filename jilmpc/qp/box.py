@@ -14,7 +14,7 @@ from jax import lax
 
 from . import kkt
 from .ipm import ipm
-from .types import MAX_ITER, SOLVED
+from .types import DUAL_INFEASIBLE, MAX_ITER, SOLVED
 
 
 def prepare_box(H, soft, settings):
@@ -26,7 +26,9 @@ def prepare_box(H, soft, settings):
     ws = soft * D * D
     wmax = jnp.max(jnp.where(jnp.isfinite(ws), ws, 0.0), initial=0.0)
     lip = jnp.linalg.eigvalsh(P)[-1] + wmax
-    return D, P, ws, jnp.maximum(lip, 1e-300)
+    # P̄ has a unit diagonal unless H ≈ 0 (then λ_max ≥ 1 is still a valid bound, and a step
+    # of 1 keeps an unbounded descent finite long enough for the certificate)
+    return D, P, ws, jnp.maximum(lip, 1.0)
 
 
 def box_solve(pp, f, lo, hi, x0, y0):
@@ -96,12 +98,25 @@ def box_solve(pp, f, lo, hi, x0, y0):
     def cond(st):
         return (~st[4]) & (st[3] < jnp.where(st[6] == 0, min(first, n_blocks), n_blocks))
 
+    fl, fu = jnp.isfinite(l), jnp.isfinite(u)
+
+    def unbounded(dx):
+        # dual-infeasibility certificate from one block's step dx (Jacobi-scaled, OSQP's
+        # test): P̄ dx ≈ 0, q̄ᵀdx < 0 and dx in the recession cone of the box (soft rows
+        # too: their penalty grows as dx²), each to eps_dinf·‖dx‖∞
+        tol = s.eps_dinf * jnp.max(jnp.abs(dx))
+        cone = jnp.all(jnp.where(fu, dx <= tol, True) & jnp.where(fl, dx >= -tol, True))
+        return (tol > 1e-300) & (jnp.max(jnp.abs(P @ dx)) <= tol) & (q @ dx <= -tol) & cone
+
     def body(st):
-        x, v, t, b, _, tol, r = st
-        x, v, t = lax.fori_loop(0, ce, fista, (x, v, t))
-        fp = jnp.max(jnp.abs(x - proj(x - grad(x))) * D, initial=0.0)
-        scale = jnp.maximum(jnp.max(jnp.abs(x * D), initial=0.0), 1.0)
-        return x, v, t, b + 1, fp <= tol * scale, tol, r
+        x, v, t, b, _, tol, r, streak = st
+        xn, v, t = lax.fori_loop(0, ce, fista, (x, v, t))
+        fp = jnp.max(jnp.abs(xn - proj(xn - grad(xn))) * D, initial=0.0)
+        scale = jnp.maximum(jnp.max(jnp.abs(xn * D), initial=0.0), 1.0)
+        conv = fp <= tol * scale
+        # two certificates in a row (one block of a long descent could pass by chance)
+        streak = jnp.where(~conv & unbounded(xn - x), streak + 1, 0)
+        return xn, v, t, b + 1, conv | (streak >= 2), tol, r, streak
 
     def outer_cond(st):
         return (~st["done"]) & (st["round"] < s.polish_rounds) & (st["blocks"] < n_blocks)
@@ -109,9 +124,10 @@ def box_solve(pp, f, lo, hi, x0, y0):
     def outer_body(st):
         tol = jnp.maximum(s.admm_eps * 0.01 ** st["round"].astype(f.dtype),
                           min(s.eps_abs, s.eps_rel))
-        x, v, t, b, _, _, _ = lax.while_loop(
+        x, v, t, b, _, _, _, streak = lax.while_loop(
             cond, body, (st["x"], st["v"], st["t"], st["blocks"], st["done"], tol,
-                         st["round"]))
+                         st["round"], st["streak"]))
+        dinf = streak >= 2
         y = mult(x)
         res = full_res(x, y)
         ok = kkt.kkt_ok(res, s.eps_abs, s.eps_rel)
@@ -134,13 +150,18 @@ def box_solve(pp, f, lo, hi, x0, y0):
             bx = jnp.where(ok_p | ~ok, xp, x)
             by = jnp.where(ok_p | ~ok, yp, y)
             ok = ok | ok_p
-        return dict(x=x, v=v, t=t, blocks=b, bx=bx, by=by, done=ok, round=st["round"] + 1)
+        bx = jnp.where(dinf & ~ok, x, bx)
+        by = jnp.where(dinf & ~ok, y, by)
+        return dict(x=x, v=v, t=t, blocks=b, bx=bx, by=by, done=ok | dinf,
+                    dinf=dinf & ~ok, round=st["round"] + 1, streak=streak)
 
     st = dict(x=x, v=x, t=jnp.asarray(1.0, P.dtype), blocks=jnp.asarray(0, jnp.int32),
-              bx=x, by=mult(x), done=jnp.asarray(False), round=jnp.asarray(0, jnp.int32))
+              bx=x, by=mult(x), done=jnp.asarray(False), dinf=jnp.asarray(False),
+              round=jnp.asarray(0, jnp.int32), streak=jnp.asarray(0, jnp.int32))
     st = lax.while_loop(outer_cond, outer_body, st)
     res = full_res(st["bx"], st["by"])
-    status = jnp.where(st["done"], SOLVED, MAX_ITER).astype(jnp.int32)
+    status = jnp.where(st["dinf"], DUAL_INFEASIBLE,
+                       jnp.where(st["done"], SOLVED, MAX_ITER)).astype(jnp.int32)
     xo, yo = unscale(st["bx"], st["by"])
     return dict(x=xo, y=yo, status=status, iterations=(st["blocks"] * ce).astype(
         jnp.int32), res=res)

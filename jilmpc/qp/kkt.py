@@ -22,12 +22,35 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .types import NON_CONVEX, NONFINITE, SOLVED
+
 _BIG = 1e300
 RHO0, GROW, RMAX = 1e3, 100.0, 1e8
+CURVATURE_RTOL = 1e-8   # traced convexity test: P + 1e-8·max|P_ij|·I must factorise
+
+
 
 
 def _finite_or(v, fill):
     return jnp.where(jnp.isfinite(v), v, fill)
+
+
+def data_status(P, A, soft):
+    """Status of the (H, A, soft) part of a QP, found once per :func:`jilmpc.qp.prepare`.
+
+    NONFINITE if P or A hold NaN/inf or soft holds NaN; NON_CONVEX if a soft weight
+    is negative or P has negative curvature beyond ``CURVATURE_RTOL`` relative to its largest
+    entry (the Cholesky factorisation of P + CURVATURE_RTOL·max|P_ij|·I fails; P may be the
+    scaled D H D, which has the inertia of H); else SOLVED (0). int32, traceable.
+    """
+    P, A, soft = (lax.stop_gradient(v) for v in (P, A, soft))
+    finite = jnp.all(jnp.isfinite(P)) & jnp.all(jnp.isfinite(A)) & ~jnp.any(jnp.isnan(soft))
+    Pc = jnp.where(finite, P, 0.0)
+    scale = jnp.maximum(jnp.max(jnp.abs(Pc), initial=0.0), 1e-150)   # H = 0 is convex
+    n = P.shape[0]
+    L = jnp.linalg.cholesky(Pc + CURVATURE_RTOL * scale * jnp.eye(n, dtype=P.dtype))
+    convex = jnp.all(jnp.isfinite(L)) & ~jnp.any(soft < 0)
+    return jnp.where(finite, jnp.where(convex, SOLVED, NON_CONVEX), NONFINITE).astype(jnp.int32)
 
 
 def residuals(H, f, A, lo, hi, soft, x, y):
@@ -37,6 +60,13 @@ def residuals(H, f, A, lo, hi, soft, x, y):
     prim is the hard-row bound violation, dual = ‖Hx + f + Aᵀy‖∞, comp the larger of
     |y_i|·(distance of a_iᵀx to the bound y_i claims) on hard rows and
     |y_i − w_i·(a_iᵀx − Π(a_iᵀx))| on soft rows.
+
+    Example:
+        >>> H, f, A = jnp.eye(2), jnp.array([1.0, -1.0]), jnp.ones((1, 2))
+        >>> lo, hi, soft = jnp.array([0.0]), jnp.array([0.0]), jnp.array([jnp.inf])
+        >>> sol = jl.qp.solve(H, f, A, lo, hi)
+        >>> [round(float(r), 6) for r in residuals(H, f, A, lo, hi, soft, sol.x, sol.y)]
+        [0.0, 0.0, 0.0, 0.0, 1.0]
     """
     Ax = A @ x
     hard = ~jnp.isfinite(soft)
@@ -69,6 +99,23 @@ def kkt_ok(res, eps_abs, eps_rel):
     tol_d = eps_abs + eps_rel * ds
     ok = (prim <= tol_p) & (dual <= tol_d) & (comp <= tol_d + tol_p * jnp.maximum(1.0, ds))
     return ok & jnp.isfinite(prim) & jnp.isfinite(dual) & jnp.isfinite(comp)
+
+
+def rows_ok(A, lo, hi, soft, x, eps_abs, eps_rel):
+    """Row-wise primal test: each hard row's bound violation is at most
+    eps_abs + eps_rel·max(|a_iᵀx|, |its finite bounds|, ‖a_i‖∞‖x‖∞).
+
+    Unlike the ∞-norm test of :func:`kkt_ok` (one scale for all rows), it does not change
+    when a row and its bounds are multiplied by a constant, so a row scaled by 1e-6 next to
+    one scaled by 1e6 is held to its own size. Scalar bool, traceable.
+    """
+    Ax = A @ x
+    hard = ~jnp.isfinite(soft)
+    viol = jnp.maximum(jnp.maximum(Ax - hi, lo - Ax), 0.0)
+    size = jnp.maximum(jnp.maximum(jnp.abs(Ax), jnp.max(jnp.abs(A), axis=1, initial=0.0)
+                                   * jnp.max(jnp.abs(x), initial=0.0)),
+                       jnp.maximum(jnp.abs(_finite_or(lo, 0.0)), jnp.abs(_finite_or(hi, 0.0))))
+    return jnp.all(jnp.where(hard, viol <= eps_abs + eps_rel * size, True))
 
 
 def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine, x0=None, y0=None):
@@ -144,7 +191,7 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
         res = residuals(P, q, A, lo, hi, soft_w, xe, ye)
         mer = jnp.maximum(jnp.maximum(res[0], res[1]), res[2])
         mer = jnp.where(jnp.isfinite(mer), mer, jnp.inf)
-        return kkt_ok(res, 1e-12, 1e-12), mer
+        return kkt_ok(res, 1e-12, 1e-12) & rows_ok(A, lo, hi, soft_w, xe, 1e-12, 1e-12), mer
 
     def next_set(up, low, xe, ye):
         nu, nl = active_set(A, lo, hi, xe, ye)
@@ -153,7 +200,7 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
         # PDAS fixed point but not optimal: drop the worst wrong-sign row (degenerate set)
         tol = 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(ye), initial=0.0))
         wrong = hard & ~eqr & ((up & (ye < -tol)) | (low & (ye > tol)))
-        worst = jnp.argmax(jnp.where(wrong, jnp.abs(ye), -1.0))
+        worst = jnp.argmax(jnp.where(wrong, jnp.abs(ye), -1.0)) if ye.shape[0] else 0   # m = 0
         drop = (jnp.arange(ye.shape[0]) == worst) & jnp.any(wrong)
         nu = jnp.where(same, up & ~drop, nu)
         nl = jnp.where(same, low & ~drop, nl)

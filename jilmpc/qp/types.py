@@ -9,6 +9,7 @@ from ..status import (  # noqa: F401  (re-exported by jilmpc.qp)
     DUAL_INFEASIBLE,
     MAX_ITER,
     NON_CONVEX,
+    NONFINITE,
     PRIMAL_INFEASIBLE,
     SOLVED,
     STATUS_NAMES,
@@ -76,7 +77,11 @@ class QPSolution(eqx.Module):
         y: (m,) multipliers of ``lo ≤ A x ≤ hi``; y > 0 at an upper bound, y < 0 at a
             lower bound, so that H x + f + Aᵀ y = 0. Soft rows carry y = w·(A x − Π(A x)).
             For a box-only problem, m = n.
-        status: int32 code (SOLVED, MAX_ITER, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE).
+        status: int32 code of :mod:`jilmpc.status`: SOLVED, MAX_ITER, PRIMAL_INFEASIBLE,
+            DUAL_INFEASIBLE, NON_CONVEX (H not PSD, or a soft weight < 0) or NONFINITE
+            (NaN/inf in H, A or f, or NaN in lo, hi, soft; then x = 0 and y = 0).
+            PRIMAL_INFEASIBLE is also given for an empty row (lo > hi, lo = +inf,
+            hi = −inf) found in the data.
         iterations: int32 ADMM / FISTA iterations used.
         primal_residual: ‖hard-row bound violation‖∞ (unscaled).
         dual_residual: ‖H x + f + Aᵀ y‖∞ (unscaled).
@@ -110,5 +115,6 @@ class Prepared(eqx.Module):
     Kinv: Float[Array, "k n n"]       # (P̄ + σI + ρ_k ĀᵀĀ)⁻¹ per ρ rung (ADMM) / unused (box)
     rhos: Float[Array, " k"]
     lip: Float[Array, ""]             # Lipschitz constant (box path)
+    status: Int[Array, ""]            # SOLVED (0): H, A finite and H PSD; else NON_CONVEX/NONFINITE
     box: bool = eqx.field(static=True)
     settings: QPSettings = eqx.field(static=True)
