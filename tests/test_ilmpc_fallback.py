@@ -124,9 +124,10 @@ def test_infeasible_hard_bounds_apply_the_safe_input():
 
 
 def test_max_iter_qp_applies_the_safe_input_and_keeps_the_status():
+    # one dual iteration (a cold start needs more) and one ADMM iteration without polish
     lo, hi, dlo, dhi = -0.3, 0.3, -0.1, 0.1
     ctrl = _ilmpc(u_bounds=(lo, hi), du_bounds=(dlo, dhi),
-                  qp_settings=jl.qp.QPSettings(max_iter=1, polish_after=1))
+                  qp_settings=jl.qp.QPSettings(max_iter=1, polish_after=1, polish=False))
     rec = jl.simulate(_plant(), ctrl, 2, jax.random.key(0))
     st = np.asarray(rec.status)
     assert np.any(st == MAX_ITER) and np.all(np.isin(st, [SOLVED, MAX_ITER]))
