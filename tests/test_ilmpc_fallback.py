@@ -84,8 +84,8 @@ def test_gradient_through_the_dual_path_equals_general_and_finite_differences():
 def test_fallback_lane_equals_the_lane_run_alone():
     # lane 0 feasible, lane 1 infeasible at the start (u ≥ 1 but |δu| ≤ 0.01 from u(−1) = 0):
     # its QPs fall back to the general solver; vmapped over the controllers' bounds
-    c_ok = _ilmpc(u_bounds=(-1.0, 2.0), du_bounds=(-0.5, 0.5))
-    c_bad = _ilmpc(u_bounds=(1.0, 2.0), du_bounds=(-0.01, 0.01))
+    c_ok = _ilmpc(u_bounds=(-1.0, 2.0), du_bounds=(-0.5, 0.5), qp_method="dual")
+    c_bad = _ilmpc(u_bounds=(1.0, 2.0), du_bounds=(-0.01, 0.01), qp_method="dual")
     stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]) if isinstance(a, jax.Array) else a,
                            c_ok, c_bad)
     plant = _plant()
@@ -126,7 +126,7 @@ def test_infeasible_hard_bounds_apply_the_safe_input():
 def test_max_iter_qp_applies_the_safe_input_and_keeps_the_status():
     # one dual iteration (a cold start needs more) and one ADMM iteration without polish
     lo, hi, dlo, dhi = -0.3, 0.3, -0.1, 0.1
-    ctrl = _ilmpc(u_bounds=(lo, hi), du_bounds=(dlo, dhi),
+    ctrl = _ilmpc(u_bounds=(lo, hi), du_bounds=(dlo, dhi), qp_method="dual",
                   qp_settings=jl.qp.QPSettings(max_iter=1, polish_after=1, polish=False))
     rec = jl.simulate(_plant(), ctrl, 2, jax.random.key(0))
     st = np.asarray(rec.status)
