@@ -5,6 +5,8 @@ import pytest
 
 from jilmpc_experiments import run_experiment
 
+from helpers import assert_thesis_rows_resolve
+
 RANGE = 8.0  # reference values span −3..5 in Examples 1-3
 
 
@@ -15,6 +17,7 @@ def out(tmp_path_factory):
 
 def test_example1(out):
     s = run_experiment("ch4-example1", out, quick=True, figures=True)
+    assert_thesis_rows_resolve("ch4-example1", s["results"])
     r = s["results"]
     em = np.array(r["error_max"])
     assert len(em) == 16 and r["batch_before_disturbance"] == 13
@@ -38,6 +41,7 @@ def test_example1(out):
 
 def test_example2(out):
     s = run_experiment("ch4-example2", out, quick=True)
+    assert_thesis_rows_resolve("ch4-example2", s["results"])
     runs = s["results"]["runs"]
     e0, e1 = np.array(runs["R=0"]["error_max"]), np.array(runs["R=0.1"]["error_max"])
     # R = 0: the points converge (Theorem 4.3) below 1e-3 of the range
@@ -51,6 +55,7 @@ def test_example2(out):
 
 def test_example3(out):
     s = run_experiment("ch4-example3", out, quick=True)
+    assert_thesis_rows_resolve("ch4-example3", s["results"])
     r = s["results"]
     mpc, ilc = np.array(r["ilmpc"]["error_max"]), np.array(r["ilc"]["error_max"])
     # PTP ILMPC below PTP ILC at iteration 2 and in the disturbed iteration 5
@@ -66,6 +71,10 @@ def test_example3(out):
 
 def test_example4(out):
     s = run_experiment("ch4-example4", out, quick=True)
+    # the quick configuration runs fewer than 50 iterations and computes no bound
+    assert_thesis_rows_resolve("ch4-example4", s["results"], absent=(
+        "terminal yield, iteration 50 (mol)",
+        "bound on the yield for any input with T_j ≥ 293.15 K (mol)"))
     r = s["results"]
     y = np.array(r["terminal_yield"])
     # the yield rises over the iterations to what (4.78)-(4.80) allow: within 0.5 mol of
