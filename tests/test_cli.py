@@ -355,9 +355,27 @@ def test_value_formatting():
     assert fmt_value(None, "1") == "— (missing)"
 
 
-def test_every_registered_thesis_number_gets_a_row():
+def _results_with(dotted: str, value):
+    """A results dict holding ``value`` at a dotted key (digit parts become list indices)."""
+    parts = dotted.split(".")
+    leaf = value
+    for part in reversed(parts[1:]):
+        leaf = [None] * int(part) + [leaf] if part.isdigit() else {part: leaf}
+    return {parts[0]: leaf}
+
+
+def test_thesis_rows_read_each_value_from_its_key():
+    """Each row shows the value at its ThesisValue's key, and '— (missing)' when the results
+    lack it (the check that every key is present in a real run is in the experiment tests,
+    helpers.assert_thesis_rows_resolve)."""
+    missing = fmt_value(None)
     for exp in registry.REGISTRY.values():
-        assert len(thesis_rows(exp, {})) == len(exp.thesis)
+        assert [row[2] for row in thesis_rows(exp, {})] == [missing] * len(exp.thesis)
+        for i, tv in enumerate(exp.thesis):
+            rows = thesis_rows(exp, _results_with(tv.key, 1.25))
+            assert rows[i][2] == fmt_value(1.25, tv.thesis) != missing
+            others = [row[2] for j, row in enumerate(rows) if exp.thesis[j].key != tv.key]
+            assert others == [missing] * len(others)
 
 
 def test_figures_and_svg_are_switches_not_parameters(fake, tmp_path):

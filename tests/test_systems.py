@@ -33,6 +33,8 @@ from jilmpc.systems import linearization as sys_linearize
 from jilmpc.systems import statespace as sys_statespace
 from jilmpc.systems import transfer as sys_transfer
 
+from helpers import random_stable
+
 
 def _ref_markov_siso(num, den, dt, n):
     """C_d A_d^i B_d, i = 0..n-1, from scipy's own ZOH of the transfer function."""
@@ -207,10 +209,10 @@ def test_tf2ss_zero_entry_and_errors():
 
 
 def _random_system(rng, n_x, n_u, n_y, n_d=0):
-    A = rng.normal(size=(n_x, n_x))
-    A = 0.9 * A / max(abs(np.linalg.eigvals(A)))
+    """helpers.random_stable (ρ(A) = 0.9) as a StateSpace, with a random Bd when n_d > 0."""
+    A, B, C = random_stable(rng, n_x, n_u, n_y, rho=0.9)
     Bd = rng.normal(size=(n_x, n_d)) if n_d else None
-    return StateSpace(A, rng.normal(size=(n_x, n_u)), rng.normal(size=(n_y, n_x)), Bd=Bd)
+    return StateSpace(A, B, C, Bd=Bd)
 
 
 def _simulate(sys, u, d=None, x0=None):
