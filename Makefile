@@ -30,7 +30,7 @@ demo: $(STAMP_RUN)
 
 # CI's suite: every test, including a quick run of every experiment (~7 min on 2 cores).
 test: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --durations=15
+	$(PY) -m pytest -n 2 --durations=25
 
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py

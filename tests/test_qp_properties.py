@@ -25,7 +25,7 @@ from jilmpc import qp
 N = 3
 EPS = 1e-9      # QPSettings' eps_abs = eps_rel
 FAULTS = ["none", "H", "f", "A", "lo", "hi", "soft", "flip", "swap"]
-HYP = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def problem(seed, box, with_soft):

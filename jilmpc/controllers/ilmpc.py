@@ -112,7 +112,12 @@ class KalmanObserver(eqx.Module):
     differences (Δx̂, Δδu, Δy, Δd) of the incremental model; alias ``"kalman"``.
 
     Example:
-        >>> ctrl = jl.ILMPC(model, reference=r, p=10, K=K, observer=jl.KalmanObserver())
+        >>> model = jl.StateSpace(jnp.array([[0.9]]), jnp.array([[0.5]]), jnp.array([[1.0]]))
+        >>> noise = jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4)
+        >>> ctrl = jl.ILMPC(model, reference=jnp.ones((20, 1)), p=5, m=2, W=0.1, noise=noise,
+        ...                 observer=jl.KalmanObserver())
+        >>> type(ctrl.observer).__name__
+        'KalmanObserver'
     """
 
     def build(self, A, B, C, K, Bd) -> KalmanFilter:
@@ -130,8 +135,12 @@ class LearningObserver(eqx.Module):
             ``ILMPC`` stores the observer with its resolved gain.
 
     Example:
-        >>> ctrl = jl.ILMPC(model, points=pts, N=100, p=100, K=K,
-        ...                 observer=jl.LearningObserver(L=0.5 * C.T))
+        >>> model = jl.StateSpace(jnp.array([[0.9]]), jnp.array([[0.5]]), jnp.array([[1.0]]))
+        >>> noise = jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4)
+        >>> ctrl = jl.ILMPC(model, points=[(10, 1.0), (20, 0.5)], N=20, p=5, m=2, W=0.1,
+        ...                 noise=noise, observer=jl.LearningObserver())
+        >>> ctrl.L.shape                    # the default gain Cᵀ(CCᵀ)⁻¹ of the incremental model
+        (2, 1)
     """
 
     L: jax.Array | None
@@ -240,9 +249,12 @@ class ILMPC(AbstractController):
     stays in the record (``Record.status``).
 
     Example:
-        >>> ctrl = ILMPC(model, reference=r, p=80, m=10, W=0.1,
-        ...              noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
-        >>> rec = jl.simulate(plant, ctrl, 20, jax.random.key(0))
+        >>> model = jl.StateSpace(jnp.array([[0.9]]), jnp.array([[0.5]]), jnp.array([[1.0]]))
+        >>> noise = jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4)
+        >>> ctrl = ILMPC(model, reference=jnp.ones((20, 1)), p=5, m=2, W=0.1, noise=noise)
+        >>> rec = jl.simulate(jl.LinearPlant(model, N=20), ctrl, 3, jax.random.key(0))
+        >>> rec.error_norm.shape, bool(rec.error_norm[-1] < rec.error_norm[0]), rec.ok
+        ((3,), True, True)
     """
 
     # incremental model (2.2), (2.58) and its horizon matrices (2.29), (2.61)
