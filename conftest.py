@@ -26,3 +26,15 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 def _doctest_names(doctest_namespace):
     """Put np, jnp, jax and jl into every doctest's namespace."""
     doctest_namespace.update(np=np, jnp=jnp, jax=jax, jl=jl)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _drop_compiled_programs():
+    """Drop every cached jit program after each test module (and each docstring module).
+
+    An xdist worker that keeps all of a full run's compiled XLA programs maps more memory
+    regions than Linux's default ``vm.max_map_count`` (65530) allows, and XLA then crashes
+    while compiling; modules share almost no programs, so little is compiled twice.
+    """
+    yield
+    jax.clear_caches()

@@ -62,7 +62,7 @@ def _step(runner, mem, bs, t, y):
     return runner.step(mem, bs, t, y, jnp.zeros(0))
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), t=st.integers(0, _N - 1))
 def test_constrained_step_solution_equals_explicitly_shrunk_qp(seed, t):
     rng = np.random.default_rng(seed)

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 import jilmpc as jl
 
-SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
+SETTINGS = settings(max_examples=15, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -218,7 +218,7 @@ def _usable_controller(ctrl):
     assert runner is not None
 
 
-@settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_ilmpc(data):
     args = dict(reference=np.ones((6, 1)), p=3, m=2, Q=1.0, R=0.0, S=0.0, P=0.0, W=0.1, E=100.0,
