@@ -7,6 +7,9 @@ own module's names; everything else an example defines itself.
 """
 
 import os
+import shutil
+import tempfile
+import uuid
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +25,34 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+def _cache_dir(run):
+    return os.path.join(tempfile.gettempdir(), f"jilmpc-xla-cache-{run}")
+
+
+# One XLA compilation cache per test run, shared by its xdist workers, new each run: modules
+# drop their compiled programs (see below) and the two workers compile many of the same
+# programs (a closed loop, a QP of one shape); with a disk cache each is compiled once per
+# run. Keyed by xdist's run id, so a run never reads an earlier run's programs and its
+# timings stay those of a clean checkout. A run without xdist gets a directory of its own.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or uuid.uuid4().hex
+jax.config.update("jax_compilation_cache_dir", _cache_dir(_RUN))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def pytest_configure(config):
+    """xdist's controller fixes the run id its workers get, so it can remove their cache."""
+    if not hasattr(config, "workerinput") and hasattr(config.option, "testrunuid"):
+        if config.option.testrunuid is None:
+            config.option.testrunuid = _RUN
+
+
+def pytest_sessionfinish(session):
+    """The run's cache goes with the run (removed by xdist's controller or the lone process)."""
+    if not hasattr(session.config, "workerinput"):
+        shutil.rmtree(_cache_dir(_RUN), ignore_errors=True)
+
+
 @pytest.fixture(autouse=True)
 def _doctest_names(doctest_namespace):
     """Put np, jnp, jax and jl into every doctest's namespace."""
@@ -34,7 +65,7 @@ def _drop_compiled_programs():
 
     An xdist worker that keeps all of a full run's compiled XLA programs maps more memory
     regions than Linux's default ``vm.max_map_count`` (65530) allows, and XLA then crashes
-    while compiling; modules share almost no programs, so little is compiled twice.
+    while compiling; a program a later module needs again loads from the run's disk cache.
     """
     yield
     jax.clear_caches()

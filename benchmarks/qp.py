@@ -34,7 +34,6 @@ import daqp  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import osqp  # noqa: E402
-import qpax  # noqa: E402
 import quadprog  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
@@ -82,12 +81,21 @@ def s_osqp(P, q, G, h):
     return r.x, r.y
 
 
-_qpax = jax.jit(lambda P, q, G, h: qpax.solve_qp(P, q, jnp.zeros((0, P.shape[0])), jnp.zeros(0),
-                                               G, h, solver_tol=1e-10, max_iter=50))
+def _qpax():
+    """qpax, imported on first use: it is a bench extra, and the tests import this file."""
+    import qpax
+
+    return qpax
+
+
+@jax.jit
+def _qpax_solve(P, q, G, h):
+    return _qpax().solve_qp(P, q, jnp.zeros((0, P.shape[0])), jnp.zeros(0), G, h,
+                            solver_tol=1e-10, max_iter=50)
 
 
 def s_qpax(P, q, G, h):
-    out = _qpax(P, q, G, h)
+    out = _qpax_solve(P, q, G, h)
     jax.block_until_ready(out[0])
     return np.asarray(out[0]), np.asarray(out[2])
 
@@ -285,7 +293,7 @@ def bench_ilmpc(quick):
         row("osqp", "looped, warm", float(np.median(ts)), err(np.stack(X), Kl))
         big = 1e6                                          # qpax has no ±inf: clip to ±1e6
         Gq = np.concatenate([A, -A], axis=0)
-        qv = jax.jit(jax.vmap(lambda f, h: qpax.solve_qp(
+        qv = jax.jit(jax.vmap(lambda f, h: _qpax().solve_qp(
             jnp.asarray(H), f, jnp.zeros((0, n)), jnp.zeros(0), jnp.asarray(Gq), h,
             solver_tol=1e-10, max_iter=50)[0]))
         for K in batches:
