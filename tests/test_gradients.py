@@ -31,15 +31,16 @@ def _check(plant, ctrl, n_batches):
         rec = jl.simulate(plant, _scaled(ctrl, s), n_batches, jax.random.key(0))
         return jnp.sum(rec.error_norm ** 2) + jnp.sum(rec.u ** 2), rec
 
+    # one compiled program gives the gradient and the loss values of the differences
+    f = jax.jit(jax.value_and_grad(loss, has_aux=True))
     ones = jnp.ones(len(NAMES))
-    g = np.asarray(jax.grad(lambda s: loss(s)[0])(ones))
-    f = eqx.filter_jit(loss)
-    rec = f(ones)[1]
+    (_, rec), g = f(ones)
+    g = np.asarray(g)
     assert np.all(np.asarray(rec.status) == 0)
     assert float(jnp.max(rec.slack)) > 1e-3          # the soft output bounds are active
     h = 1e-5
-    fd = np.array([(float(f(ones.at[i].add(h))[0]) - float(f(ones.at[i].add(-h))[0])) / (2 * h)
-                   for i in range(len(NAMES))])
+    fd = np.array([(float(f(ones.at[i].add(h))[0][0]) - float(f(ones.at[i].add(-h))[0][0]))
+                   / (2 * h) for i in range(len(NAMES))])
     assert np.all(np.abs(fd) > 1e-6 * np.max(np.abs(fd)))   # every weight moves the loss
     np.testing.assert_allclose(g, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
 
