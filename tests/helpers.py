@@ -75,6 +75,30 @@ def random_stable(rng, n, m, q, rho=0.8):
     return A, rng.normal(size=(n, m)), rng.normal(size=(q, n))
 
 
+def model_pair(seed, n_x, n_u, n_y, mismatch=0.15):
+    """(plant, model), two ``jl.StateSpace`` (dt = 1) of the same sizes for plant–model
+    mismatch tests: the plant is ``random_model(default_rng(seed), n_x, n_u, n_y)``; the
+    model multiplies every entry of the plant's A, B, C by its own 1 + mismatch·U(−1, 1),
+    and divides A by 1 + mismatch, so no entry of its A grows in magnitude. Both A have
+    spectral radius < 1 (asserted: a seed that breaks it is a test-data error)."""
+    rng = np.random.default_rng(seed)
+    A, B, C = random_model(rng, n_x, n_u, n_y)
+
+    def perturb(M):
+        return M * (1 + mismatch * rng.uniform(-1, 1, M.shape))
+
+    Am, Bm, Cm = perturb(A) / (1 + mismatch), perturb(B), perturb(C)
+    for name, M in (("plant", A), ("model", Am)):
+        rho = np.max(np.abs(np.linalg.eigvals(M)))
+        assert rho < 1, f"model_pair(seed={seed}): {name} ρ(A) = {rho:.3f} ≥ 1"
+    return jl.StateSpace(A, B, C), jl.StateSpace(Am, Bm, Cm)
+
+
+def abc(sys):
+    """(A, B, C) of a StateSpace as float64 NumPy arrays."""
+    return tuple(np.asarray(M, float) for M in (sys.A, sys.B, sys.C))
+
+
 def augment(A, B, C):
     """Incremental model (2.2) written out: [[A, B], [0, I]], [B; I], [C, 0]."""
     nx, nu = B.shape
@@ -224,11 +248,11 @@ class ILMPCReference:
         return out
 
     # ---- one step
-    def step(self, t, dx, y_prev, u_prev, d_prev, u_cur, d_cur, *, moves=False):
-        """u_k(t) and the max slack at time t of batch k: dx = Δx̂_k(t|t); y_prev, u_prev,
-        d_prev the previous batch's (N+1, n_y), (N, n_u), (N+1, n_d); u_cur the current
-        batch's inputs (row τ < t used), d_cur (N+1, n_d) (row t used). ``moves=True``
-        also returns the whole optimal Δu^m (m_t, n_u)."""
+    def qp(self, t, dx, y_prev, u_prev, d_prev, u_cur, d_cur):
+        """The QP of time t of batch k in z = [Δu^{m_t}; ε^{p_t}] (ε only with y bounds):
+        a dict with H, f (½zᵀHz + fᵀz), A, lo, hi (lo ≤ Az ≤ hi; ±inf where one-sided),
+        m_t, p_t, and the prediction ŷ(t+1..t+p_t) = y0 + Yz z (y0 (p_t n_y,), Yz
+        (p_t n_y, n_z)). Arguments as for :meth:`step`."""
         N, nu, ny = self.N, self.nu, self.ny
         pt, mt = min(self.p, N - t), min(self.m, N - t)
         u_last = u_cur[t - 1] if t >= 1 else np.zeros(nu)               # u_k(t−1)
@@ -277,7 +301,7 @@ class ILMPCReference:
         add(Ddu_m, np.kron(np.eye(mt), self.W))
         if ysoft:
             add(lambda x: x[mt * nu:], np.diag(np.tile(self.E, pt)))
-        rows, lo, hi = [], [], []
+        rows, lo, hi = [np.zeros((0, nz))], [np.zeros(0)], [np.zeros(0)]
 
         def con(fun, lb, ub, reps):
             a, M = _quadratic(lambda x: fun(x).reshape(-1), nz)
@@ -295,13 +319,24 @@ class ILMPCReference:
             con(lambda x: predict(x) - eps(x), -big, yhi, pt)   # ŷ − ε ≤ y_hi
             con(lambda x: predict(x) + eps(x), ylo, big, pt)    # ŷ + ε ≥ y_lo
             con(eps, np.zeros(ny), big, pt)                     # ε ≥ 0
-        if rows:
-            x, _ = osqp_solve(H, f, np.vstack(rows), np.concatenate(lo), np.concatenate(hi))
+        y0, Yz = _quadratic(lambda x: predict(x).reshape(-1), nz)
+        return dict(H=H, f=f, A=np.vstack(rows), lo=np.concatenate(lo), hi=np.concatenate(hi),
+                    m_t=mt, p_t=pt, y0=y0, Yz=Yz)
+
+    def step(self, t, dx, y_prev, u_prev, d_prev, u_cur, d_cur, *, moves=False):
+        """u_k(t) and the max slack at time t of batch k: dx = Δx̂_k(t|t); y_prev, u_prev,
+        d_prev the previous batch's (N+1, n_y), (N, n_u), (N+1, n_d); u_cur the current
+        batch's inputs (row τ < t used), d_cur (N+1, n_d) (row t used). ``moves=True``
+        also returns the whole optimal Δu^m (m_t, n_u)."""
+        q = self.qp(t, dx, y_prev, u_prev, d_prev, u_cur, d_cur)
+        nu, mt = self.nu, q["m_t"]
+        if q["A"].shape[0]:
+            x, _ = osqp_solve(q["H"], q["f"], q["A"], q["lo"], q["hi"])
         else:
-            x = -np.linalg.solve(H, f)
-        slack = float(np.max(x[mt * nu:])) if ysoft else 0.0
+            x = -np.linalg.solve(q["H"], q["f"])
+        slack = float(np.max(x[mt * nu:])) if "y" in self.bounds else 0.0
         if moves:
-            return u_prev[t] + x[:nu], slack, dus(x)
+            return u_prev[t] + x[:nu], slack, x[:mt * nu].reshape(mt, nu)
         return u_prev[t] + x[:nu], slack
 
     def run(self, Y, U, D=None):

@@ -12,24 +12,14 @@ import pytest
 import jilmpc as jl
 from jilmpc import analysis
 
-from helpers import ILMPCReference, ilmpc_closed_loop, kalman
-
-
-def pair(seed, nu=1, ny=1):
-    rng = np.random.default_rng(seed)
-    A = np.diag(rng.uniform(0.4, 0.85, 2)) + 0.05 * rng.standard_normal((2, 2))
-    B = rng.standard_normal((2, nu))
-    C = rng.standard_normal((ny, 2))
-    Ap = A + 0.04 * rng.standard_normal((2, 2))
-    Bp = B * (1 + 0.2 * rng.standard_normal(B.shape))
-    return (A, B, C), (Ap, Bp, C)
+from helpers import ILMPCReference, abc, ilmpc_closed_loop, kalman, model_pair
 
 
 @pytest.mark.parametrize("seed,p,m,P", [(0, 6, 3, 0.0), (2, 12, 12, 0.05)])
 def test_phi_predicts_simulated_error_map(seed, p, m, P):
     N = 12
-    (A, B, C), (Ap, Bp, Cp) = pair(seed)
-    model, plant_sys = jl.StateSpace(A, B, C), jl.StateSpace(Ap, Bp, Cp)
+    plant_sys, model = model_pair(seed, 2, 1, 1)
+    (A, B, C), (Ap, Bp, Cp) = abc(model), abc(plant_sys)
     r = np.sin(np.linspace(0.2, 3.0, N))[:, None]
     ctrl = jl.ILMPC(model, reference=r, p=p, m=m, W=0.2, P=P, K=kalman(A, B, C))
     Phi = analysis.ilmpc_batch_map(ctrl, plant_sys)
@@ -56,18 +46,17 @@ def test_phi_predicts_simulated_error_map(seed, p, m, P):
 
 
 def test_phi_rejects_non_ch2_weights():
-    (A, B, C), _ = pair(0)
-    ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=np.ones((6, 1)), p=3, R=0.1, P=0.1,
-                    K=kalman(A, B, C))
+    _, model = model_pair(0, 2, 1, 1)
+    ctrl = jl.ILMPC(model, reference=np.ones((6, 1)), p=3, R=0.1, P=0.1, K=kalman(*abc(model)))
     with pytest.raises(ValueError, match="depends on u"):
-        analysis.ilmpc_batch_map(ctrl, jl.StateSpace(A, B, C))
+        analysis.ilmpc_batch_map(ctrl, model)
 
 
 @pytest.mark.parametrize("R", [0.1, 0.01, 0.0])
 def test_estar_matches_simulation(R):
     N = 8
-    (A, B, C), (Ap, Bp, Cp) = pair(3)
-    model, plant_sys = jl.StateSpace(A, B, C), jl.StateSpace(Ap, Bp, Cp)
+    plant_sys, model = model_pair(3, 2, 1, 1)
+    A, B, C = abc(model)
     r = np.linspace(0.2, 1.0, N)[:, None]
     ctrl = jl.ILMPC(model, reference=r, p=N, m=N, R=R, P=0.01, K=kalman(A, B, C))
     rec = jl.simulate(jl.LinearPlant(plant_sys, N=N), ctrl, 120, jax.random.key(0))

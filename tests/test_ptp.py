@@ -23,21 +23,7 @@ from jilmpc.simulate import run_batch
 from jilmpc.systems import StateSpace, polymul, tf2ss
 from jilmpc_experiments._ch4_common import POINTS, siso
 
-from helpers import augment, difference_np, extraction_np, lifted_np, osqp_solve
-
-
-def _random_pair(seed, n_x, n_u, n_y, mismatch=0.15):
-    """A stable random plant and a perturbed model (same sizes), dt = 1."""
-    rng = np.random.default_rng(seed)
-    Q, _ = np.linalg.qr(rng.standard_normal((n_x, n_x)))
-    A = Q @ np.diag(rng.uniform(0.3, 0.85, n_x)) @ Q.T
-    B = rng.standard_normal((n_x, n_u))
-    C = rng.standard_normal((n_y, n_x))
-    plant = StateSpace(A, B, C)
-    model = StateSpace(A * (1 + mismatch * rng.uniform(-1, 1, A.shape)) / (1 + mismatch),
-                       B * (1 + mismatch * rng.uniform(-1, 1, B.shape)),
-                       C * (1 + mismatch * rng.uniform(-1, 1, C.shape)))
-    return plant, model
+from helpers import abc, augment, difference_np, extraction_np, lifted_np, model_pair, osqp_solve
 
 
 def _points(rng, n_y, N, n_per):
@@ -63,8 +49,8 @@ def _thesis_iteration(plant, model, points, N, Q, S, R, P, n_iter):
         for t, v in p:
             r[(t - 1) * n_y + i] = v
     rt = Z @ r
-    Gm = Z @ lifted_np(StateSpace(*augment(*(np.asarray(M) for M in (model.A, model.B, model.C)))), N)[0]
-    Gp = Z @ lifted_np(StateSpace(*augment(*(np.asarray(M) for M in (plant.A, plant.B, plant.C)))), N)[0]
+    Gm = Z @ lifted_np(StateSpace(*augment(*abc(model))), N)[0]
+    Gp = Z @ lifted_np(StateSpace(*augment(*abc(plant))), N)[0]
     IL = difference_np(N, n_u)
     Qm = Q * np.eye(rt.shape[0])
     Sm, Rm, Pm = (w * np.eye(N * n_u) for w in (S, R, P))
@@ -82,7 +68,7 @@ def _thesis_iteration(plant, model, points, N, Q, S, R, P, n_iter):
 def test_converged_error_matches_explicit_iteration(seed, n_x, n_u, n_y):
     # 1e-8: the iteration contracts geometrically; 3000 sweeps leave < 1e-12.
     N = 12
-    plant, model = _random_pair(seed, n_x, n_u, n_y)
+    plant, model = model_pair(seed, n_x, n_u, n_y)
     pts = _points(np.random.default_rng(seed + 10), n_y, N, 3)
     S, R, P = 1e-2, 5e-2, 1e-2
     e_it, errs = _thesis_iteration(plant, model, pts, N, 1.0, S, R, P, 3000)
@@ -96,20 +82,19 @@ def test_converged_error_matches_explicit_iteration(seed, n_x, n_u, n_y):
 def test_converged_error_zero_without_S_R(seed, n_u, n_y):
     """Theorem 4.3: S = R = 0 ⇒ ẽ* = 0 (for any P, model mismatch included)."""
     N = 10
-    plant, model = _random_pair(seed, 3, n_u, n_y, mismatch=0.3)
+    plant, model = model_pair(seed, 3, n_u, n_y, mismatch=0.3)
     pts = _points(np.random.default_rng(seed), n_y, N, 3)
     e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N))
     np.testing.assert_allclose(e_star, 0.0, atol=1e-10)
     e_it, errs = _thesis_iteration(plant, model, pts, N, 1.0, 0.0, 0.0, 1e-2, 2000)
     assert errs[0] > 0.1                                   # the points start far from reached
     np.testing.assert_allclose(e_it, 0.0, atol=1e-8)       # the explicit iteration agrees
-    np.testing.assert_allclose(e_it, 0.0, atol=1e-8)
 
 
 def test_converged_error_free_response_and_u_prev():
     """x0 ≠ 0 and u(−1) ≠ 0: ẽ* equals the fixed point of the explicit law with both."""
     N = 8
-    plant, model = _random_pair(7, 2, 1, 1)
+    plant, model = model_pair(7, 2, 1, 1)
     pts = [[(3, 1.0), (8, -0.5)]]
     x0, up = np.array([0.4, -0.2]), np.array([0.3])
     S, R = 0.05, 0.1
@@ -135,7 +120,7 @@ def test_converged_error_free_response_and_u_prev():
 def test_converged_error_is_differentiable_and_validates():
 
     N = 6
-    plant, model = _random_pair(5, 2, 1, 1)
+    plant, model = model_pair(5, 2, 1, 1)
     Gp, Gm = lifted_np(plant, N)[0], lifted_np(model, N)[0]
     rows = np.array([2, 5])
     rt = jnp.array([1.0, -1.0])
@@ -160,7 +145,7 @@ def test_converged_error_is_differentiable_and_validates():
 def test_ptp_ilc_update_and_fixed_point():
     """Unconstrained update = normal equations; its limit = e* of (4.68) with R = 0."""
     N = 10
-    plant, model = _random_pair(11, 3, 2, 2)
+    plant, model = model_pair(11, 3, 2, 2)
     pts = _points(np.random.default_rng(1), 2, N, 2)
     S, P = 1e-2, 1e-2
     ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
@@ -194,7 +179,7 @@ def test_ptp_ilc_under_simulate_matches_lifted_loop():
     u_1 is the update from the zero-input batch 0, e_k = r̃ − Z G_p u_k; the record's e is
     zero off the points and its status/iterations are 0 (no QP)."""
     N, K = 10, 25
-    plant, model = _random_pair(11, 3, 2, 2)
+    plant, model = model_pair(11, 3, 2, 2)
     pts = _points(np.random.default_rng(1), 2, N, 2)
     S, P = 1e-2, 1e-2
     ilc = ptp_ilc(model, pts, N=N, Q=1.0, S=S, P=P)
@@ -230,16 +215,17 @@ def test_ptp_ilc_constrained_under_simulate_reports_its_update():
     (status 0, iterations ≥ 0), and its slack is the soft-bound violation of that QP's
     prediction y_{k−1} + G Δu, computed here from the lifted plant and model."""
     N, K = 12, 4
-    plant, model = _random_pair(13, 2, 1, 1)
+    plant, model = model_pair(13, 2, 1, 1)
     pts = [[(4, 2.0), (8, -2.0), (12, 0.0)]]
     lo, hi = -1.2, 1.5
-    ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-3.0, 3.0), y_bounds=(lo, hi), E=1e3)
+    ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-0.8, 0.8), y_bounds=(lo, hi), E=1e3)
     rec = jl.simulate(jl.LinearPlant(plant, N), ilc, K, jax.random.key(0))
     Gp = lifted_np(plant, N)[0]
     Gm = lifted_np(model, N)[0]
     U = np.asarray(rec.u)[:, :, 0]
     assert np.all(np.asarray(rec.status) == 0)
-    assert np.all(np.abs(U) <= 3.0 + 1e-7)
+    assert np.all(np.abs(U) <= 0.8 + 1e-7)
+    assert np.sum(np.abs(U) > 0.8 - 1e-7) >= 2  # the u bound binds (not vacuous)
     for k in range(1, K):  # the update after batch k (row k − 1) made batch k + 1's input
         y_pred = Gp @ U[k - 1] + Gm @ (U[k] - U[k - 1])
         viol = np.max(np.maximum(np.maximum(y_pred - hi, lo - y_pred), 0.0))
@@ -252,10 +238,10 @@ def test_ptp_ilc_constrained_update_matches_osqp():
     """One constrained update (hard u, δu bounds; soft y bounds, weight E) vs OSQP on the
     explicit-slack QP of (4.24)–(4.29) (t = 0, p = m = N). Tolerance 1e-5 (OSQP, polished)."""
     N = 12
-    plant, model = _random_pair(13, 2, 1, 1)
+    plant, model = model_pair(13, 2, 1, 1)
     pts = [[(4, 2.0), (8, -2.0), (12, 0.0)]]
     E = 1e3
-    ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-3.0, 3.0), du_bounds=(-1.5, 1.5),
+    ilc = ptp_ilc(model, pts, N=N, P=1e-3, u_bounds=(-1.1, 1.1), du_bounds=(-0.9, 0.9),
                   y_bounds=(-1.2, 1.5), E=E)
     u_k = 0.5 * np.sin(np.arange(N))
     state = ilc.init(u_k[:, None])
@@ -275,10 +261,15 @@ def test_ptp_ilc_constrained_update_matches_osqp():
     I, O = np.eye(N), np.zeros((N, N))
     A = np.block([[I, O], [IL, O], [G, -I], [G, I], [O, I]])
     du_k = IL @ u_k
-    lo = np.concatenate([-3 - u_k, -1.5 - du_k, np.full(N, -np.inf), -1.2 - y_k, np.zeros(N)])
-    hi = np.concatenate([3 - u_k, 1.5 - du_k, 1.5 - y_k, np.full(N, np.inf), np.full(N, np.inf)])
-    ref = osqp_solve(Hz, fz, A, lo, hi)[0][:N]
-    np.testing.assert_allclose(np.asarray(new.u)[:, 0], u_k + ref, atol=1e-5)
+    lo = np.concatenate([-1.1 - u_k, -0.9 - du_k, np.full(N, -np.inf), -1.2 - y_k, np.zeros(N)])
+    hi = np.concatenate([1.1 - u_k, 0.9 - du_k, 1.5 - y_k, np.full(N, np.inf), np.full(N, np.inf)])
+    ref = osqp_solve(Hz, fz, A, lo, hi)[0]
+    np.testing.assert_allclose(np.asarray(new.u)[:, 0], u_k + ref[:N], atol=1e-5)
+    # every block binds in the reference solution: u, δu (hard) and a soft y bound (ε > 0)
+    u_ref = u_k + ref[:N]
+    assert np.any(np.abs(np.abs(u_ref) - 1.1) < 1e-7)
+    assert np.any(np.abs(np.abs(IL @ u_ref) - 0.9) < 1e-7)
+    assert np.max(ref[N:]) > 1e-4
     # the unconstrained step would have violated the bounds (the test is not vacuous)
     free = ptp_ilc(model, pts, N=N, P=1e-3).update(state, jnp.asarray(y_k[:, None]))
     assert np.max(np.abs(np.asarray(free.u) - np.asarray(new.u))) > 1e-2
@@ -313,7 +304,7 @@ def test_closed_loop_error_equals_e_star(seed, n_x, n_u, n_y):
     """p0 = m0 = N, no noise: the simulated point error → ẽ* of (4.68) to 1e-8 (both
     observers), and → 0 with S = R = 0 (Theorem 4.3)."""
     N = 12
-    plant, model = _random_pair(seed, n_x, n_u, n_y)
+    plant, model = model_pair(seed, n_x, n_u, n_y)
     pts = _points(np.random.default_rng(seed + 10), n_y, N, 3)
     S, R = 1e-2, 5e-2
     e_star = np.asarray(ptp_converged_error(plant, model, pts, N=N, S=S, R=R))
@@ -329,7 +320,7 @@ def test_closed_loop_error_equals_e_star(seed, n_x, n_u, n_y):
 def test_points_at_every_time_equal_full_reference():
     """points = every (t, r(t)) gives exactly the ILMPC of reference = r (same QP)."""
     N = 15
-    plant, model = _random_pair(21, 3, 2, 2)
+    plant, model = model_pair(21, 3, 2, 2)
     r = np.stack([np.sin(np.arange(1, N + 1) / 3.0), np.cos(np.arange(1, N + 1) / 4.0)], axis=1)
     pts = [[(t, float(r[t - 1, i])) for t in range(1, N + 1)] for i in range(2)]
 
@@ -346,7 +337,7 @@ def test_ilo_output_estimation_error_vanishes():
     first samples where the plain time-wise filter (4.30) leaves an error (plant–model
     mismatch, x̂(0|−1) = 0)."""
     N = 12
-    plant, model = _random_pair(1, 4, 2, 2)
+    plant, model = model_pair(1, 4, 2, 2)
     pts = _points(np.random.default_rng(11), 2, N, 3)
     ctrl = jl.ILMPC(model, points=pts, N=N, p=N, m=N, P=1e-2,
                     noise=jl.Noise(Qx=0.1, Qu=0.01, Rn=0.01), observer="ilo")
