@@ -134,7 +134,7 @@ EXPERIMENT = register(
     params={"N": 160, "p": 80, "m": 10, "n_batches": 12, "n_train": 4, "n_test": 16,
             "steps": 15, "lr": 0.2, "dist_spread": 0.5, "roughness": 0.0, "seed": 0,
             "W0": 0.1, "E": 100.0},
-    quick={"n_batches": 4, "n_train": 1, "n_test": 4, "steps": 3, "lr": 0.4},
+    quick={"N": 80, "p": 40, "n_batches": 4, "n_train": 1, "n_test": 4, "steps": 3, "lr": 0.4},
     constraints={"N": positive_int, "p": (positive_int, at_most("N")),
                  "m": (positive_int, at_most("p")), "n_batches": positive_int,
                  "n_train": positive_int, "n_test": positive_int, "steps": positive_int,
