@@ -1,6 +1,8 @@
-"""The example notebooks execute end to end (nbclient): examples/quickstart.ipynb at a
-small size, examples/own_plant.ipynb as it is; a number each prints is checked against a
-jl.simulate run made here."""
+"""The example notebooks execute end to end (nbclient), each at a small size set through its
+environment variables; a number each prints is checked against a jl.simulate run made here.
+
+The kernel uses this run's XLA disk cache (root conftest.py): a program the notebook and
+the test both compile (quickstart's first jl.simulate) is compiled once."""
 
 import re
 from pathlib import Path
@@ -16,7 +18,19 @@ import jilmpc as jl
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 NOTEBOOK = EXAMPLES / "quickstart.ipynb"
 SMALL = {"JILMPC_NB_N": "40", "JILMPC_NB_BATCHES": "3", "JILMPC_NB_REALISATIONS": "4",
-         "JILMPC_NB_STEPS": "2", "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+         "JILMPC_NB_STEPS": "2"}
+OWN_PLANT_REALISATIONS = 4
+
+
+def _kernel_env(monkeypatch, sizes):
+    """The notebook's sizes, CPU, no display, and this run's XLA disk cache for the kernel."""
+    env = {**sizes, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+    cache = jax.config.jax_compilation_cache_dir
+    if cache:
+        env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
 
 
 def _execute(path: Path):
@@ -34,8 +48,7 @@ def test_quickstart_notebook_runs(monkeypatch):
     # At the small size the notebook prints the error norms of its first jl.simulate run
     # (4 decimals); the same plant and ILMPC, built here at N = 40 and 3 batches, must give
     # them to that rounding (atol 5e-5 + 1e-12).
-    for k, v in SMALL.items():
-        monkeypatch.setenv(k, v)
+    _kernel_env(monkeypatch, SMALL)
     outputs, errors = _execute(NOTEBOOK)
     assert not errors
     assert "(4, 3)" in outputs  # the sweep's (realisations, batches)
@@ -64,11 +77,10 @@ def _tanks(s, h, q, p):
 
 def test_own_plant_notebook_runs_and_matches_simulate(monkeypatch):
     # The notebook prints ILMPC's error norm in the last batch of realisation 0 of its
-    # 64-realisation sweep (key 1). The same plant and ILMPC, built here, under one
-    # jl.simulate with that realisation's key must give the same number (the sweep is a
-    # vmap of simulate: equal to rounding).
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    # sweep (key 1; 4 realisations here, 64 by default). The same plant and ILMPC, built
+    # here, under one jl.simulate with that realisation's key must give the same number
+    # (the sweep is a vmap of simulate: equal to rounding).
+    _kernel_env(monkeypatch, {"JILMPC_NB_REALISATIONS": str(OWN_PLANT_REALISATIONS)})
     outputs, errors = _execute(EXAMPLES / "own_plant.ipynb")
     assert not errors
     for name in ("ILMPC", "Q-ILC", "PTP ILMPC"):
@@ -85,6 +97,7 @@ def test_own_plant_notebook_runs_and_matches_simulate(monkeypatch):
     r = 0.5 * (1.0 - np.exp(-np.arange(1, N + 1) * dt / 4.0))[:, None] ** 2
     ctrl = jl.ILMPC(jl.linear_model(plant, h_s, [q_s]), reference=r, p=20, m=5, Q=1.0, W=0.1,
                     u_bounds=(-q_s, 1.0 - q_s), noise=jl.Noise(Qx=1e-3, Qu=1e-4, Rn=1e-4))
-    rec = jl.simulate(plant, ctrl, K, jax.random.split(jax.random.key(1), 64)[0])
+    key0 = jax.random.split(jax.random.key(1), OWN_PLANT_REALISATIONS)[0]
+    rec = jl.simulate(plant, ctrl, K, key0)
     assert K == 8
     np.testing.assert_allclose(printed, float(rec.error_norm[-1]), rtol=1e-9)
