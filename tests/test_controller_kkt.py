@@ -19,12 +19,13 @@ of those moves, the applied input being u_{k−1}(t) + Δu(t):
   on the others;
 * the masked tail of Δu^m (beyond m_t) is 0, and the reported slack is max ε.
 
-Tolerances: the controller returns a polished active-set solution; over 160 explored
-draws the residuals were ≤ 7e-13 (stationarity) and ≤ 5e-13 (feasibility), so 1e-8 and
-1e-9 leave margin for round-off, while moving z by 1e-3 along a random direction gave a
-residual ≥ 6e-3 (asserted > 1e-6 in every example: the check can fail). Every example must
-have an active hard input row (u or δu; both were active in 33 of the last 40 explored
-draws) and a violated soft y bound (40 of 40).
+Tolerances: the controller returns a polished active-set solution; over 140 explored
+draws the residuals were ≤ 5.7e-13 (stationarity), ≤ 2.5e-13 (feasibility) and ≤ 9e-14
+(complementarity), so 1e-8, 1e-9 and 1e-10 leave margin for round-off, while moving z by
+1e-3 along a random direction gave a residual ≥ 4.4e-3 (asserted > 1e-6 in every example:
+the check can fail). Every example must have a hard input row active in its first QP (the
+bounds are set so that the plan with the soft y bound alone breaks one; the QP is convex)
+and a violated soft y bound somewhere (140 of 140 draws; u and δu rows both active in 129).
 """
 
 import equinox as eqx
@@ -95,19 +96,25 @@ def _example(seed, amp, y_frac, u_frac, du_frac, q2, r, pw, w, s, e):
     offset = 0.1 * rng.standard_normal(NY)
     wts = dict(p=P_HOR, m=M_HOR, Q=np.diag([1.0, q2]), S=s, R=r, P=pw, W=w, E=e)
     # bounds scaled to batch 1's first plan (the reference QP at t = 0 after the zero-input
-    # batch 0, Δx̂ = 0), so that they bind whatever the drawn gains: δu and u bounds to
-    # fractions of its largest move without bounds, the y bound to a fraction of its
-    # largest predicted output under those input bounds
+    # batch 0, Δx̂ = 0: the controller's first QP), so that they bind whatever the drawn
+    # gains: δu and u bounds to fractions of its largest move without bounds, the y bound to
+    # a fraction of its largest predicted output under those input bounds
     Y0, Z0, U0 = np.tile(offset, (N + 1, 1)), np.zeros((N + 1, 0)), np.zeros((N, NU))
 
     def first_plan(**b):
         q = ILMPCReference(A, B, C, Kg, ref, **wts, **b).qp(0, np.zeros(2 + NU), Y0, U0, Z0, U0, Z0)
         x = osqp_solve(q["H"], q["f"], q["A"], q["lo"], q["hi"])[0] if b else -np.linalg.solve(q["H"], q["f"])
-        return x, q["y0"] + q["Yz"] @ x
+        u = x[:M_HOR * NU].reshape(M_HOR, NU)       # u = Δu (batch 0 has u ≡ 0)
+        return u, np.diff(np.vstack([np.zeros(NU), u]), axis=0), q["y0"] + q["Yz"] @ x
 
-    du_max = du_frac * np.max(np.abs(first_plan()[0]))
+    du_max = du_frac * np.max(np.abs(first_plan()[1]))
     u_max = u_frac * du_max
-    y_max = y_frac * np.max(np.abs(first_plan(u_bounds=(-u_max, u_max), du_bounds=(-du_max, du_max))[1]))
+    y_max = y_frac * np.max(np.abs(first_plan(u_bounds=(-u_max, u_max), du_bounds=(-du_max, du_max))[2]))
+    # the plan with the soft y bound alone must break a hard bound (then, the QP being convex,
+    # a hard row is active in the controller's first QP): tighten the δu bound if it does not
+    u_s, du_s, _ = first_plan(y_bounds=(-y_max, y_max))
+    if np.max(np.abs(du_s)) <= du_max and np.max(np.abs(u_s)) <= u_max:
+        du_max = 0.9 * np.max(np.abs(du_s))
     kw = dict(wts, u_bounds=(-u_max, u_max), du_bounds=(-du_max, du_max), y_bounds=(-y_max, y_max))
     ctrl = jl.ILMPC(model, reference=ref, K=Kg, **kw)
     plant = LinearTestPlant(Ap, Bp, Cp, N, d=offset)
@@ -146,6 +153,8 @@ def _example(seed, amp, y_frac, u_frac, du_frac, q2, r, pw, w, s, e):
             stats["y"] += int(np.max(eps) > 1e-6)
             for key, v in (("primal", primal), ("stat", stat), ("comp", comp)):
                 stats[key] = max(stats[key], v)
+            if k == 1 and t == 0:
+                stats["first"] = int(np.any(act[:2 * nm]))
             if t == 0:   # the check can fail: a point 1e-3 away is no KKT point
                 p2, s2, _, _ = _kkt(q, z + 1e-3 * probe.standard_normal(z.shape))
                 stats["probe"] = min(stats["probe"], max(p2, s2))
@@ -160,5 +169,5 @@ def _example(seed, amp, y_frac, u_frac, du_frac, q2, r, pw, w, s, e):
 def test_closed_loop_qps_satisfy_kkt(seed, amp, y_frac, u_frac, du_frac, q2, r, pw, w, s, e):
     stats = _example(seed, amp, y_frac, u_frac, du_frac, q2, r, pw, w, s, e)
     assert stats["probe"] > 1e-6                 # the check rejects a point 1e-3 away
-    assert stats["u"] + stats["du"] >= 1, stats  # a hard input row is active somewhere
+    assert stats["first"] == 1, stats            # a hard input row is active at t = 0, k = 1
     assert stats["y"] >= 1, stats                # and a soft output bound is violated
