@@ -29,7 +29,8 @@ SADDLE = np.diag([1.0, -1e-3])                # issue #14: the saddle was report
 
 @jax.jit
 def _traced(H, f, A, lo, hi):
-    return qp.solve_prepared(qp.prepare(H, A), f, lo, hi)
+    """qp.solve on traced data: no Python check runs, its prepare + solve_prepared report."""
+    return qp.solve(H, f, A, lo, hi)
 
 
 @jax.jit
@@ -56,9 +57,6 @@ def test_traced_nonconvex_H_is_NON_CONVEX_never_SOLVED():
         np.testing.assert_array_equal(np.asarray(sol.x), 0.0)   # documented: x = 0
         sol = _traced_box(jnp.asarray(H), f, -jnp.ones(2), jnp.ones(2))
         assert int(sol.status) == qp.NON_CONVEX
-    # qp.solve under jit (H traced: no Python check) reports it too
-    sol = jax.jit(lambda H: qp.solve(H, f, A, lo, hi))(jnp.asarray(SADDLE))
-    assert int(sol.status) == qp.NON_CONVEX
 
 
 def test_vmapped_lanes_keep_their_own_verdict():
@@ -85,7 +83,7 @@ def test_psd_singular_H_is_not_flagged():
     for sol in (qp.solve(H, f, A, lo, hi), _traced(*(jnp.asarray(v) for v in (H, f, A, lo, hi)))):
         ok, ref, err = bench.robust_verdict(H, f, A, lo, hi, sol)
         assert ok, (int(sol.status), ref, err)
-    assert int(qp.prepare(jnp.asarray(H)).status) == qp.SOLVED
+    assert int(jax.jit(qp.prepare)(jnp.asarray(H)).status) == qp.SOLVED
 
 
 # ------------------------------------------------------------------ f, bounds, unbounded (#14.2)
@@ -127,23 +125,36 @@ def test_traced_lo_above_hi_is_primal_infeasible():
     assert int(sol.status) == qp.PRIMAL_INFEASIBLE
 
 
+def _box3(H2, f2, lo2, hi2):
+    """A 2-variable box problem with a third variable of its own (H₃₃ = 1, f₃ = 0, bounds
+    [−1, 1]: x₃ = 0), so that every box case below is one compiled n = 3 program."""
+    H = np.zeros((3, 3))
+    H[:2, :2], H[2, 2] = H2, 1.0
+    return H, np.append(f2, 0.0), np.append(lo2, -1.0), np.append(hi2, 1.0)
+
+
 def test_unbounded_box_problem_is_dual_infeasible():
     """H = 0 (and a rank-1 H), f with a descent direction no bound stops: the box (FISTA)
     path had no certificate and ran to MAX_ITER at x ≈ −7.7e302."""
-    cases = [(np.zeros((2, 2)), np.array([1.0, 0.0]), np.array([-np.inf, 0.0]),
-              np.array([np.inf, 1.0])),
-             (np.ones((2, 2)), np.array([1.0, -1.0]), None, None),
+    cases = [_box3(np.zeros((2, 2)), np.array([1.0, 0.0]), np.array([-np.inf, 0.0]),
+                   np.array([np.inf, 1.0])),
+             _box3(np.ones((2, 2)), np.array([1.0, -1.0]), np.full(2, -np.inf),
+                   np.full(2, np.inf)),
              (np.zeros((3, 3)), np.array([0.0, -2.0, 1.0]), -np.ones(3),
               np.array([1.0, np.inf, 1.0]))]
     for H, f, lo, hi in cases:
         sol = qp.solve(H, f, None, lo, hi)
         assert int(sol.status) == qp.DUAL_INFEASIBLE
         assert np.all(np.isfinite(np.asarray(sol.x)))
+    # no bounds at all (lo = hi = None) on H = 0: unbounded along −f
+    sol = qp.solve(np.zeros((3, 3)), np.array([0.0, -2.0, 1.0]))
+    assert int(sol.status) == qp.DUAL_INFEASIBLE
     # the same directions blocked by a bound: bounded, solved (x against the closed form)
-    sol = qp.solve(np.ones((2, 2)), np.array([1.0, -1.0]), None, np.array([-1.0, -np.inf]),
-                   np.array([np.inf, 1.0]))
+    H, f, lo, hi = _box3(np.ones((2, 2)), np.array([1.0, -1.0]), np.array([-1.0, -np.inf]),
+                         np.array([np.inf, 1.0]))
+    sol = qp.solve(H, f, None, lo, hi)
     assert int(sol.status) == qp.SOLVED
-    np.testing.assert_allclose(np.asarray(sol.x), [-1.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sol.x), [-1.0, 1.0, 0.0], atol=1e-12)
     # the general-A path certifies the same problem
     sol = qp.solve(np.zeros((2, 2)), np.array([1.0, 0.0]), np.array([[0.0, 1.0]]),
                    np.array([0.0]), np.array([1.0]))
