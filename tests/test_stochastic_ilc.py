@@ -106,12 +106,41 @@ def _example(N, K):
     return plant, refs
 
 
-def _run(plant, ctrl, K, keys):
-    """Measured-output error norms ‖r_k − ỹ_k(1..N)‖ (n_keys, K) of jl.simulate, vmapped."""
-    def one(k):
-        rec = jl.simulate(plant, ctrl, K, k)
-        return jnp.linalg.norm((rec.reference - rec.y_meas[:, 1:]).reshape(K, -1), axis=1)
-    return np.asarray(jax.vmap(one)(keys))
+def _norms(rec, K):
+    """Measured-output error norms ‖r_k − ỹ_k(1..N)‖ (n_keys, K) of vmapped jl.simulate records."""
+    return np.asarray(jnp.linalg.norm((rec.reference - rec.y_meas[:, :, 1:]).reshape(
+        rec.u.shape[0], K, -1), axis=2))
+
+
+# One vmapped closed loop per controller (each a separate compile), shared by
+# test_simulate_small_vmap and test_simulate_rls_options: N = 40, K = 6 batches, 3 noise keys.
+N_RUN, K_RUN = 40, 6
+CONTROLLERS = {
+    "deterministic": dict(approach="deterministic", ident=lambda: jl.ILI(N_RUN)),
+    "batch": dict(approach="batch", ident=lambda: jl.ILI(N_RUN)),
+    "time": dict(approach="time", ident=lambda: None),
+    "deterministic-rls": dict(approach="deterministic", ident=lambda: jl.ILI(N_RUN, gain="rls")),
+    "batch-rls": dict(approach="batch", ident=lambda: jl.ILI(N_RUN, gain="rls")),
+    "time-rls": dict(approach="time", ident=lambda: jl.OKID(gain="rls")),
+}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """(refs, get): get(name) is the vmapped jl.Record (3 keys) of CONTROLLERS[name],
+    computed on first use."""
+    plant, refs = _example(N_RUN, K_RUN)
+    keys = jax.random.split(jax.random.key(2), 3)
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            c = CONTROLLERS[name]
+            ctrl = jl.StochasticILC(c["approach"], refs, jnp.ones(N_RUN), ident=c["ident"]())
+            cache[name] = jax.vmap(lambda k: jl.simulate(plant, ctrl, K_RUN, k))(keys)
+        return cache[name]
+
+    return refs, get
 
 
 def test_stochastic_plant_against_loop():
@@ -141,13 +170,11 @@ def test_deterministic_law_against_numpy_loop():
         u = u + np.linalg.solve(G, R[k + 1] - np.asarray(rec.y_meas[k, 1:, 0]))
 
 
-def test_simulate_small_vmap():
-    N, K = 40, 5
-    plant, refs = _example(N, K)
-    keys = jax.random.split(jax.random.key(2), 3)
+def test_simulate_small_vmap(runs):
+    refs, get = runs
+    N, K = N_RUN, K_RUN
     for ap in ("deterministic", "batch", "time"):
-        en = _run(plant, jl.StochasticILC(ap, refs, jnp.ones(N), ident=jl.ILI(N) if ap != "time" else None),
-                  K, keys)
+        en = _norms(get(ap), K)
         assert en.shape == (3, K)
         assert np.all(np.isfinite(en))
         # from batch 2 on the error is at the noise level, far below the step batch
@@ -162,19 +189,17 @@ def test_simulate_small_vmap():
         jl.StochasticILC("batch", refs[:, :-1], jnp.ones(N))
 
 
-def test_simulate_rls_options():
-    N, K = 40, 6
-    plant, refs = _example(N, K)
-    keys = jax.random.split(jax.random.key(2), 2)
+def test_simulate_rls_options(runs):
+    _, get = runs
+    N, K = N_RUN, K_RUN
     # noise-free identification with p = N: every batch fits exactly, so accumulating the
     # fit over batches changes nothing
     for ap in ("deterministic", "batch"):
-        a = _run(plant, jl.StochasticILC(ap, refs, jnp.ones(N), ident=jl.ILI(N)), K, keys)
-        b = _run(plant, jl.StochasticILC(ap, refs, jnp.ones(N), ident=jl.ILI(N, gain="rls")), K, keys)
+        a, b = _norms(get(ap), K), _norms(get(f"{ap}-rls"), K)
         np.testing.assert_allclose(b, a, rtol=1e-4)
     # approach 2 with OKID accumulated over batches (noise-free Ū_k is rank deficient, the
     # observer is not unique, so only its tracking is compared): at the noise level from batch 2
-    c = _run(plant, jl.StochasticILC("time", refs, jnp.ones(N), ident=jl.OKID(gain="rls")), K, keys)
+    c = _norms(get("time-rls"), K)
     assert np.all(c[:, 1:] < 0.2 * c[:, :1])
     with pytest.raises(ValueError, match="ident_gain"):
         jl.ILI(20, gain="kalman")
