@@ -377,10 +377,10 @@ def test_odeplant_grad_of_simulate_against_finite_differences():
         return jnp.sum(yt**2)
 
     for f, rtol in ((loss_open, 1e-6), (loss, 1e-4)):
-        f_jit, g_jit = jax.jit(f), jax.jit(jax.grad(f))   # one compile each; mu is traced
-        g = float(g_jit(jnp.asarray(0.8)))
+        vg = jax.jit(jax.value_and_grad(f))   # one compile gives values and gradient; mu traced
+        g = float(vg(jnp.asarray(0.8))[1])
         h = 1e-5
-        fd = (float(f_jit(jnp.asarray(0.8 + h))) - float(f_jit(jnp.asarray(0.8 - h)))) / (2 * h)
+        fd = (float(vg(jnp.asarray(0.8 + h))[0]) - float(vg(jnp.asarray(0.8 - h))[0])) / (2 * h)
         assert abs(g - fd) <= rtol * abs(fd), (g, fd)
 
 
