@@ -96,17 +96,22 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, M=M, e=sg(e), box=box)
 
 
-def _add(M, Ninv, rows_k, p, tol):
+def _coeffs(M, Ninv, rows_k, p):
+    """Row p's column on the set, u = M_Sp (zero on empty slots), and its coefficients
+    w = Ninv u."""
+    valid = rows_k >= 0
+    u = jnp.where(valid, M[jnp.maximum(rows_k, 0), p], 0.0)
+    return u, Ninv @ u
+
+
+def _border(Ninv, rows_k, p, u, w, mpp, tol):
     """Bordered update of Ninv = (M_SS)⁻¹ (slot coordinates, identity on empty slots)
-    for row p entering the first free slot. Returns (Ninv, rows_k, ok, full, w): ok False
-    when there is no free slot (full) or p is (numerically) dependent on the set; w =
-    Ninv M_Sp are p's coefficients on the set."""
+    for row p entering the first free slot, from u = M_Sp, w = Ninv u and mpp = M_pp.
+    Returns (Ninv, rows_k, ok, full): ok False when there is no free slot (full) or p is
+    (numerically) dependent on the set (Schur complement mpp − uᵀw ≤ tol·|mpp|)."""
     k = rows_k.shape[0]
     valid = rows_k >= 0
     s = jnp.argmin(valid)
-    u = jnp.where(valid, M[jnp.maximum(rows_k, 0), p], 0.0)
-    w = Ninv @ u
-    mpp = M[p, p]
     gam = mpp - u @ w
     ok = (gam > tol * jnp.abs(mpp)) & ~jnp.all(valid) & jnp.isfinite(gam)
     g = jnp.where(ok, gam, 1.0)
@@ -115,7 +120,15 @@ def _add(M, Ninv, rows_k, p, tol):
     Nn = jnp.where(es[:, None], (-w / g)[None, :], Nn)
     Nn = jnp.where(es[None, :], (-w / g)[:, None], Nn)
     Nn = jnp.where(es[:, None] & es[None, :], 1.0 / g, Nn)
-    return jnp.where(ok, Nn, Ninv), jnp.where(ok & es, p, rows_k), ok, jnp.all(valid), w
+    return jnp.where(ok, Nn, Ninv), jnp.where(ok & es, p, rows_k), ok, jnp.all(valid)
+
+
+def _add(M, Ninv, rows_k, p, tol):
+    """:func:`_border` for row p (its column and coefficients gathered here). Returns
+    (Ninv, rows_k, ok, full, w)."""
+    u, w = _coeffs(M, Ninv, rows_k, p)
+    Nn, rn, ok, full = _border(Ninv, rows_k, p, u, w, M[p, p], tol)
+    return Nn, rn, ok, full, w
 
 
 def _drop(Ninv, rows_k, slot):
@@ -196,13 +209,18 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
                                   (jnp.asarray(0, jnp.int32), N0, rows0))
     up0 = wup   # side of each row while in the set
 
+    def scatter(rows_k, yk):
+        """The slot values yk as a full (m,) vector (zero off the set)."""
+        valid = rows_k >= 0
+        return jnp.zeros((m,), dt).at[jnp.where(valid, rows_k, m)].add(yk, mode="drop")
+
     def solve_set(Ninv, rows_k, up):
         valid = rows_k >= 0
         ri = jnp.maximum(rows_k, 0)
         b = jnp.where(up[ri], bhi[ri], blo[ri])
         yk = Ninv @ jnp.where(valid, v[ri] - b, 0.0)
         yk = jnp.where(valid, yk, 0.0)
-        xk = xu - G[ri].T @ yk
+        xk = xu - scatter(rows_k, yk) @ G     # a dense product with the shared G
         return yk, xk, rows(xk)
 
     def body(c):
@@ -234,23 +252,41 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         # the one change of this iteration
         drop_slot = jnp.where(has_p, jb, jw)
         dropping = partial | (~has_p & any_wrong)
-        Nd, rd = _drop(Ninv, rows_k, drop_slot)
-        Na, ra, ok_add, full, w = _add(M, Ninv, rows_k, q, _GAMMA_TOL)
+        # q's coefficients on the current set: independent (enters), dependent on hard rows
+        # of S (a pure dual step first frees one of them), or no free slot
+        u, w = _coeffs(M, Ninv, rows_k, q)
+        mqq = M[q, q]
+        gam = mqq - u @ w
+        full = jnp.all(valid)
+        ok_add = (gam > _GAMMA_TOL * jnp.abs(mqq)) & ~full & jnp.isfinite(gam)
+        dependent = adding & ~ok_add & ~full
         # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
         # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
-        dependent = adding & ~ok_add & ~full
         sig = jnp.where(rt[q] > hi[q], 1.0, -1.0)
         sw = sig * w
         tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
         jd = jnp.argmin(tdep)
         tstar = tdep[jd]
-        N2, r2 = _drop(Ninv, rows_k, jd)
-        N2, r2, ok2, _, _ = _add(M, N2, r2, q, _GAMMA_TOL)
+        # the change of this iteration: at most one drop, then at most one add (both for a
+        # dependent q), each a rank-one update of (M_SS)⁻¹; after dropping slot j, q's
+        # coefficients are w − Ninv[:, j] w_j / Ninv[j, j] (zero at j): no second product
+        slot = jnp.where(dependent, jd, drop_slot)
+        do_drop = dropping | dependent
+        Nd, rd = _drop(Ninv, rows_k, slot)
+        es = jnp.arange(k) == slot
+        col = Ninv[:, slot]
+        piv = jnp.where(col[slot] != 0, col[slot], 1.0)
+        wd = jnp.where(es, 0.0, w - col * (w[slot] / piv))
+        Nb = jnp.where(do_drop, Nd, Ninv)
+        rb = jnp.where(do_drop, rd, rows_k)
+        ub = jnp.where(do_drop & es, 0.0, u)
+        wb = jnp.where(do_drop, wd, w)
+        Na, ra, ok2, _ = _border(Nb, rb, q, ub, wb, mqq, _GAMMA_TOL)
         ydep = jnp.where(jnp.arange(k) == jd, 0.0, yt - tstar * sw)
-        ydep = jnp.where(r2 == q, sig * tstar, ydep)
+        ydep = jnp.where(ra == q, sig * tstar, ydep)
         dep_fail = dependent & (~jnp.isfinite(tstar) | ~ok2)
-        Ninv = jnp.where(dropping, Nd, jnp.where(adding, jnp.where(dependent, N2, Na), Ninv))
-        rows_n = jnp.where(dropping, rd, jnp.where(adding, jnp.where(dependent, r2, ra), rows_k))
+        Ninv = jnp.where(adding, Na, Nb)
+        rows_n = jnp.where(adding, ra, rb)
         up = jnp.where(adding, up.at[q].set(rt[q] > hi[q]), up)
         # the iterate: S's solution (no pending row, or a full step), or the partial step
         yp = yc + step * (yt - yc)
@@ -288,8 +324,8 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     Mss = jnp.where(valid[:, None] & valid[None, :], M[ri[:, None], ri[None, :]], 0.0)
     rhs = jnp.where(valid, v[ri] - jnp.where(up[ri], bhi[ri], blo[ri]), 0.0)
     yc = jnp.where(valid, yc + Ninv @ (rhs - Mss @ yc), 0.0)
-    x = xu - G[ri].T @ yc
-    y = jnp.zeros((m,), dt).at[jnp.maximum(rows_k, 0)].add(jnp.where(valid, yc, 0.0))
+    y = scatter(rows_k, yc)
+    x = xu - y @ G
     # multipliers within the set margin of the wrong sign are zero (weakly active rows)
     y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
     res = kkt.residuals(sg(fac.H), f, A, lo, hi, sg(fac.soft), x, y)

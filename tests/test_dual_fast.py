@@ -1,0 +1,123 @@
+"""jilmpc.qp.dual's working-set changes (one drop, then one add, per iteration, with q's
+coefficients carried through the drop; x = x_u − Gᵀy as one dense product), against
+quadprog (Goldfarb–Idnani in C, exact for strictly convex problems), and its gradient
+through the implicit VJP under vmap against central differences.
+
+Tolerances: 1e-10 on x relative to max(1, |x|∞): quadprog and the dual solve are both
+exact active-set methods in float64 on problems with cond(H) ≲ 1e3, so they agree to
+~1e-13; the margin covers the rounding of the rank-one updates over ≤ 40 changes.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import quadprog
+
+from jilmpc.qp.dual import prepare_dual, solve_dual
+from jilmpc.qp.implicit import implicit_xy
+
+
+def quadprog_ref(H, f, A, lo, hi):
+    """min ½xᵀHx + fᵀx s.t. lo ≤ A x ≤ hi (hard rows), by quadprog."""
+    eq = np.isfinite(lo) & (lo == hi)
+    up = np.isfinite(hi) & ~eq
+    low = np.isfinite(lo) & ~eq
+    C = np.concatenate([A[eq], -A[up], A[low]], axis=0)
+    b = np.concatenate([lo[eq], -hi[up], lo[low]])
+    return quadprog.solve_qp(H, -f, C.T, b, int(eq.sum()))[0]
+
+
+def problem(rng, n=7, m=18):
+    B = rng.standard_normal((n, n))
+    H = B @ B.T + 0.5 * np.eye(n)
+    A = rng.standard_normal((m, n))
+    lo = -rng.uniform(0.1, 1.0, m)
+    hi = rng.uniform(0.1, 1.0, m)
+    lo[0] = hi[0] = 0.1           # an equality row
+    lo[1] = -np.inf               # one-sided
+    f = 4.0 * rng.standard_normal(n)
+    return H, f, A, lo, hi
+
+
+_batched = jax.jit(jax.vmap(lambda fac, f, lo, hi, y0: solve_dual(fac, f, lo, hi, y0, k_max=18,
+                                                                  max_iter=60),
+                            in_axes=(None, None, None, None, 0)))
+
+
+def test_wrong_warm_sets_reach_quadprogs_solution():
+    """Random warm sets of 4 rows (most of them wrong: rows to drop, rows to add, both
+    sides) for 10 problems, each vmapped over 16 warm starts: every lane is accepted and
+    equals quadprog."""
+    rng = np.random.default_rng(11)
+    n_drop = 0
+    for _ in range(10):
+        H, f, A, lo, hi = problem(rng)
+        xr = quadprog_ref(H, f, A, lo, hi)
+        y0 = rng.choice([-1.0, 1.0], size=(16, A.shape[0]))
+        keep = np.argsort(rng.uniform(size=y0.shape), axis=1) < 4
+        y0 = np.where(keep, y0, 0.0)
+        x, y, ok, it = _batched(prepare_dual(H, A), f, lo, hi, jnp.asarray(y0))
+        assert bool(jnp.all(ok))
+        scale = max(1.0, float(np.abs(xr).max()))
+        np.testing.assert_allclose(np.asarray(x), np.broadcast_to(xr, x.shape), rtol=0,
+                                   atol=1e-10 * scale)
+        x, y = np.asarray(x), np.asarray(y)
+        assert np.max(np.abs(x @ H + f + y @ A)) < 1e-10 * max(1.0, np.abs(f).max())
+        # lanes whose warm set held rows that are not active at the solution had to drop them
+        final = y != 0
+        n_drop += int(np.sum(np.any((y0 != 0) & ~final, axis=1)))
+    assert n_drop > 50
+
+
+def test_dependent_violated_row_takes_the_pure_dual_step():
+    """a₃ = a₁ + a₂ with hi₃ < hi₁ + hi₂: from the warm set {a₁, a₂} (both at their upper
+    bound) row 3 is violated and dependent on the set, so the solve must free a₁ or a₂ by a
+    pure dual step before row 3 enters; the answer equals quadprog's."""
+    rng = np.random.default_rng(5)
+    n = 5
+    B = rng.standard_normal((n, n))
+    H = B @ B.T + np.eye(n)
+    a1, a2 = rng.standard_normal(n), rng.standard_normal(n)
+    A = np.stack([a1, a2, a1 + a2, rng.standard_normal(n)])
+    lo = np.array([-np.inf, -np.inf, -np.inf, -5.0])
+    hi = np.array([1.0, 1.0, 1.5, 5.0])
+    f = -20.0 * H @ np.linalg.lstsq(A[:2], np.array([2.0, 2.0]), rcond=None)[0]
+    xr = quadprog_ref(H, f, A, lo, hi)
+    assert abs(xr @ A[2] - 1.5) < 1e-9           # row 3 is active at the solution
+    fac = prepare_dual(H, A)
+    x0, _, ok0, _ = solve_dual(fac, f, lo, hi, jnp.array([1.0, 1.0, 0.0, 0.0]), k_max=4,
+                               max_iter=20)
+    # the warm set {a1, a2} alone is not feasible for row 3: the dependent branch is needed
+    xs = np.linalg.solve(np.block([[H, A[:2].T], [A[:2], np.zeros((2, 2))]]),
+                         np.concatenate([-f, hi[:2]]))[:n]
+    assert xs @ A[2] > hi[2] + 0.1
+    assert bool(ok0)
+    np.testing.assert_allclose(np.asarray(x0), xr, rtol=0, atol=1e-10 * max(1.0, np.abs(xr).max()))
+
+
+def test_vmapped_gradient_through_the_implicit_vjp_matches_central_differences():
+    """d(cᵀx)/d f for 3 right-hand sides, jax.vmap(jax.grad) through solve_dual +
+    implicit_xy, against central differences of the solve itself. Inside one active set x
+    is affine in f, so the differences are exact up to rounding: step 1e-5 and tolerance
+    1e-7 relative (rounding ~1e-16 / 1e-5 of |x|)."""
+    rng = np.random.default_rng(7)
+    H, f, A, lo, hi = problem(rng)
+    soft = np.where(np.arange(A.shape[0]) % 3 == 2, 50.0, np.inf)
+    fac = prepare_dual(H, A, soft)
+    c = jnp.asarray(rng.standard_normal(H.shape[0]))
+
+    def x_of(g):
+        x, y, ok, _ = solve_dual(fac, g, lo, hi, k_max=7, max_iter=40)
+        return implicit_xy(fac.H, fac.A, fac.soft, g, lo, hi, x, y)[0], ok
+
+    fs = jnp.asarray(f[None, :] + 0.3 * rng.standard_normal((3, H.shape[0])))
+    grads = jax.jit(jax.vmap(jax.grad(lambda g: c @ x_of(g)[0])))(fs)
+    xs, oks = jax.jit(jax.vmap(x_of))(fs)
+    assert bool(jnp.all(oks))
+    assert int(jnp.max(jnp.sum(jnp.abs(A @ xs.T - hi[:, None]) < 1e-9, axis=0))) >= 1
+    h = 1e-5
+    eye = np.eye(H.shape[0])
+    plus = jax.jit(jax.vmap(lambda g: c @ x_of(g)[0]))
+    fd = np.stack([(np.asarray(plus(fs + h * eye[j][None, :])) - np.asarray(plus(fs - h * eye[j][None, :]))) / (2 * h)
+                   for j in range(H.shape[0])], axis=1)
+    np.testing.assert_allclose(np.asarray(grads), fd, rtol=1e-7, atol=1e-7 * np.abs(fd).max())
