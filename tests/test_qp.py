@@ -234,15 +234,18 @@ def _finite(sol):
 
 
 def test_status_infeasible_unbounded_max_iter():
+    # the small problems are padded (H = I on the extra variables, rows without bounds) into
+    # the (12, 40) shape of test_matches_osqp_reference_and_box_path: one compiled solve
     H = np.eye(2)
     f = np.array([1.0, -1.0])
     A = np.array([[1.0, 1.0], [1.0, 1.0], [1.0, 0.0]])
-    sol = qp.solve(H, f, A, np.array([1.0, -np.inf, -1.0]), np.array([np.inf, 0.0, 1.0]))
+    sol = qp.solve(*pad(H, f, A, np.array([1.0, -np.inf, -1.0]), np.array([np.inf, 0.0, 1.0]),
+                        12, 40))
     assert int(sol.status) == qp.PRIMAL_INFEASIBLE and _finite(sol)
-    # unbounded: H PSD, f pushes x0 → -inf along a free direction
+    # unbounded: H PSD, f pushes x[1] → -inf along a free direction
     Hs = np.diag([1.0, 0.0])
-    sol = qp.solve(Hs, np.array([0.0, 1.0]), np.array([[1.0, 0.0]]), np.array([-1.0]),
-                   np.array([1.0]))
+    sol = qp.solve(*pad(Hs, np.array([0.0, 1.0]), np.array([[1.0, 0.0]]), np.array([-1.0]),
+                        np.array([1.0]), 12, 40))
     assert int(sol.status) == qp.DUAL_INFEASIBLE and _finite(sol)
     rng = np.random.default_rng(5)
     prob = random_qp(rng, 12, 40, cond=1e5)
@@ -289,9 +292,10 @@ def test_vmap_1000_problems_equals_loop():
 def test_shared_preparation_and_warm_start():
     rng = np.random.default_rng(8)
     H, f, A, lo, hi = random_qp(rng, 12, 40, cond=1e2)
-    pp = jax.jit(qp.prepare)(H, A)
     fs = jnp.asarray(f)[None, :] * (1.0 + 0.1 * jnp.arange(16.0))[:, None]
-    sols = jax.jit(jax.vmap(qp.solve_prepared, in_axes=(None, 0, None, None)))(pp, fs, lo, hi)
+    # one preparation shared by the 16 right-hand sides (in_axes None), one program
+    shared = jax.vmap(qp.solve_prepared, in_axes=(None, 0, None, None))
+    sols = jax.jit(lambda H, A, fs, lo, hi: shared(qp.prepare(H, A), fs, lo, hi))(H, A, fs, lo, hi)
     for k in (0, 7, 15):
         xr = quadprog_ref(H, np.asarray(fs[k]), A, lo, hi)
         np.testing.assert_allclose(sols.x[k], xr, atol=1e-8 * max(1, np.max(np.abs(xr))))
@@ -328,8 +332,10 @@ def test_implicit_gradient_matches_finite_differences_and_unrolled():
     act = np.abs(y) > 1e-6
     slack = np.minimum(np.asarray(hi - A @ sol.x), np.asarray(A @ sol.x - lo))
     assert act.sum() >= 2 and np.all(np.abs(slack[~act]) > 1e-4)  # strictly complementary
-    loss = jax.jit(_loss)
-    grads = jax.jit(jax.grad(_loss, argnums=(0, 1, 2, 3, 4)))(H, f, A, lo, hi)
+    # one program gives the loss (for the differences) and its gradient
+    vg = jax.jit(jax.value_and_grad(_loss, argnums=(0, 1, 2, 3, 4)))
+    loss = lambda *a: vg(*a)[0]
+    grads = vg(H, f, A, lo, hi)[1]
     eps = 1e-6
     rng = np.random.default_rng(0)
     names = ["H", "f", "A", "lo", "hi"]
@@ -374,9 +380,10 @@ def test_soft_weight_gradient_matches_finite_differences():
     Ax = np.asarray(A @ sol.x)
     dist = np.maximum(np.maximum(Ax - np.asarray(hi), np.asarray(lo) - Ax), 0.0)
     assert np.all(dist[:5][np.abs(np.asarray(sol.y[:5])) > 0] > 1e-3)   # soft rows in use
-    gw, gf = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(w0), f)
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))   # loss values and gradient
+    gw, gf = vg(jnp.asarray(w0), f)[1]
     assert np.all(np.asarray(gw[5:]) == 0.0) and np.all(np.isfinite(np.asarray(gw)))
-    lj = jax.jit(loss)
+    lj = lambda w, f: vg(w, f)[0]
     eps = 1e-6
     for i in range(5):
         wp, wm = w0.copy(), w0.copy()
@@ -398,7 +405,7 @@ def test_gradient_finite_at_degenerate_point_and_box_path():
     A = jnp.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     lo = jnp.full(3, -jnp.inf)
     hi = jnp.array([0.5, 0.5, 1.0])            # row 3 weakly active: x2 = 1 with y = 0
-    g = jax.grad(_loss, argnums=(0, 1, 2, 3, 4))(H, f, A, lo, hi)
+    g = jax.jit(jax.grad(_loss, argnums=(0, 1, 2, 3, 4)))(H, f, A, lo, hi)
     assert all(bool(jnp.all(jnp.isfinite(v))) for v in g)
 
     def box_loss(f, hi):
@@ -408,7 +415,7 @@ def test_gradient_finite_at_degenerate_point_and_box_path():
 
     f0 = jnp.array([-4.0, 0.5, 1.0])
     h0 = jnp.array([1.0, 1.0, 1.0])
-    gf, gh = jax.grad(box_loss, argnums=(0, 1))(f0, h0)
+    gf, gh = jax.jit(jax.grad(box_loss, argnums=(0, 1)))(f0, h0)
     # x = clip(-f/d, -1, hi): x1 = hi1 (active), x2 = -0.5, x3 = -1/3
     np.testing.assert_allclose(gf, [0.0, -2.0, -1.0], atol=1e-9)
     np.testing.assert_allclose(gh, [1.0, 0.0, 0.0], atol=1e-9)
