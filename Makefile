@@ -28,7 +28,7 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: every test, including a quick run of every experiment (~7 min on 2 cores).
+# CI's suite: every test, including a quick run of every experiment (13-19 min on 2 cores).
 test: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 --durations=25
 
