@@ -104,6 +104,11 @@ def _coeffs(M, Ninv, rows_k, p):
     return u, Ninv @ u
 
 
+def _independent(gam, mpp, full, tol):
+    """Row p may enter: a free slot and a Schur complement gam = mpp − uᵀw > tol·|mpp|."""
+    return (gam > tol * jnp.abs(mpp)) & ~full & jnp.isfinite(gam)
+
+
 def _border(Ninv, rows_k, p, u, w, mpp, tol):
     """Bordered update of Ninv = (M_SS)⁻¹ (slot coordinates, identity on empty slots)
     for row p entering the first free slot, from u = M_Sp, w = Ninv u and mpp = M_pp.
@@ -113,7 +118,7 @@ def _border(Ninv, rows_k, p, u, w, mpp, tol):
     valid = rows_k >= 0
     s = jnp.argmin(valid)
     gam = mpp - u @ w
-    ok = (gam > tol * jnp.abs(mpp)) & ~jnp.all(valid) & jnp.isfinite(gam)
+    ok = _independent(gam, mpp, jnp.all(valid), tol)
     g = jnp.where(ok, gam, 1.0)
     es = jnp.arange(k) == s
     Nn = Ninv + jnp.outer(w, w) / g
@@ -131,8 +136,10 @@ def _add(M, Ninv, rows_k, p, tol):
     return Nn, rn, ok, full, w
 
 
-def _drop(Ninv, rows_k, slot):
-    """Ninv with the slot's row removed (Schur complement), the slot emptied."""
+def _drop(Ninv, rows_k, slot, w=None):
+    """Ninv with the slot's row removed (Schur complement), the slot emptied. With w (a
+    row's coefficients Ninv u on the set) also its coefficients on the smaller set,
+    w − Ninv[:, j] w_j / Ninv[j, j] (zero at j), so no second product is needed."""
     k = rows_k.shape[0]
     es = jnp.arange(k) == slot
     col = Ninv[:, slot]
@@ -140,7 +147,9 @@ def _drop(Ninv, rows_k, slot):
     Nn = Ninv - jnp.outer(col, col) / piv
     eye = jnp.eye(k, dtype=Ninv.dtype)
     Nn = jnp.where(es[:, None] | es[None, :], eye, Nn)
-    return Nn, jnp.where(es, -1, rows_k)
+    if w is None:
+        return Nn, jnp.where(es, -1, rows_k)
+    return Nn, jnp.where(es, -1, rows_k), jnp.where(es, 0.0, w - col * (w[slot] / piv))
 
 
 def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: int):
@@ -258,7 +267,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         mqq = M[q, q]
         gam = mqq - u @ w
         full = jnp.all(valid)
-        ok_add = (gam > _GAMMA_TOL * jnp.abs(mqq)) & ~full & jnp.isfinite(gam)
+        ok_add = _independent(gam, mqq, full, _GAMMA_TOL)
         dependent = adding & ~ok_add & ~full
         # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
         # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
@@ -268,15 +277,12 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         jd = jnp.argmin(tdep)
         tstar = tdep[jd]
         # the change of this iteration: at most one drop, then at most one add (both for a
-        # dependent q), each a rank-one update of (M_SS)⁻¹; after dropping slot j, q's
-        # coefficients are w − Ninv[:, j] w_j / Ninv[j, j] (zero at j): no second product
+        # dependent q), each a rank-one update of (M_SS)⁻¹; q's coefficients come through
+        # the drop (no second product)
         slot = jnp.where(dependent, jd, drop_slot)
         do_drop = dropping | dependent
-        Nd, rd = _drop(Ninv, rows_k, slot)
+        Nd, rd, wd = _drop(Ninv, rows_k, slot, w)
         es = jnp.arange(k) == slot
-        col = Ninv[:, slot]
-        piv = jnp.where(col[slot] != 0, col[slot], 1.0)
-        wd = jnp.where(es, 0.0, w - col * (w[slot] / piv))
         Nb = jnp.where(do_drop, Nd, Ninv)
         rb = jnp.where(do_drop, rd, rows_k)
         ub = jnp.where(do_drop & es, 0.0, u)
