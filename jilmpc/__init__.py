@@ -5,7 +5,7 @@ numerics are float64: call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
 from . import analysis, controllers, estimation, identification, plants, qp, status, systems
-from ._misc import Float32Warning, after
+from ._misc import Float32Warning, after, widen_cpu_pool
 from .controllers import (
     ILI,
     ILMPC,

@@ -270,6 +270,23 @@ def psd_sqrt(M: jax.Array) -> jax.Array:
     return V * jnp.sqrt(jnp.clip(w, 0.0))[None, :]
 
 
+CPU_POOL_THREADS = 32
+
+
+def widen_cpu_pool(threads: int = CPU_POOL_THREADS) -> None:
+    """Size XLA's CPU intra-op thread pool to at least ``threads`` (``PJRT_NPROC``), unless set.
+
+    Why: the deadlock that :func:`after` avoids needs as many batched LAPACK calls ready at
+    once as the pool has threads, and XLA sizes the pool from the core count (2 on a 2-core
+    runner, where two independent vmapped factorisations anywhere in a program can hang it).
+    With 32 threads, 32 would have to be ready together. The setting takes effect only if it
+    is made before jax starts its CPU backend (the first array), and child processes inherit
+    it; an explicit ``PJRT_NPROC`` is left alone. The ``jilmpc`` command and the tests call
+    it; a notebook or script can call it first thing or set ``PJRT_NPROC`` itself.
+    """
+    os.environ.setdefault("PJRT_NPROC", str(max(int(threads), os.cpu_count() or 1)))
+
+
 def after(x, dep):
     """``x`` (any pytree), made to depend on ``dep``; numerically ``x`` exactly (public: ``jl.after``).
 

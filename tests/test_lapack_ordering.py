@@ -7,6 +7,10 @@ shapes of the ILMPC loop, of the QP and of the three Chapter 5 approaches under 
 and check the compiled program for such pairs (jl.after chains them).
 """
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -97,3 +101,34 @@ def test_lapack_calls_in_the_chapter5_approaches_run_one_at_a_time():
     # the detector itself: two independent batched factorisations are reported
     g = jax.jit(jax.vmap(lambda M: (jnp.linalg.cholesky(M), jnp.linalg.eigh(M)[0])))
     assert len(lapack_overlaps(g.lower(jnp.stack([jnp.eye(3)] * 2)).compile().as_text())) == 1
+
+
+_FOUR_INDEPENDENT = """
+import os, sys
+import jilmpc as jl
+jl.widen_cpu_pool()
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+@jax.jit
+def f(a, b):       # four batched LAPACK calls with no data path between them
+    return (jnp.linalg.cholesky(a).sum() + jnp.linalg.svd(b)[1].sum()
+            + jnp.linalg.eigh(a)[0].sum() + jnp.linalg.cholesky(2.0 * a).sum())
+x = jax.random.normal(jax.random.key(0), (64, 40, 40))
+spd = x @ x.mT + 40.0 * jnp.eye(40)
+for _ in range(200):
+    f(spd, x).block_until_ready()
+print(os.environ["PJRT_NPROC"], jax.devices()[0].platform)
+"""
+
+
+def test_widened_pool_runs_independent_batched_lapack_calls():
+    """jl.widen_cpu_pool is the suite's guard for code that jl.after does not chain: this
+    program hung in 3 of 3 runs on the 2-core dev VM with XLA's default pool (and with
+    PJRT_NPROC=2), and finished in ~4 s with the widened one. A regression hangs until the
+    timeout instead of passing."""
+    env = {k: v for k, v in os.environ.items() if k != "PJRT_NPROC"}
+    env["JAX_PLATFORMS"] = "cpu"
+    res = subprocess.run([sys.executable, "-c", _FOUR_INDEPENDENT], capture_output=True,
+                         text=True, timeout=180, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == [str(max(32, os.cpu_count() or 1)), "cpu"]
