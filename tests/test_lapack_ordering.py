@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +24,7 @@ from _hlo import lapack_overlaps
 DT = 0.25
 
 
-def _case(points=False):
+def _case(points=False, **kw):
     N = 24
     plant = jl.LinearPlant(([0.8], [15.0, 8.0, 1.0], DT), N=N,
                            disturbances=(jl.Disturbance(1.0, through=([0.2], [2.0, 1.0])),),
@@ -36,8 +37,8 @@ def _case(points=False):
     else:
         r = 1.0 - np.exp(-np.arange(1, N + 1) * DT / 8.0)
         ctrl = jl.ILMPC(model, reference=r[:, None], p=12, m=4, Q=1.0, W=0.1, E=100.0,
-                        u_bounds=(-1.5, 1.5), y_bounds=(-0.05, 1.05),
-                        noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4))
+                        noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4),
+                        **{"u_bounds": (-1.5, 1.5), "y_bounds": (-0.05, 1.05), **kw})
     return plant, ctrl
 
 
@@ -55,6 +56,28 @@ def test_vmapped_closed_loop_orders_its_lapack_calls():
     plant, ctrl = _case()
     _check(jax.vmap(lambda w, k: jl.simulate(plant, jl.with_weights(ctrl, W=w), 2, k).error_norm),
            jnp.linspace(0.05, 0.2, 4), keys)
+
+
+def test_box_and_dual_paths_order_their_lapack_calls():
+    # the input-bounds-only (box) QP and the dual active-set path: qp.prepare's eigvalsh and
+    # status Cholesky, the design's LU and the dual factorisations, batched over the N steps,
+    # had no data path between them (found in a full-suite HLO dump); the standalone
+    # ctrl.prepare() program and the vmapped jl.simulate are both checked
+    for kw in (dict(y_bounds=None), dict(y_bounds=None, qp_method="dual"), dict(qp_method="dual")):
+        plant, c = _case(**kw)
+        assert c.box == ("y_bounds" in kw)
+        arrays, static = eqx.partition(c, eqx.is_array)
+        _check(lambda a, s=static: eqx.filter(eqx.combine(a, s).prepare(), eqx.is_array), arrays)
+    keys = jax.random.split(jax.random.key(0), 4)  # the widest loop: box QP and dual path
+    _check(jax.vmap(lambda k: jl.simulate(*_case(y_bounds=None, qp_method="dual"), 2, k).error_norm),
+           keys)
+
+
+def test_vmapped_riccati_orders_its_lapack_calls():
+    # SDA's two solves with one LU are one solve of [A, G] (vmapped over noise weights)
+    A, B = jnp.array([[0.9, 0.2], [0.0, 0.7]]), jnp.array([[0.0], [1.0]])
+    _check(jax.vmap(lambda q: jl.dare(A, B, q * jnp.eye(2), jnp.eye(1), check=False)),
+           jnp.linspace(0.5, 2.0, 4))
 
 
 def test_vmapped_ptp_loop_with_ilo_orders_its_lapack_calls():
@@ -105,8 +128,9 @@ def test_lapack_calls_in_the_chapter5_approaches_run_one_at_a_time():
 
 _FOUR_INDEPENDENT = """
 import os, sys
-import jilmpc as jl
-jl.widen_cpu_pool()
+import jilmpc  # widens the pool (jl.widen_cpu_pool) before jax starts its CPU backend
+from jax._src import xla_bridge
+assert not xla_bridge._backends, "importing jilmpc started a jax backend"
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 @jax.jit
@@ -122,10 +146,10 @@ print(os.environ["PJRT_NPROC"], jax.devices()[0].platform)
 
 
 def test_widened_pool_runs_independent_batched_lapack_calls():
-    """jl.widen_cpu_pool is the suite's guard for code that jl.after does not chain: this
-    program hung in 3 of 3 runs on the 2-core dev VM with XLA's default pool (and with
-    PJRT_NPROC=2), and finished in ~4 s with the widened one. A regression hangs until the
-    timeout instead of passing."""
+    """Importing jilmpc widens XLA's CPU pool (jl.widen_cpu_pool), the guard for programs
+    jl.after does not order (gradients, user code): this program hung in 3 of 3 runs on the
+    2-core dev VM with XLA's default pool (and with PJRT_NPROC=2), and finished in ~4 s
+    after ``import jilmpc``. A regression hangs until the timeout instead of passing."""
     env = {k: v for k, v in os.environ.items() if k != "PJRT_NPROC"}
     env["JAX_PLATFORMS"] = "cpu"
     res = subprocess.run([sys.executable, "-c", _FOUR_INDEPENDENT], capture_output=True,

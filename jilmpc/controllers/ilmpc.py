@@ -68,7 +68,7 @@ import numpy as np
 from jax import lax
 
 from .. import qp
-from .._misc import as_bounds, as_matrix, as_positive_int, positive_vector, weight
+from .._misc import after, as_bounds, as_matrix, as_positive_int, positive_vector, weight
 from ..estimation import ILO, KalmanFilter, incremental_kalman_gain
 from ..lifted import disturbance_matrix, horizon_matrices, parse_points
 from ..qp.dual import prepare_dual, solve_dual
@@ -457,13 +457,15 @@ def _prepare(c: ILMPC) -> ILMPCRunner:
     prep = None
     if c.constrained:
         settings = c.qp_settings
+        H = after(H, gains)  # the QP's factorisations wait for the gains' LU (jl.after)
         if c.box:
             prep = jax.vmap(lambda h: qp.prepare(h, None, settings=settings))(H)
         else:
             prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
         if c.qp_method == "dual" and not settings.unroll:
+            # after: the dual factorisations wait for qp.prepare's (jl.after)
             dual = jax.vmap(lambda h, a: prepare_dual(h, None if c.box else a,
-                                                      None if c.box else soft))(H, Acon)
+                                                      None if c.box else soft))(after(H, prep), Acon)
         else:
             dual = None
     else:

@@ -43,9 +43,10 @@ def _sda(A, G, H, max_iter: int, tol: float):
     def body(c):
         i, Ak, Gk, Hk, _ = c
         W = eye + Gk @ Hk
-        lu = jsl.lu_factor(W)
-        V1 = jsl.lu_solve(lu, Ak)  # (I + G H)⁻¹ A
-        V2 = jsl.lu_solve(lu, Gk)  # (I + G H)⁻¹ G
+        # (I + G H)⁻¹ [A, G] in one solve: two independent batched solves under vmap could
+        # deadlock jaxlib 0.10's CPU pool (jl.after)
+        V = jsl.lu_solve(jsl.lu_factor(W), jnp.concatenate([Ak, Gk], axis=1))
+        V1, V2 = V[:, :n], V[:, n:]
         A1 = Ak @ V1
         G1 = Gk + Ak @ V2 @ Ak.T
         H1 = Hk + Ak.T @ Hk @ V1

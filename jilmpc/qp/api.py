@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._misc import after
 from . import kkt
 from .admm import admm_solve, prepare_admm
 from .box import box_solve, prepare_box
@@ -56,7 +57,9 @@ def prepare(H, A=None, *, soft=None, settings: QPSettings = QPSettings()) -> Pre
         return Prepared(H=H, A=eye, soft=soft, D=D, E=1.0 / D, c=jnp.asarray(1.0, H.dtype), P=P,
                         As=eye, ws=ws, Kinv=jnp.zeros((0, n, n), H.dtype),
                         rhos=jnp.zeros((0,), H.dtype), lip=lip,
-                        status=kkt.data_status(H, eye, soft), box=True, settings=settings)
+                        # after: the status Cholesky waits for prepare_box's eigvalsh (jl.after)
+                        status=kkt.data_status(after(H, lip), eye, soft), box=True,
+                        settings=settings)
     A = jnp.asarray(A, H.dtype)
     m = A.shape[0]
     soft = jnp.full((m,), jnp.inf, H.dtype) if soft is None else jnp.asarray(soft, H.dtype)
