@@ -16,12 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+# importing jilmpc sets PJRT_NPROC=32 (jl.widen_cpu_pool); xdist workers, subprocesses and
+# notebook kernels inherit the widened CPU pool
 import jilmpc as jl
-
-# Before the first array: a CPU pool wider than any program's independent LAPACK calls, so a
-# vmapped program cannot hang the run in jaxlib 0.10's batched LAPACK kernels (jl.after). The
-# xdist workers, subprocesses and notebook kernels inherit it.
-jl.widen_cpu_pool()
 
 # jilmpc builds no arrays at import, so enabling float64 right after the imports is in time
 # for every test and example; the figures of the plotting examples need no display.

@@ -281,8 +281,10 @@ def widen_cpu_pool(threads: int = CPU_POOL_THREADS) -> None:
     runner, where two independent vmapped factorisations anywhere in a program can hang it).
     With 32 threads, 32 would have to be ready together. The setting takes effect only if it
     is made before jax starts its CPU backend (the first array), and child processes inherit
-    it; an explicit ``PJRT_NPROC`` is left alone. The ``jilmpc`` command and the tests call
-    it; a notebook or script can call it first thing or set ``PJRT_NPROC`` itself.
+    it; an explicit ``PJRT_NPROC`` is left alone. ``import jilmpc`` calls it, so a script or
+    notebook that imports jilmpc before its first array is covered; one that starts jax
+    first can set ``PJRT_NPROC`` itself (``jl.after`` orders the library's own calls, but
+    not every gradient or user program).
     """
     os.environ.setdefault("PJRT_NPROC", str(max(int(threads), os.cpu_count() or 1)))
 

@@ -34,11 +34,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from jilmpc._misc import widen_cpu_pool
-
-widen_cpu_pool()  # before jax starts its CPU backend: see jl.widen_cpu_pool
-
-from jilmpc_experiments import (  # noqa: E402
+from jilmpc_experiments import (
     REGISTRY,
     ClosedLoopWarning,
     check_out_root,
