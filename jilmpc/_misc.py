@@ -270,7 +270,7 @@ def psd_sqrt(M: jax.Array) -> jax.Array:
     return V * jnp.sqrt(jnp.clip(w, 0.0))[None, :]
 
 
-CPU_POOL_THREADS = 32
+CPU_POOL_THREADS = 8
 
 
 def widen_cpu_pool(threads: int = CPU_POOL_THREADS) -> None:
@@ -279,7 +279,9 @@ def widen_cpu_pool(threads: int = CPU_POOL_THREADS) -> None:
     Why: the deadlock that :func:`after` avoids needs as many batched LAPACK calls ready at
     once as the pool has threads, and XLA sizes the pool from the core count (2 on a 2-core
     runner, where two independent vmapped factorisations anywhere in a program can hang it).
-    With 32 threads, 32 would have to be ready together. The setting takes effect only if it
+    With 8 threads, 8 would have to be ready together. More is slower, not safer in
+    practice: on the 2-core VM ch5-example2 --quick took 22-29 s with 4 or 8 threads,
+    31 s with 2, 37 s with 16 and 81 s with 32 (the batched kernels split over the pool). The setting takes effect only if it
     is made before jax starts its CPU backend (the first array), and child processes inherit
     it; an explicit ``PJRT_NPROC`` is left alone. ``import jilmpc`` calls it, so a script or
     notebook that imports jilmpc before its first array is covered; one that starts jax

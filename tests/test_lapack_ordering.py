@@ -68,9 +68,9 @@ def test_box_and_dual_paths_order_their_lapack_calls():
         assert c.box == ("y_bounds" in kw)
         arrays, static = eqx.partition(c, eqx.is_array)
         _check(lambda a, s=static: eqx.filter(eqx.combine(a, s).prepare(), eqx.is_array), arrays)
-    keys = jax.random.split(jax.random.key(0), 4)  # the widest loop: box QP and dual path
-    _check(jax.vmap(lambda k: jl.simulate(*_case(y_bounds=None, qp_method="dual"), 2, k).error_norm),
-           keys)
+    plant, c = _case(y_bounds=None, qp_method="dual")  # the widest loop: box QP and dual path
+    _check(jax.vmap(lambda k: jl.simulate(plant, c, 2, k).error_norm),
+           jax.random.split(jax.random.key(0), 4))
 
 
 def test_vmapped_riccati_orders_its_lapack_calls():
@@ -155,4 +155,4 @@ def test_widened_pool_runs_independent_batched_lapack_calls():
     res = subprocess.run([sys.executable, "-c", _FOUR_INDEPENDENT], capture_output=True,
                          text=True, timeout=180, env=env)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert res.stdout.split() == [str(max(32, os.cpu_count() or 1)), "cpu"]
+    assert res.stdout.split() == [str(max(jl._misc.CPU_POOL_THREADS, os.cpu_count() or 1)), "cpu"]
