@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-# importing jilmpc sets PJRT_NPROC=8 (jl.widen_cpu_pool); xdist workers, subprocesses and
+# importing jilmpc sets PJRT_NPROC=4 (jl.widen_cpu_pool); xdist workers, subprocesses and
 # notebook kernels inherit the widened CPU pool
 import jilmpc as jl
 

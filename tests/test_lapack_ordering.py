@@ -126,7 +126,7 @@ def test_lapack_calls_in_the_chapter5_approaches_run_one_at_a_time():
     assert len(lapack_overlaps(g.lower(jnp.stack([jnp.eye(3)] * 2)).compile().as_text())) == 1
 
 
-_FOUR_INDEPENDENT = """
+_THREE_INDEPENDENT = """
 import os, sys
 import jilmpc  # widens the pool (jl.widen_cpu_pool) before jax starts its CPU backend
 from jax._src import xla_bridge
@@ -134,9 +134,9 @@ assert not xla_bridge._backends, "importing jilmpc started a jax backend"
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 @jax.jit
-def f(a, b):       # four batched LAPACK calls with no data path between them
+def f(a, b):       # three batched LAPACK calls with no data path between them
     return (jnp.linalg.cholesky(a).sum() + jnp.linalg.svd(b)[1].sum()
-            + jnp.linalg.eigh(a)[0].sum() + jnp.linalg.cholesky(2.0 * a).sum())
+            + jnp.linalg.eigh(a)[0].sum())
 x = jax.random.normal(jax.random.key(0), (64, 40, 40))
 spd = x @ x.mT + 40.0 * jnp.eye(40)
 for _ in range(200):
@@ -147,12 +147,13 @@ print(os.environ["PJRT_NPROC"], jax.devices()[0].platform)
 
 def test_widened_pool_runs_independent_batched_lapack_calls():
     """Importing jilmpc widens XLA's CPU pool (jl.widen_cpu_pool), the guard for programs
-    jl.after does not order (gradients, user code): this program hung in 3 of 3 runs on the
-    2-core dev VM with XLA's default pool (and with PJRT_NPROC=2), and finished in ~4 s
-    after ``import jilmpc``. A regression hangs until the timeout instead of passing."""
+    jl.after does not order (gradients, user code): this program hung on the 2-core dev VM
+    with PJRT_NPROC=2 (XLA's default there; its four-call variant in 3 of 3 runs), and
+    finished in ~4.5 s in 3 of 3 runs with 4 threads. A regression hangs until the timeout
+    instead of passing."""
     env = {k: v for k, v in os.environ.items() if k != "PJRT_NPROC"}
     env["JAX_PLATFORMS"] = "cpu"
-    res = subprocess.run([sys.executable, "-c", _FOUR_INDEPENDENT], capture_output=True,
+    res = subprocess.run([sys.executable, "-c", _THREE_INDEPENDENT], capture_output=True,
                          text=True, timeout=180, env=env)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.split() == [str(max(jl._misc.CPU_POOL_THREADS, os.cpu_count() or 1)), "cpu"]
