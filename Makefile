@@ -28,7 +28,8 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: every test, including a quick run of every experiment (13-19 min on 2 cores).
+# CI's suite: every test, including a quick run of every experiment (19-23 min on the noisy
+# 2-core dev VM; CI's runner has been faster).
 test: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 --durations=25
 
