@@ -4,8 +4,9 @@ Public API, re-exported from the modules; nothing else lives here. Control
 numerics are float64: call ``jax.config.update("jax_enable_x64", True)`` first.
 
 Importing jilmpc sets one thing: ``PJRT_NPROC`` (XLA's CPU thread-pool size) to 4 if it
-is unset and the machine has fewer cores, which takes effect when jax has not yet started its CPU backend; see
-:func:`widen_cpu_pool` for why (a deadlock of jaxlib 0.10's batched LAPACK kernels).
+is unset and the machine has fewer cores; it takes effect if jax has not yet started its CPU
+backend. See :func:`widen_cpu_pool` for why (a deadlock of jaxlib 0.10's batched LAPACK
+kernels).
 """
 
 from . import analysis, controllers, estimation, identification, plants, qp, status, systems

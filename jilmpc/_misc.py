@@ -279,16 +279,13 @@ def widen_cpu_pool(threads: int = CPU_POOL_THREADS) -> None:
     Why: the deadlock that :func:`after` avoids needs as many batched LAPACK calls ready at
     once as the pool has threads, and XLA sizes the pool from the core count (2 on a 2-core
     runner, where two independent vmapped factorisations anywhere in a program can hang it).
-    With 4 threads, 4 would have to be ready together (the library orders its own calls with
-    :func:`after`, so what is left are gradients and user code). A machine with 4 or more
-    cores keeps XLA's default. Wider is slower on 2 cores: ch5-example2 --quick took 81 s
-    with 32 threads against 22-31 s with 2 to 8, and the ch4-example1 closed loop at 256
-    realisations ran 96-138 µs per lane-step with 2 threads, 140-160 with 4, 160-189 with 8. The setting takes effect only if it
-    is made before jax starts its CPU backend (the first array), and child processes inherit
-    it; an explicit ``PJRT_NPROC`` is left alone. ``import jilmpc`` calls it, so a script or
-    notebook that imports jilmpc before its first array is covered; one that starts jax
-    first can set ``PJRT_NPROC`` itself (``jl.after`` orders the library's own calls, but
-    not every gradient or user program).
+    With 4 threads, 4 would have to be ready together; the library orders its own calls with
+    :func:`after`, so what is left are gradients and user code. A machine with 4 or more
+    cores keeps XLA's default; a wider pool is slower on 2 cores (README, "Fixed — CI
+    stalled"). The setting takes effect only if it is made before jax starts its CPU backend
+    (the first array), and child processes inherit it; an explicit ``PJRT_NPROC`` is left
+    alone. ``import jilmpc`` calls it; a script that starts jax before importing jilmpc can
+    set ``PJRT_NPROC`` itself.
     """
     os.environ.setdefault("PJRT_NPROC", str(max(int(threads), os.cpu_count() or 1)))
 
