@@ -11,14 +11,27 @@ import shutil
 import tempfile
 import uuid
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-import pytest
+# The suite compiles some thousand small XLA programs that then run for milliseconds, so
+# XLA's CPU compile is most of its time. Tests compile with the legacy fusion emitters at
+# backend optimisation level 0: the same HLO with the same float semantics, compiled in
+# about half the time (the README's Tests section has the suite's times). The library, the
+# command and the benchmarks keep XLA's defaults. Set before any backend starts; a flag
+# already in XLA_FLAGS is left as given, and JILMPC_TEST_XLA_DEFAULTS=1 runs the suite with
+# XLA's defaults. xdist workers, subprocesses and notebook kernels inherit it.
+_FAST_COMPILE = {"--xla_cpu_use_fusion_emitters": "false", "--xla_backend_optimization_level": "0"}
+if os.environ.get("JILMPC_TEST_XLA_DEFAULTS") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = " ".join(
+        [_flags] + [f"{k}={v}" for k, v in _FAST_COMPILE.items() if k not in _flags]).strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 # importing jilmpc sets PJRT_NPROC=4 (jl.widen_cpu_pool); xdist workers, subprocesses and
 # notebook kernels inherit the widened CPU pool
-import jilmpc as jl
+import jilmpc as jl  # noqa: E402
 
 # jilmpc builds no arrays at import, so enabling float64 right after the imports is in time
 # for every test and example; the figures of the plotting examples need no display.
