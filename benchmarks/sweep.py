@@ -28,7 +28,8 @@ For two configurations — ``ch2-case2`` (constrained MIMO, (2.68)-(2.71)) and
 
 Usage: ``python benchmarks/sweep.py [--quick]``; the full output is also written to
 ``benchmarks/results_sweep.txt`` (``--quick``: tiny sizes, a smoke run of every part,
-only printed unless ``--out`` is given). Times are medians of repeats in one process.
+only printed unless ``--out`` is given). An existing results file is replaced only after a
+yes at the terminal or with ``--force``. Times are medians of repeats in one process.
 """
 
 from __future__ import annotations
@@ -368,6 +369,16 @@ def example4_lane_steps(sizes, K, repeats, lines):
     return rows
 
 
+def _confirm_replace(path: Path) -> None:
+    """A saved result is replaced only when asked: a yes at the terminal, or --force."""
+    if sys.stdin.isatty():
+        if input(f"{path} exists; replace it? [y/N] ").strip().lower() in ("y", "yes"):
+            return
+        raise SystemExit(f"{path} kept; nothing run")
+    raise SystemExit(f"{path} exists: pass --force to replace it, --append to add to it, or "
+                     "--out to write elsewhere")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
@@ -379,8 +390,13 @@ def main(argv=None):
                     choices=["ch2-case2", "ch4-example1", "weights", "ch4-example4"])
     ap.add_argument("--sizes", nargs="+", type=int, help="realisation counts (default 1 64 256 1024)")
     ap.add_argument("--append", action="store_true", help="append to --out instead of replacing it")
+    ap.add_argument("--force", action="store_true", help="replace an existing --out without asking")
     args = ap.parse_args(argv)
     q = args.quick
+    if args.out is None and not q:
+        args.out = str(Path(__file__).with_name("results_sweep.txt"))
+    if args.out and Path(args.out).exists() and not (args.append or args.force):
+        _confirm_replace(Path(args.out))
     sizes = tuple(args.sizes) if args.sizes else ((2,) if q else (1, 64, 256, 1024))
     K = 1 if q else 3
     repeats = 1 if q else 3
@@ -394,8 +410,6 @@ def main(argv=None):
              "call at 1024 realisations); lane-step = wall time / (realisations × batches × N); "
              "per CPU-s: / process CPU time (all threads); jl.sweep's automatic chunks; "
              "compile = first call − warm call; references loop in Python (median of runs)"]
-    if args.out is None and not q:
-        args.out = str(Path(__file__).with_name("results_sweep.txt"))
     prev = (Path(args.out).read_text() if args.out and args.append and Path(args.out).exists()
             else "")
     want = lambda n: not args.only or n in args.only

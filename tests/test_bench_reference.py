@@ -39,3 +39,14 @@ def test_daqp_reference_matches_simulate(case):
     # every step solved one QP; daqp's own time is part of the wall time around it
     assert ref.n_qp == 2 * ctrl.N
     assert 0.0 < ref.solve_time <= ref.qp_wall
+
+
+def test_sweep_benchmark_never_replaces_a_saved_result_unasked(tmp_path, monkeypatch):
+    """benchmarks/sweep.py stops before running anything when its results file exists and
+    neither --force nor --append is given (no terminal to ask at: pytest's stdin)."""
+    saved = tmp_path / "results_sweep.txt"
+    saved.write_text("earlier results\n")
+    monkeypatch.setattr(sys.stdin, "isatty", lambda: False, raising=False)
+    with pytest.raises(SystemExit, match="--force"):
+        cases.main(["--out", str(saved), "--only", "ch2-case2"])
+    assert saved.read_text() == "earlier results\n"
