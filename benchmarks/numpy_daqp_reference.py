@@ -15,7 +15,8 @@ that t (the previous batch's, or the previous realisation's), its warm start. Th
 counts daqp's own solve time (``info["solve_time"]``, C only) and the wall time of the
 Python call around it (``qp_wall``), so a run can be split into solver and the rest; with
 ``cold=True`` it also solves every QP a second time from scratch (``daqp.solve``, no warm
-start) and counts that solve time (``cold_time``) apart.
+start) and counts that solve's time, its set-up (the factorisation of H_t) included, as
+``cold_time`` apart.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class DaqpReference(ReferenceLoop):
     Attributes after ``run``: ``solve_time`` (s, daqp's C solve time summed),
     ``qp_wall`` (s, wall time of the ``solve_qp`` calls: update + solve + Python),
     ``n_qp`` (QPs solved), ``iterations`` (daqp iterations summed), ``cold_time`` (s, the
-    cold solves' time summed, with ``cold``). ``reset_timers()`` zeroes them.
+    cold solves' set-up + solve time summed, with ``cold``). ``reset_timers()`` zeroes them.
     """
 
     def __init__(self, ctrl, *, primal_tol: float = 1e-10, cold: bool = False):
@@ -85,5 +86,5 @@ class DaqpReference(ReferenceLoop):
                                           primal_tol=self.primal_tol)
             if flag < 1:
                 raise RuntimeError(f"daqp (cold) failed at t={t}: exit flag {flag}")
-            self.cold_time += info["solve_time"]
+            self.cold_time += info["setup_time"] + info["solve_time"]  # factorisation included
         return x[ns:]

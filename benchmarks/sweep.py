@@ -283,7 +283,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                  f"time, the solve call (update + solve + Python) {100 * f_call:.1f} %, the rest of "
                  f"the loop {100 * (1 - f_call):.1f} %; daqp solve {t_qp * 1e6:.2f} µs per QP "
                  f"({it_qp:.1f} iterations, warm from the previous active set at that t); the same QPs "
-                 f"from scratch (daqp.solve): {t_cold * 1e6:.2f} µs")
+                 f"from scratch (daqp.solve, set-up + solve): {t_cold * 1e6:.2f} µs")
     lines.append(f"NumPy + OSQP loop:      {osqp_rate:10.1f} batch sims/s (eps 1e-10, polished)")
     lines.append("| realisations | jl.sweep batch sims/s | × daqp loop | × OSQP loop | "
                  "sims per CPU-s | lane-step (µs) | compile (s) |")

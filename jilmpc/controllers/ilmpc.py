@@ -684,13 +684,16 @@ class ILMPCRunner(AbstractRunner):
         x, y, ok, it = solve_dual(fac, f, lo, hi, y0, k_max=k_max, max_iter=budget)
         spp, sf, slo, shi = sg(prep), sg(f), sg(lo), sg(hi)
 
+        # The warm start travels in the carry and the body replaces it: with every input of
+        # the body loop-invariant, XLA's while-loop invariant code motion hoists the whole
+        # general solve out of the loop and runs it at every step, needed or not.
         def fallback(carry):
-            sol = qp.solve_prepared(spp, sf, slo, shi, x0=sg(x0), y0=sg(y0))
+            sol = qp.solve_prepared(spp, sf, slo, shi, x0=carry[5], y0=carry[6])
             return (sol.x, sol.y, jnp.asarray(sol.status, jnp.int32),
-                    jnp.asarray(sol.iterations, jnp.int32), jnp.asarray(False))
+                    jnp.asarray(sol.iterations, jnp.int32), jnp.asarray(False), sol.x, sol.y)
 
-        carry = (x, y, jnp.asarray(qp.SOLVED, jnp.int32), it, ~ok)
-        x, y, status, it, _ = lax.while_loop(lambda cr: cr[4], fallback, carry)
+        carry = (x, y, jnp.asarray(qp.SOLVED, jnp.int32), it, ~ok, sg(x0), sg(y0))
+        x, y, status, it, *_ = lax.while_loop(lambda cr: cr[4], fallback, carry)
         x, y = implicit_xy(prep.H, prep.A, prep.soft, f, lo, hi, sg(x), sg(y))
         return x, y, status, it
 
