@@ -229,13 +229,13 @@ class ILMPC(AbstractController):
         qp_settings: ``jl.qp.QPSettings`` for the constrained QP (default
             ``QPSettings(admm_eps=1e-3, polish_after=30, refine_iter=1)`` with output
             rows; ``polish_after=0`` (polish the shifted warm start first) without).
-        qp_method: ``"dual"``: each step's QP is solved by the dual active-set
+        qp_method: ``"dual"`` (default): each step's QP is solved by the dual active-set
             method of :mod:`jilmpc.qp.dual` over factors of H_t, A_t computed once offline
             and shared by every realisation, warm-started from the shifted previous
             multipliers and accepted only at the polish's tight KKT test; a step where it
-            does not converge falls back to ``jl.qp.solve_prepared`` (``qp_settings``).
-            ``"general"`` (default): always ``jl.qp.solve_prepared`` (ADMM or box FISTA +
-            polish).
+            does not converge falls back to ``jl.qp.solve_prepared`` (``qp_settings``), as
+            does every step under ``qp_settings.unroll``. ``"general"``: always
+            ``jl.qp.solve_prepared`` (ADMM or box FISTA + polish).
         Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
     Shapes: n_x here is the incremental state size n̄_x + n_u.
@@ -299,7 +299,7 @@ class ILMPC(AbstractController):
     def __init__(self, model, reference=None, *, points=None, N=None, p=None, m=None,
                  Q=1.0, R=0.0, S=0.0, P=0.0, W=0.0, E=100.0, u_bounds=None, du_bounds=None,
                  Du_bounds=None, y_bounds=None, noise=None, K=None, observer="kalman", Bd=None,
-                 pd=1, qp_settings=None, qp_method="general", Gamma_bar=None):
+                 pd=1, qp_settings=None, qp_method="dual", Gamma_bar=None):
         Ab, Bb, Cb, Bdb, dt = _model_arrays(model)
         nxb, nu, ny = Ab.shape[0], Bb.shape[1], Cb.shape[0]
         if Bd is not None:
