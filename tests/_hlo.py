@@ -26,8 +26,9 @@ def _hlo_computations(text):
         if cur is None or not m:
             continue
         body = m.group(2).split(", metadata")[0]
-        called = []
-        for grp in re.findall(r"(?:body|condition|to_apply|calls|branch_computations)=\{?([%\w.\-, ]+)\}?", body):
+        # one name per key (a while's "condition=%c, body=%b" are two), a list for branches
+        called = [c for _, c in re.findall(r"\b(body|condition|to_apply|calls)=%?([\w.\-]+)", body)]
+        for grp in re.findall(r"branch_computations=\{([^}]*)\}", body):
             called += [c.strip().lstrip("%") for c in grp.split(",")]
         tgt = re.search(r'custom_call_target="([^"]+)"', body)
         ops = [o for o in re.findall(r"%([\w.\-]+)", body) if o not in called]
@@ -65,3 +66,25 @@ def lapack_overlaps(text):
         pairs += [(cname, a, b) for i, a in enumerate(lap) for b in lap[i + 1:]
                   if a not in ancestors(b) and b not in ancestors(a)]
     return pairs
+
+
+def lapack_loop_depths(text):
+    """[(computation, instruction, target, depth)] of every LAPACK custom call, with depth
+    the number of while loops around it, counted from the ENTRY computation."""
+    comps = _hlo_computations(text)
+    loops = {}   # computation → the computations its while instructions run (body, condition)
+    for ln in text.splitlines():
+        if " while(" in ln:
+            for grp in re.findall(r"(?:body|condition)=%?([\w.\-]+)", ln):
+                loops.setdefault(grp, True)
+    entry = re.search(r"^ENTRY\s+%?([\w.\-]+)", text, re.M).group(1)
+    depth, todo = {entry: 0}, [entry]
+    while todo:
+        c = todo.pop()
+        for _, called, _ in comps[c].values():
+            for x in called:
+                if x in comps and x not in depth:
+                    depth[x] = depth[c] + (1 if x in loops else 0)
+                    todo.append(x)
+    return [(c, n, t, depth[c]) for c, ins in comps.items() if c in depth
+            for n, (_, _, t) in ins.items() if t.startswith("lapack")]

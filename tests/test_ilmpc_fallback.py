@@ -13,6 +13,7 @@ import numpy as np
 import jilmpc as jl
 from jilmpc.status import MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
 
+from _hlo import lapack_loop_depths
 from helpers import kalman
 
 A = np.array([[0.8, 0.1], [0.0, 0.6]])
@@ -77,6 +78,22 @@ def test_gradient_through_the_dual_path_equals_general_and_finite_differences():
     # central differences of the general path's loss (the same closed loop to 1e-12):
     # O(h²) plus active-set changes inside ±h (none here), so 1e-4 relative
     assert abs(gd - fd) <= 1e-4 * max(1.0, abs(fd))
+
+
+def test_the_general_solve_stays_inside_the_fallback_loop():
+    # XLA's while-loop invariant code motion hoists a loop body whose inputs are all
+    # loop-invariant: the fallback's general solve then ran at every step for every lane.
+    # Compiled, every LAPACK call inside the dual path's loops (all of them the fallback's
+    # general solve) must sit exactly one while loop deeper than in the general path.
+    kw = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-2.0, 0.9), E=50.0)
+    keys = jax.random.split(jax.random.key(0), 4)
+    depths = []
+    for c in _both(**kw):
+        loop = jax.jit(jax.vmap(lambda k, c=c: jl.simulate(_plant(), c, 2, k).u))
+        text = loop.lower(keys).compile().as_text()
+        depths.append(sorted(d for *_, d in lapack_loop_depths(text) if d > 0))
+    general, dual = depths
+    assert general and dual == [d + 1 for d in general]
 
 
 def test_fallback_lane_equals_the_lane_run_alone():
