@@ -28,7 +28,7 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: every test, including a quick run of every experiment (about 10 min on the
+# CI's suite: every test, including a quick run of every experiment (8-12 min on the
 # 2-core dev VM; the root conftest.py compiles the tests with XLA's fast-compile flags).
 test: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 --durations=25
