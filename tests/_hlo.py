@@ -72,11 +72,9 @@ def lapack_loop_depths(text):
     """[(computation, instruction, target, depth)] of every LAPACK custom call, with depth
     the number of while loops around it, counted from the ENTRY computation."""
     comps = _hlo_computations(text)
-    loops = {}   # computation → the computations its while instructions run (body, condition)
-    for ln in text.splitlines():
-        if " while(" in ln:
-            for grp in re.findall(r"(?:body|condition)=%?([\w.\-]+)", ln):
-                loops.setdefault(grp, True)
+    # the computations some while instruction runs (its condition and body)
+    loops = {c for ln in text.splitlines() if " while(" in ln
+             for c in re.findall(r"\b(?:body|condition)=%?([\w.\-]+)", ln)}
     entry = re.search(r"^ENTRY\s+%?([\w.\-]+)", text, re.M).group(1)
     depth, todo = {entry: 0}, [entry]
     while todo:

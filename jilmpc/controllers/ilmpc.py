@@ -688,7 +688,8 @@ class ILMPCRunner(AbstractRunner):
         # the body loop-invariant, XLA's while-loop invariant code motion hoists the whole
         # general solve out of the loop and runs it at every step, needed or not.
         def fallback(carry):
-            sol = qp.solve_prepared(spp, sf, slo, shi, x0=carry[5], y0=carry[6])
+            *_, gx, gy = carry
+            sol = qp.solve_prepared(spp, sf, slo, shi, x0=gx, y0=gy)
             return (sol.x, sol.y, jnp.asarray(sol.status, jnp.int32),
                     jnp.asarray(sol.iterations, jnp.int32), jnp.asarray(False), sol.x, sol.y)
 
