@@ -20,6 +20,14 @@ random numbers), so differences between settings are not blurred by noise.
 Realisation keys depend only on ``key`` and ``n``, never on chunking, devices or
 the number of processes.
 
+With a grid, a chunk is a vmap over blocks of ``r`` realisations of one setting (``r``
+the largest divisor of ``n`` that fits a chunk) of a vmap over the block's realisations,
+whose parameters are not batched: what ``fn`` computes from ``params`` alone (a
+controller's offline design and factorisations) is computed once per block, not once
+per item, and in the block's closed loops it is shared (a matrix–matrix product over
+realisations, not a batched matrix–vector product). Chunks therefore start at multiples
+of ``r``.
+
 Checkpoints (``checkpoint_dir``): every finished chunk of items ``[lo, hi)`` is
 written as ``chunk_<lo>_<hi>.npz`` (a temporary file, fsync, ``os.replace``), then
 ``manifest.json`` (written the same way) records the configuration hash and each
@@ -174,7 +182,7 @@ def config_hash(fn: Callable, keys, params, n: int, extra: Any = None) -> str:
 
 
 def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, budget: int,
-                cache: dict) -> int:
+                cache: dict, block: int = 1) -> int:
     """Chunk size from XLA's memory analysis (arguments + outputs + temporaries) of the
     compiled chunk function itself.
 
@@ -182,9 +190,10 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     fits ``budget`` it is used, and its executable is the one the sweep then runs (no extra
     compile). Otherwise a second compile on ``n_dev`` items gives a linear model
     (fixed + per-item bytes) and the model's chunk is shrunk until its compiled program fits.
-    Memory per chunk size is cached per function.
+    Memory per chunk size is cached per function. Chunks are multiples of ``block`` × the
+    device count.
     """
-    n_dev = len(devices)
+    n_dev = len(devices) * block
 
     def used(size):
         probe = np.arange(size) % idx_n
@@ -204,8 +213,8 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     def round_dev(c):
         return max(n_dev, -(-int(c) // n_dev) * n_dev)
 
-    cap = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * n_dev
-    target = round_dev(min(total, cap, _MAX_AUTO_CHUNK))
+    cap = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * len(devices)
+    target = round_dev(min(total, max(cap, n_dev), max(_MAX_AUTO_CHUNK, n_dev)))
     big = used(target)
     if big <= budget or target == n_dev:
         return target
@@ -432,13 +441,40 @@ def _open_checkpoint(path: Path, chash: str, total: int, specs: list, meta: dict
     return store, covered, values
 
 
-def _pieces(missing: np.ndarray, chunk: int) -> list[tuple[int, int]]:
-    """Contiguous runs of the ``missing`` items, split into ranges of at most ``chunk``."""
+def _pieces(missing: np.ndarray, chunk: int, block: int = 1) -> list[tuple[int, int]]:
+    """Contiguous runs of the ``missing`` items, split into ranges [lo, hi) that fit one
+    chunk starting at the block boundary below lo (hi − (lo − lo mod block) ≤ chunk)."""
     out = []
+    if missing.size == 0:
+        return out
     for run in np.split(missing, np.flatnonzero(np.diff(missing) != 1) + 1):
-        for s in range(0, run.size, chunk):
-            out.append((int(run[s]), int(run[min(s + chunk, run.size) - 1]) + 1))
+        s, end = int(run[0]), int(run[-1]) + 1
+        while s < end:
+            e = min(end, s - s % block + chunk)
+            out.append((s, e))
+            s = e
     return out
+
+
+def _block(n: int, most: int) -> int:
+    """The largest divisor of n that is at most ``most`` (realisations per block)."""
+    return max(d for d in range(1, min(n, max(most, 1)) + 1) if n % d == 0)
+
+
+def _nested(one: Callable, block: int) -> Callable:
+    """Chunk function over flat items (C, ...) as a vmap over C/block blocks of a vmap over
+    each block's realisations; the parameters are those of each block's first item (all
+    its items share them) and are not batched inside the block."""
+    inner = jax.vmap(one, in_axes=(0, None))
+
+    def run(kd, p):
+        c = kd.shape[0]
+        kb = kd.reshape(c // block, block, *kd.shape[1:])
+        pb = jax.tree.map(lambda a: a.reshape(c // block, block, *a.shape[1:])[:, 0], p)
+        out = jax.vmap(inner)(kb, pb)
+        return jax.tree.map(lambda a: a.reshape(c, *a.shape[2:]), out)
+
+    return run
 
 
 def sweep(
@@ -469,7 +505,8 @@ def sweep(
             settings; or a dict of lists, expanded to their cartesian product by
             ``grid`` (P = product of the lengths).
         chunk_size: items per vmapped call (rounded up to a multiple of the
-            device count). ``None``: sized so a chunk fits ``memory_budget`` bytes
+            device count, with a grid of the device count × the block size of the
+            module docstring, a divisor of ``n`` at most chunk_size / devices). ``None``: sized so a chunk fits ``memory_budget`` bytes
             by XLA's memory analysis of the chunk function compiled for one item
             per device (arguments, outputs and temporaries, all counted per item),
             at most 256 items per device on CPU (larger vmaps run slower there).
@@ -532,7 +569,14 @@ def sweep(
     mesh = Mesh(np.array(devices), ("d",))
     shard = NamedSharding(mesh, PS("d"))
 
-    cache_key = (str(impl), params is None, tuple(devices))
+    if params is None:
+        block = 1
+    else:
+        most = chunk_size if chunk_size is not None else min(
+            _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * n_dev,
+            _MAX_AUTO_CHUNK)
+        block = _block(n, most // n_dev)
+    cache_key = (str(impl), params is None, tuple(devices), block)
     try:
         per_fn = _RUNNERS.setdefault(fn, {})
     except TypeError:  # fn not weak-referenceable: no reuse across calls
@@ -541,7 +585,10 @@ def sweep(
         def one(kd, p):
             return fn(jax.random.wrap_key_data(kd, impl=impl), p)
 
-        batched = jax.vmap(one, in_axes=(0, None if params is None else 0))
+        if params is None:
+            batched = jax.vmap(one, in_axes=(0, None))
+        else:
+            batched = _nested(one, block)
         in_sh = (shard, None if params is None else shard)
         per_fn[cache_key] = jax.jit(batched, in_shardings=in_sh, out_shardings=shard)
     run_chunk = per_fn[cache_key]
@@ -552,9 +599,10 @@ def sweep(
         except TypeError:
             mem_cache = {}
         chunk = _auto_chunk(run_chunk, key_data, params, n, devices, shard, total,
-                            memory_budget, mem_cache)
+                            memory_budget, mem_cache, block)
     else:
-        chunk = -(-min(chunk_size, -(-total // n_dev) * n_dev) // n_dev) * n_dev
+        unit = block * n_dev
+        chunk = -(-min(chunk_size, -(-total // unit) * unit) // unit) * unit
 
     store, out_struct, values = None, None, None
     covered = np.zeros(total, bool)
@@ -565,16 +613,18 @@ def sweep(
         store, covered, values = _open_checkpoint(Path(checkpoint_dir), chash, total,
                                                   jax.tree.leaves(out_shape), meta, overwrite)
 
-    todo = _pieces(np.flatnonzero(~covered), chunk)
+    todo = _pieces(np.flatnonzero(~covered), chunk, block)
     with tqdm(total=len(todo), disable=not progress, desc="sweep", unit="chunk",
               leave=False) as bar:
         for lo, hi in todo:
-            items = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad by repetition
+            base = lo - lo % block
+            # pad by repetition; a block keeps one setting (its items or copies of lo, hi − 1)
+            items = np.clip(np.arange(base, base + chunk), lo, hi - 1)
             kd = _put(key_data[items % n], shard)
             pp = None if params is None else jax.tree.map(
                 lambda a, it=items: _put(a[it // n], shard), params)
             leaves, out_struct = jax.tree.flatten(_gather(run_chunk(kd, pp)))
-            leaves = [leaf[: hi - lo] for leaf in leaves]
+            leaves = [leaf[lo - base: hi - base] for leaf in leaves]
             if values is None:
                 values = [np.empty((total, *leaf.shape[1:]), leaf.dtype) for leaf in leaves]
             for v, leaf in zip(values, leaves, strict=True):

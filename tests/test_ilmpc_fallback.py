@@ -83,8 +83,10 @@ def test_gradient_through_the_dual_path_equals_general_and_finite_differences():
 def test_the_general_solve_stays_inside_the_fallback_loop():
     # XLA's while-loop invariant code motion hoists a loop body whose inputs are all
     # loop-invariant: the fallback's general solve then ran at every step for every lane.
-    # Compiled, every LAPACK call inside the dual path's loops (all of them the fallback's
-    # general solve) must sit exactly one while loop deeper than in the general path.
+    # Compiled (loops: 1 the batches, 2 the time steps, 3 the fallback), every LAPACK call
+    # of the general path's solve must sit exactly one while loop deeper in the dual path,
+    # and the rest of the dual path's loop calls are the fallback's own preparation (made
+    # there, not offline: qp.prepare's data-status Cholesky) at depth 3; none at depth 1-2.
     kw = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-2.0, 0.9), E=50.0)
     keys = jax.random.split(jax.random.key(0), 4)
     depths = []
@@ -93,7 +95,11 @@ def test_the_general_solve_stays_inside_the_fallback_loop():
         text = loop.lower(keys).compile().as_text()
         depths.append(sorted(d for *_, d in lapack_loop_depths(text) if d > 0))
     general, dual = depths
-    assert general and dual == [d + 1 for d in general]
+    assert general and min(general) > 2 and min(dual) >= 3
+    rest = list(dual)
+    for d in general:
+        rest.remove(d + 1)  # ValueError: a call of the general solve not one loop deeper
+    assert rest == [3]
 
 
 def test_fallback_lane_equals_the_lane_run_alone():

@@ -157,6 +157,43 @@ def test_bad_arguments():
     np.testing.assert_array_equal(legacy["norm"], out["norm"])  # the same stream as key(0)
 
 
+def test_grid_work_on_params_alone_runs_once_per_block_and_matches_a_loop(tmp_path):
+    """With a grid, a chunk vmaps blocks of realisations of one setting: what fn computes
+    from params alone is batched over the blocks, not the items (the shape a callback sees),
+    and every item equals the explicit loop, also when a resumed checkpoint's missing items
+    start inside a block (chunk 2 → block 2, then chunk 3 → block 3 from item 2)."""
+    seen = []
+
+    def spy(a):
+        seen.append(a.shape)
+        return a
+
+    def fn(k, p):
+        g = jax.pure_callback(spy, jax.ShapeDtypeStruct((), jnp.float64), p["gain"] * 1.0,
+                              vmap_method="expand_dims")
+        return toy(k, {"gain": g})
+
+    key = jax.random.key(9)
+    params = {"gain": np.array([0.2, 0.5, 0.9])}
+    ref = loop_reference(toy, key, 6, params)
+    out = sweep(fn, key, 6, params=params, chunk_size=6, progress=False)
+    # a chunk of 6 items is 1 block of 6 (n = 6): the callback sees the 1 block's parameter
+    assert seen and set(seen) == {(1,)}, seen
+    np.testing.assert_allclose(out["norm"], ref["norm"], rtol=0, atol=1e-12)
+    flat = sweep(toy, key, 6, params=params, chunk_size=6, progress=False)
+    np.testing.assert_allclose(flat["norm"], ref["norm"], rtol=0, atol=1e-12)
+    full = sweep(toy, key, 6, params=params, chunk_size=2, checkpoint_dir=tmp_path,
+                 progress=False)
+    assert [(c["lo"], c["hi"]) for c in _manifest(tmp_path)["chunks"]][:2] == [(0, 2), (2, 4)]
+    _interrupt_after(tmp_path, 1)  # items 0-1 finished; item 2 is inside a block of 3
+    resumed = sweep(toy, key, 6, params=params, chunk_size=3, checkpoint_dir=tmp_path,
+                    progress=False)
+    assert [(c["lo"], c["hi"]) for c in _manifest(tmp_path)["chunks"]][:3] == [
+        (0, 2), (2, 3), (3, 6)]
+    np.testing.assert_allclose(resumed["norm"], full["norm"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(resumed["norm"], ref["norm"], rtol=0, atol=1e-12)
+
+
 def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
     """chunk_size=None: the chunk XLA compiles fits memory_budget (its own memory analysis of
     a vmap of that many items, measured here), and on CPU a chunk has at most 256 items."""

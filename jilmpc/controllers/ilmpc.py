@@ -24,12 +24,13 @@ Offline (``ILMPC.prepare``, pure JAX in the weights): for every t = 0..N−1 the
 horizon-clipped matrices of the shrinking horizons (2.25), p_t = min(p0, N−t),
 m_t = min(m0, N−t), kept at the fixed sizes p0, m0 by masking (masked variables get
 an identity Hessian block and no coupling, masked rows get ±inf bounds and no
-weight), the Hessian, the QP preparation ``jax.vmap(qp.prepare)`` and the
-unconstrained gain, stacked along t, and for ``qp_method="dual"`` the factors of
-:mod:`jilmpc.qp.dual` (H_t⁻¹, A_t H_t⁻¹, A_t H_t⁻¹ A_tᵀ + E), which every realisation
-shares. Online (``step``): the linear term, the QP (dual active-set solve warm-started
-from the shifted previous multipliers, falling back to ``jl.qp.solve_prepared`` where
-it does not converge; or the precomputed gain when there are no constraints), the
+weight), the Hessian and the unconstrained gain, stacked along t, and the QP's
+factors: for ``qp_method="dual"`` those of :mod:`jilmpc.qp.dual` (H_t⁻¹, A_t H_t⁻¹,
+A_t H_t⁻¹ A_tᵀ + E), which every realisation shares, for ``"general"`` the preparation
+``jax.vmap(qp.prepare)``. Online (``step``): the linear term, the QP (dual active-set
+solve warm-started from the shifted previous multipliers, falling back to
+``jl.qp.prepare`` + ``jl.qp.solve_prepared`` on the lanes where it is not accepted;
+or the precomputed gain when there are no constraints), the
 first move (the safe input of :class:`ILMPC` when the QP is not SOLVED), and the
 batch-difference filter (2.34) (or the iterative learning observer (4.31)–(4.33)).
 
@@ -455,21 +456,18 @@ class ILMPC(AbstractController):
 def _prepare(c: ILMPC) -> ILMPCRunner:
     H, mats, gains, Acon, soft = _design(c)
     prep = None
+    dual = None
     if c.constrained:
         settings = c.qp_settings
         H = after(H, gains)  # the QP's factorisations wait for the gains' LU (jl.after)
-        if c.box:
+        if c.qp_method == "dual" and not settings.unroll:
+            # the general solver's preparation is made only where a lane falls back (_solve)
+            dual = jax.vmap(lambda h, a: prepare_dual(h, None if c.box else a,
+                                                      None if c.box else soft))(H, Acon)
+        elif c.box:
             prep = jax.vmap(lambda h: qp.prepare(h, None, settings=settings))(H)
         else:
             prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
-        if c.qp_method == "dual" and not settings.unroll:
-            # after: the dual factorisations wait for qp.prepare's (jl.after)
-            dual = jax.vmap(lambda h, a: prepare_dual(h, None if c.box else a,
-                                                      None if c.box else soft))(after(H, prep), Acon)
-        else:
-            dual = None
-    else:
-        dual = None
     estimator = c.observer.build(c.A, c.B, c.C, c.K, c.Bd)
     return ILMPCRunner(c, mats, gains, Acon, prep, estimator, dual)
 
@@ -644,7 +642,7 @@ class ILMPCRunner(AbstractRunner):
                 nb = len(c.blocks)
                 lo, hi = lo.reshape(nb, c.n_z).max(0), hi.reshape(nb, c.n_z).min(0)
                 ysl = jnp.zeros(c.n_z, bool)
-            prep = jax.tree.map(lambda a: a[t], self.prep)
+            prep = None if self.prep is None else jax.tree.map(lambda a: a[t], self.prep)
             # warm start: the previous step's (x, y) shifted one move along the horizon
             # (_shift); at t = 0 the previous batch's t = 0 solution
             tp = jnp.maximum(t - 1, 0)
@@ -682,20 +680,25 @@ class ILMPCRunner(AbstractRunner):
         # a cold start adds each active row once and may drop a few: 2 k_max + 8 changes
         budget = max(1, min(2 * k_max + 8, settings.max_iter))
         x, y, ok, it = solve_dual(fac, f, lo, hi, y0, k_max=k_max, max_iter=budget)
-        spp, sf, slo, shi = sg(prep), sg(f), sg(lo), sg(hi)
+        sf, slo, shi = sg(f), sg(lo), sg(hi)
+        data = sg((fac.H, fac.A, fac.soft))
 
-        # The warm start travels in the carry and the body replaces it: with every input of
-        # the body loop-invariant, XLA's while-loop invariant code motion hoists the whole
-        # general solve out of the loop and runs it at every step, needed or not.
+        # The general solver's preparation and solve, only where a lane needs them. Their
+        # inputs pass a barrier with the carried warm start, which the body replaces: with
+        # every input of the body loop-invariant, XLA's while-loop invariant code motion
+        # hoists the whole preparation and solve out of the loop and runs them at every step.
         def fallback(carry):
             *_, gx, gy = carry
+            (h, a, soft), gx, gy = lax.optimization_barrier((data, gx, gy))
+            spp = (qp.prepare(h, None, settings=settings) if c.box
+                   else qp.prepare(h, a, soft=soft, settings=settings))
             sol = qp.solve_prepared(spp, sf, slo, shi, x0=gx, y0=gy)
             return (sol.x, sol.y, jnp.asarray(sol.status, jnp.int32),
                     jnp.asarray(sol.iterations, jnp.int32), jnp.asarray(False), sol.x, sol.y)
 
         carry = (x, y, jnp.asarray(qp.SOLVED, jnp.int32), it, ~ok, sg(x0), sg(y0))
         x, y, status, it, *_ = lax.while_loop(lambda cr: cr[4], fallback, carry)
-        x, y = implicit_xy(prep.H, prep.A, prep.soft, f, lo, hi, sg(x), sg(y))
+        x, y = implicit_xy(fac.H, fac.A, fac.soft, f, lo, hi, sg(x), sg(y))
         return x, y, status, it
 
     def _safe_input(self, u_prev_batch, u_last, u):

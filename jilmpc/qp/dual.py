@@ -90,8 +90,9 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=H.dtype), lower=True)
     Hinv = Linv.T @ Linv
     B = As @ Linv.T                      # A L⁻ᵀ
-    M = B @ B.T
-    M = 0.5 * (M + M.T) + jnp.diag(sg(e))
+    # B Bᵀ is symmetric to rounding; a symmetrising pass would cost as much as the product
+    # (M is the largest array of a weight sweep's preparation: (N, m, m) per setting)
+    M = (B @ B.T).at[jnp.arange(m), jnp.arange(m)].add(sg(e))
     G = B @ Linv                         # A H⁻¹
     return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, M=M, e=sg(e), box=box)
 
