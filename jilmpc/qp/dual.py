@@ -99,7 +99,7 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
 
 def _coeffs(M, Ninv, rows_k, p):
     """Row p's column on the set, u = M_Sp (zero on empty slots), and its coefficients
-    w = Ninv u."""
+    w = Ninv u. Ninv = (M_SS)⁻¹ in slot coordinates, zero on empty slots' rows and columns."""
     valid = rows_k >= 0
     u = jnp.where(valid, M[jnp.maximum(rows_k, 0), p], 0.0)
     return u, Ninv @ u
@@ -111,22 +111,20 @@ def _independent(gam, mpp, full, tol):
 
 
 def _border(Ninv, rows_k, p, u, w, mpp, tol):
-    """Bordered update of Ninv = (M_SS)⁻¹ (slot coordinates, identity on empty slots)
-    for row p entering the first free slot, from u = M_Sp, w = Ninv u and mpp = M_pp.
+    """Bordered update of Ninv = (M_SS)⁻¹ (slot coordinates, zero on empty slots) for row
+    p entering the first free slot s, from u = M_Sp, w = Ninv u (w_s = 0) and mpp = M_pp:
+    Ninv + w'w'ᵀ/γ with w' = w − e_s and γ = mpp − uᵀw, one rank-one update.
     Returns (Ninv, rows_k, ok, full): ok False when there is no free slot (full) or p is
-    (numerically) dependent on the set (Schur complement mpp − uᵀw ≤ tol·|mpp|)."""
+    (numerically) dependent on the set (γ ≤ tol·|mpp|)."""
     k = rows_k.shape[0]
     valid = rows_k >= 0
     s = jnp.argmin(valid)
     gam = mpp - u @ w
     ok = _independent(gam, mpp, jnp.all(valid), tol)
-    g = jnp.where(ok, gam, 1.0)
     es = jnp.arange(k) == s
-    Nn = Ninv + jnp.outer(w, w) / g
-    Nn = jnp.where(es[:, None], (-w / g)[None, :], Nn)
-    Nn = jnp.where(es[None, :], (-w / g)[:, None], Nn)
-    Nn = jnp.where(es[:, None] & es[None, :], 1.0 / g, Nn)
-    return jnp.where(ok, Nn, Ninv), jnp.where(ok & es, p, rows_k), ok, jnp.all(valid)
+    wq = jnp.where(es, -1.0, w)
+    gi = jnp.where(ok, 1.0 / jnp.where(ok, gam, 1.0), 0.0)
+    return Ninv + jnp.outer(wq, wq) * gi, jnp.where(ok & es, p, rows_k), ok, jnp.all(valid)
 
 
 def _add(M, Ninv, rows_k, p, tol):
@@ -145,9 +143,8 @@ def _drop(Ninv, rows_k, slot, w=None):
     es = jnp.arange(k) == slot
     col = Ninv[:, slot]
     piv = jnp.where(col[slot] != 0, col[slot], 1.0)
-    Nn = Ninv - jnp.outer(col, col) / piv
-    eye = jnp.eye(k, dtype=Ninv.dtype)
-    Nn = jnp.where(es[:, None] | es[None, :], eye, Nn)
+    keep = jnp.where(es, 0.0, 1.0)
+    Nn = (Ninv - jnp.outer(col, col) / piv) * jnp.outer(keep, keep)
     if w is None:
         return Nn, jnp.where(es, -1, rows_k)
     return Nn, jnp.where(es, -1, rows_k), jnp.where(es, 0.0, w - col * (w[slot] / piv))
@@ -208,7 +205,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     warm = jnp.zeros((k,), jnp.int32).at[jnp.where(wact, pos, k)].set(
         jnp.arange(m, dtype=jnp.int32), mode="drop")
     rows0 = jnp.full((k,), -1, jnp.int32)
-    N0 = jnp.eye(k, dtype=dt)
+    N0 = jnp.zeros((k, k), dt)
 
     def build(c):
         i, Ninv, rows_k = c
@@ -326,11 +323,11 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
           done1, jnp.asarray(False), done1.astype(jnp.int32))
     Ninv, rows_k, up, yc, x, r, p, done, bad, it = lax.while_loop(cond, body, c0)
     valid = rows_k >= 0
-    # one refinement step on the final set's system (the updates' rounding)
+    # one refinement step on the final set's system (the updates' rounding); its residual
+    # (v_S − b_S) − M_SS y_S = r_S − b_S − e_S y_S, with r = A x of the final iterate
     ri = jnp.maximum(rows_k, 0)
-    Mss = jnp.where(valid[:, None] & valid[None, :], M[ri[:, None], ri[None, :]], 0.0)
-    rhs = jnp.where(valid, v[ri] - jnp.where(up[ri], bhi[ri], blo[ri]), 0.0)
-    yc = jnp.where(valid, yc + Ninv @ (rhs - Mss @ yc), 0.0)
+    res = jnp.where(valid, r[ri] - jnp.where(up[ri], bhi[ri], blo[ri]) - e[ri] * yc, 0.0)
+    yc = jnp.where(valid, yc + Ninv @ res, 0.0)
     y = scatter(rows_k, yc)
     x = xu - y @ G
     # multipliers within the set margin of the wrong sign are zero (weakly active rows)
