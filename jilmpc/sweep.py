@@ -188,12 +188,13 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
 
     First the largest chunk wanted (all items, capped per device on CPU) is compiled; if it
     fits ``budget`` it is used, and its executable is the one the sweep then runs (no extra
-    compile). Otherwise a second compile on ``n_dev`` items gives a linear model
-    (fixed + per-item bytes) and the model's chunk is shrunk until its compiled program fits.
+    compile). Otherwise a second compile on one unit (block × devices) of items gives a
+    linear model (fixed + per-item bytes) and the model's chunk is shrunk until its compiled
+    program fits.
     Memory per chunk size is cached per function. Chunks are multiples of ``block`` × the
     device count.
     """
-    n_dev = len(devices) * block
+    unit = len(devices) * block
 
     def used(size):
         probe = np.arange(size) % idx_n
@@ -210,20 +211,25 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
                 cache[sig] = 0.0
         return cache[sig]
 
-    def round_dev(c):
-        return max(n_dev, -(-int(c) // n_dev) * n_dev)
+    def round_unit(c):
+        return max(unit, -(-int(c) // unit) * unit)
 
-    cap = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * len(devices)
-    target = round_dev(min(total, max(cap, n_dev), max(_MAX_AUTO_CHUNK, n_dev)))
+    target = round_unit(min(total, max(_auto_cap(devices), unit)))
     big = used(target)
-    if big <= budget or target == n_dev:
+    if big <= budget or target == unit:
         return target
-    small = used(n_dev)
-    slope = max((big - small) / (target - n_dev), 1.0)
-    chunk = round_dev(min(target - n_dev, n_dev + (budget - small) // slope))
-    while chunk > n_dev and used(chunk) > budget:
-        chunk = round_dev(chunk * 3 // 4 // n_dev * n_dev)
+    small = used(unit)
+    slope = max((big - small) / (target - unit), 1.0)
+    chunk = round_unit(min(target - unit, unit + (budget - small) // slope))
+    while chunk > unit and used(chunk) > budget:
+        chunk = round_unit(chunk * 3 // 4 // unit * unit)
     return chunk
+
+
+def _auto_cap(devices) -> int:
+    """Most items in an automatic chunk: the platform's cap per device, at most 4096."""
+    per = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK)
+    return min(per * len(devices), _MAX_AUTO_CHUNK)
 
 
 def _put(arr: np.ndarray, sharding) -> jax.Array:
@@ -505,8 +511,9 @@ def sweep(
             settings; or a dict of lists, expanded to their cartesian product by
             ``grid`` (P = product of the lengths).
         chunk_size: items per vmapped call (rounded up to a multiple of the
-            device count, with a grid of the device count × the block size of the
-            module docstring, a divisor of ``n`` at most chunk_size / devices). ``None``: sized so a chunk fits ``memory_budget`` bytes
+            device count; with a grid, of the device count × the block size of the
+            module docstring, a divisor of ``n`` at most chunk_size / devices).
+            ``None``: sized so a chunk fits ``memory_budget`` bytes
             by XLA's memory analysis of the chunk function compiled for one item
             per device (arguments, outputs and temporaries, all counted per item),
             at most 256 items per device on CPU (larger vmaps run slower there).
@@ -572,9 +579,7 @@ def sweep(
     if params is None:
         block = 1
     else:
-        most = chunk_size if chunk_size is not None else min(
-            _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK) * n_dev,
-            _MAX_AUTO_CHUNK)
+        most = _auto_cap(devices) if chunk_size is None else chunk_size
         block = _block(n, most // n_dev)
     cache_key = (str(impl), params is None, tuple(devices), block)
     try:

@@ -180,8 +180,8 @@ def test_grid_work_on_params_alone_runs_once_per_block_and_matches_a_loop(tmp_pa
     # a chunk of 6 items is 1 block of 6 (n = 6): the callback sees the 1 block's parameter
     assert seen and set(seen) == {(1,)}, seen
     np.testing.assert_allclose(out["norm"], ref["norm"], rtol=0, atol=1e-12)
-    flat = sweep(toy, key, 6, params=params, chunk_size=6, progress=False)
-    np.testing.assert_allclose(flat["norm"], ref["norm"], rtol=0, atol=1e-12)
+    plain = sweep(toy, key, 6, params=params, chunk_size=6, progress=False)  # no callback
+    np.testing.assert_allclose(plain["norm"], ref["norm"], rtol=0, atol=1e-12)
     full = sweep(toy, key, 6, params=params, chunk_size=2, checkpoint_dir=tmp_path,
                  progress=False)
     assert [(c["lo"], c["hi"]) for c in _manifest(tmp_path)["chunks"]][:2] == [(0, 2), (2, 4)]
