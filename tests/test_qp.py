@@ -419,3 +419,33 @@ def test_gradient_finite_at_degenerate_point_and_box_path():
     # x = clip(-f/d, -1, hi): x1 = hi1 (active), x2 = -0.5, x3 = -1/3
     np.testing.assert_allclose(gf, [0.0, -2.0, -1.0], atol=1e-9)
     np.testing.assert_allclose(gh, [1.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_residual_scales_are_those_of_the_sums():
+    """jl.qp.residuals against NumPy: dual_scale = max(‖Hx‖, ‖|A|ᵀ|y|‖, ‖f‖) (multipliers
+    that cancel in Aᵀy count at their size), prim_scale = max(‖Ax‖, ‖Π(Ax)‖ on hard rows),
+    and a soft row's complementarity divided by max(1, w / max(1, dual_scale))."""
+    rng = np.random.default_rng(7)
+    n, m = 4, 6
+    H = np.eye(n)
+    A = rng.standard_normal((m, n))
+    A[1] = A[0]                          # a duplicated row: y₀ = −y₁ = 1e5 cancel in Aᵀy
+    lo, hi = -np.ones(m), np.ones(m)
+    soft = np.array([np.inf, np.inf, 1e4, 2.0, np.inf, np.inf])
+    x = rng.standard_normal(n)
+    y = np.array([1e5, -1e5, 3.0, -0.5, 0.0, 0.2])
+    f = rng.standard_normal(n)
+    prim, dual, comp, ps, ds = (float(v) for v in qp.residuals(H, f, A, lo, hi, soft, x, y))
+    Ax = A @ x
+    hard = ~np.isfinite(soft)
+    np.testing.assert_allclose(ds, max(np.abs(H @ x).max(), (np.abs(A).T @ np.abs(y)).max(),
+                                       np.abs(f).max()), rtol=1e-14)
+    np.testing.assert_allclose(ps, max(np.abs(Ax).max(), np.abs(np.clip(Ax, lo, hi))[hard].max()),
+                               rtol=1e-14)
+    np.testing.assert_allclose(dual, np.abs(H @ x + f + A.T @ y).max(), rtol=1e-9)
+    w = np.where(hard, 0.0, soft)
+    c_soft = np.abs(y - w * (Ax - np.clip(Ax, lo, hi))) / np.maximum(1.0, w / max(1.0, ds))
+    gap = np.where(y > 0, np.abs(hi - Ax), np.abs(Ax - lo))
+    c_hard = np.abs(y) * gap
+    np.testing.assert_allclose(comp, np.max(np.where(hard, c_hard, c_soft)), rtol=1e-12)
+    assert ds > 1e5                      # the cancelling pair sets the scale

@@ -148,3 +148,38 @@ def test_failures_are_reported_not_ok(case):
         max_iter = 1
     _, _, ok, _ = _solve(prepare_dual(H, A, soft), f, lo, hi, k_max=k_max, max_iter=max_iter)
     assert not bool(ok)
+
+
+def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
+    """Four QPs of ch4-example1's closed loop at R = 1e-3, P = 1e-5 (tests/data, captured from
+    jl.simulate): soft output rows of weight 1e4 at |a_iᵀx| ≈ 40, multipliers up to 7e4 that
+    cancel in Aᵀy (‖Aᵀy‖ ≈ 5), x_u = −H⁻¹f three times x. The dual solve used to reject them
+    (its refinement recomputed x = x_u − G_Sᵀy, and the KKT test asked for 1e-12 relative to
+    ‖Aᵀy‖∞ and to 1 on w-amplified soft residuals, below float64's rounding of the sums), so
+    every lane of a sweep ran the general solver at that step. Now accepted at capacity
+    n_z = 20. Clarabel's interior point reaches only about 1e-7 of max|x| on these (its
+    objective is above the dual solve's in all four), so the check is: x within 1e-5 of
+    Clarabel's, an objective no larger than Clarabel's, and the KKT conditions in NumPy."""
+    d = np.load(__file__.rsplit("/", 1)[0] + "/data/dual_ch4_heavy_qps.npz")
+    for i in range(d["f"].shape[0]):
+        H, A, soft, f, lo, hi, y0 = (d[k][i] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
+        x, y, ok, _ = _solve(prepare_dual(H, A, soft), f, lo, hi, y0, k_max=20, max_iter=48)
+        assert bool(ok), i
+        xr = clarabel_qp(H, f, A, lo, hi, soft)
+        x, y = np.asarray(x), np.asarray(y)
+        np.testing.assert_allclose(x, xr, rtol=0, atol=1e-5 * np.abs(xr).max())
+        hard = ~np.isfinite(soft)
+
+        def objective(z):
+            Az = A @ z
+            dz = (Az - np.clip(Az, lo, hi))[~hard]
+            return 0.5 * z @ H @ z + f @ z + 0.5 * np.sum(soft[~hard] * dz ** 2)
+
+        assert objective(x) <= objective(xr) + 1e-14 * abs(objective(xr))
+        # the residuals in NumPy, each against the float64 size of the sum it is made of
+        Ax = A @ x
+        assert np.max(np.abs(H @ x + f + A.T @ y)) <= 1e-12 * (1 + np.max(np.abs(A).T @ np.abs(y)))
+        assert np.max(np.maximum(np.maximum(Ax - hi, lo - Ax), 0)[hard]) <= 1e-12 * (1 + np.abs(Ax).max())
+        w = np.where(hard, 0.0, soft)
+        dist = Ax - np.clip(Ax, lo, hi)
+        assert np.max(np.abs(dist - y / np.where(hard, 1.0, w))[~hard]) <= 2e-12 * (1 + np.abs(Ax).max())

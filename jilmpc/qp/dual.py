@@ -182,7 +182,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         [0.5 0.5] [0.5] True 3
     """
     sg = lax.stop_gradient
-    Hinv, G, M, e, A = sg(fac.Hinv), sg(fac.G), sg(fac.M), fac.e, sg(fac.A)
+    H, Hinv, G, M, e, A = sg(fac.H), sg(fac.Hinv), sg(fac.G), sg(fac.M), fac.e, sg(fac.A)
     dt = Hinv.dtype
     f, lo, hi = sg(jnp.asarray(f, dt)), sg(jnp.asarray(lo, dt)), sg(jnp.asarray(hi, dt))
     m = A.shape[0]
@@ -194,6 +194,9 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
 
     def rows(x):
         return x if fac.box else A @ x
+
+    def cols(y):
+        return y if fac.box else y @ A
 
     xu = -(Hinv @ f)
     v = rows(xu)
@@ -323,15 +326,22 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
           done1, jnp.asarray(False), done1.astype(jnp.int32))
     Ninv, rows_k, up, yc, x, r, p, done, bad, it = lax.while_loop(cond, body, c0)
     valid = rows_k >= 0
-    # one refinement step on the final set's system (the updates' rounding); its residual
-    # (v_S − b_S) − M_SS y_S = r_S − b_S − e_S y_S, with r = A x of the final iterate
+    # one step of iterative refinement on the final set's KKT system (module docstring of
+    # jilmpc.qp.kkt), solved through the same Schur complement: with the stationarity
+    # residual r1 = −(Hx + f + A_Sᵀy_S) and the set's r2 = b_S + e_S y_S − A_S x,
+    #     M_SS δy = G_S r1 − r2,   δx = H⁻¹ r1 − G_Sᵀ δy.
+    # Both residuals are needed: x = x_u − G_Sᵀ y loses digits to cancellation when
+    # x_u = −H⁻¹f is far larger than x (strongly active rows), and a correction of y alone
+    # through G would leave H·G_Sᵀ − A_Sᵀ's rounding in the stationarity residual
     ri = jnp.maximum(rows_k, 0)
-    res = jnp.where(valid, r[ri] - jnp.where(up[ri], bhi[ri], blo[ri]) - e[ri] * yc, 0.0)
-    yc = jnp.where(valid, yc + Ninv @ res, 0.0)
     y = scatter(rows_k, yc)
-    x = xu - y @ G
+    r1 = -(H @ x + f + cols(y))
+    r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yc - r[ri], 0.0)
+    dy = jnp.where(valid, Ninv @ jnp.where(valid, (G @ r1)[ri] - r2, 0.0), 0.0)
+    y = scatter(rows_k, yc + dy)
+    x = x + Hinv @ r1 - scatter(rows_k, dy) @ G
     # multipliers within the set margin of the wrong sign are zero (weakly active rows)
     y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
-    res = kkt.residuals(sg(fac.H), f, A, lo, hi, sg(fac.soft), x, y)
+    res = kkt.residuals(H, f, A, lo, hi, sg(fac.soft), x, y)
     ok = done & ~bad & kkt.kkt_ok(res, _TIGHT, _TIGHT)
     return x, y, ok, it

@@ -59,7 +59,20 @@ def residuals(H, f, A, lo, hi, soft, x, y):
     Returns (prim, dual, comp, prim_scale, dual_scale): ‖·‖∞ norms, where
     prim is the hard-row bound violation, dual = ‖Hx + f + Aᵀy‖∞, comp the larger of
     |y_i|·(distance of a_iᵀx to the bound y_i claims) on hard rows and
-    |y_i − w_i·(a_iᵀx − Π(a_iᵀx))| on soft rows.
+    |y_i − w_i·(a_iᵀx − Π(a_iᵀx))| / max(1, w_i / max(1, dual_scale)) on soft rows.
+
+    prim_scale = max(‖Ax‖∞, ‖Π(Ax)‖∞ on hard rows); dual_scale = max(‖Hx‖∞, ‖|A|ᵀ|y|‖∞,
+    ‖f‖∞). The componentwise |A|ᵀ|y|: a float64 sum is exact to about 1e-16 times the sum
+    of its terms' magnitudes, not of its result, and with large multipliers that cancel in
+    Aᵀy (a strongly active set, |y| ≈ 1e5 against ‖Aᵀy‖ ≈ 5) no x, y meets a 1e-12 test
+    relative to ‖Aᵀy‖∞. (Not |H||x|: an iterate running off along a null direction of H
+    would then pass as converged.)
+
+    The soft rows' divisor: the rounding of a_iᵀx reaches y_i − w_i(a_iᵀx − Π) multiplied
+    by w_i, so with a large weight (w = 1e4 on |a_iᵀx| ≈ 40) the unscaled residual cannot
+    meet a 1e-12 relative test in float64 either. Divided by it, the test of :func:`kkt_ok`
+    on a heavy soft row reads |a_iᵀx − Π − y_i/w_i| ≲ tol_p + tol_d: the soft row held to
+    the primal tolerance of a hard row, in the primal's units.
 
     Example:
         >>> H, f, A = jnp.eye(2), jnp.array([1.0, -1.0]), jnp.ones((1, 2))
@@ -82,13 +95,13 @@ def residuals(H, f, A, lo, hi, soft, x, y):
     c_hard = jnp.where(yp > 0, yp * gap_hi, 0.0) + jnp.where(yn < 0, -yn * gap_lo, 0.0)
     proj = jnp.clip(Ax, lo, hi)
     w = _finite_or(soft, 0.0)
-    c_soft = jnp.abs(y - w * (Ax - proj))
-    comp = jnp.max(jnp.where(hard, c_hard, c_soft), initial=0.0)
     prim_scale = jnp.maximum(jnp.max(jnp.abs(Ax), initial=0.0),
                              jnp.max(jnp.where(hard, jnp.abs(proj), 0.0), initial=0.0))
     dual_scale = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(Hx), initial=0.0),
-                                         jnp.max(jnp.abs(Aty), initial=0.0)),
+                                         jnp.max(jnp.abs(y) @ jnp.abs(A), initial=0.0)),
                              jnp.max(jnp.abs(f), initial=0.0))
+    c_soft = jnp.abs(y - w * (Ax - proj)) / jnp.maximum(1.0, w / jnp.maximum(1.0, dual_scale))
+    comp = jnp.max(jnp.where(hard, c_hard, c_soft), initial=0.0)
     return prim, dual, comp, prim_scale, dual_scale
 
 
