@@ -150,6 +150,14 @@ def test_failures_are_reported_not_ok(case):
     assert not bool(ok)
 
 
+def _soft_objective(H, f, A, lo, hi, soft, z):
+    """½zᵀHz + fᵀz + ½Σ w·dist(a_iᵀz, [lo_i, hi_i])² over the soft rows."""
+    Az = A @ z
+    sr = np.isfinite(soft)
+    dz = (Az - np.clip(Az, lo, hi))[sr]
+    return 0.5 * z @ H @ z + f @ z + 0.5 * np.sum(soft[sr] * dz ** 2)
+
+
 def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
     """Four QPs of ch4-example1's closed loop at R = 1e-3, P = 1e-5 (tests/data, captured from
     jl.simulate): soft output rows of weight 1e4 at |a_iᵀx| ≈ 40, multipliers up to 7e4 that
@@ -169,17 +177,11 @@ def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
         x, y = np.asarray(x), np.asarray(y)
         np.testing.assert_allclose(x, xr, rtol=0, atol=1e-5 * np.abs(xr).max())
         hard = ~np.isfinite(soft)
-
-        def objective(z):
-            Az = A @ z
-            dz = (Az - np.clip(Az, lo, hi))[~hard]
-            return 0.5 * z @ H @ z + f @ z + 0.5 * np.sum(soft[~hard] * dz ** 2)
-
-        assert objective(x) <= objective(xr) + 1e-14 * abs(objective(xr))
+        obj, obj_ref = (_soft_objective(H, f, A, lo, hi, soft, z) for z in (x, xr))
+        assert obj <= obj_ref + 1e-14 * abs(obj_ref)
         # the residuals in NumPy, each against the float64 size of the sum it is made of
         Ax = A @ x
         assert np.max(np.abs(H @ x + f + A.T @ y)) <= 1e-12 * (1 + np.max(np.abs(A).T @ np.abs(y)))
         assert np.max(np.maximum(np.maximum(Ax - hi, lo - Ax), 0)[hard]) <= 1e-12 * (1 + np.abs(Ax).max())
-        w = np.where(hard, 0.0, soft)
         dist = Ax - np.clip(Ax, lo, hi)
-        assert np.max(np.abs(dist - y / np.where(hard, 1.0, w))[~hard]) <= 2e-12 * (1 + np.abs(Ax).max())
+        assert np.max(np.abs(dist - y / np.where(hard, 1.0, soft))[~hard]) <= 2e-12 * (1 + np.abs(Ax).max())

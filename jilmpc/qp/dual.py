@@ -337,7 +337,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     y = scatter(rows_k, yc)
     r1 = -(H @ x + f + cols(y))
     r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yc - r[ri], 0.0)
-    dy = jnp.where(valid, Ninv @ jnp.where(valid, (G @ r1)[ri] - r2, 0.0), 0.0)
+    dy = Ninv @ jnp.where(valid, (G @ r1)[ri] - r2, 0.0)   # zero on empty slots (Ninv's rows)
     y = scatter(rows_k, yc + dy)
     x = x + Hinv @ r1 - scatter(rows_k, dy) @ G
     # multipliers within the set margin of the wrong sign are zero (weakly active rows)
