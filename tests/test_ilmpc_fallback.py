@@ -48,6 +48,34 @@ def test_dual_equals_general_with_input_rate_and_soft_output_bounds():
     np.testing.assert_allclose(np.asarray(rd.slack), np.asarray(rg.slack), rtol=0, atol=1e-9)
 
 
+def test_capacity_failures_take_the_wide_tier_and_equal_general(monkeypatch):
+    # tight soft output bounds: the solve's working set must grow past n_z = 3 rows (only
+    # the hard rows must be independent); every such step must be accepted by the second
+    # solve at capacity 6 (no lane left for the general solver), and the loop must equal
+    # the general solver's
+    import jilmpc.qp.dual as dual
+    calls = []
+    one = dual._solve
+
+    def spy(fac, f, lo, hi, y0, k_max, max_iter):
+        out = one(fac, f, lo, hi, y0, k_max, max_iter)
+        jax.debug.callback(lambda ok, k=k_max: calls.append((k, bool(ok))), out[2])
+        return out
+
+    monkeypatch.setattr(dual, "_solve", spy)
+    jax.clear_caches()   # the spy is seen only by a fresh trace (no cached jaxpr of the loop)
+    kw = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-0.2, 0.2), E=1e3)
+    gen, dual_c = _both(**kw)
+    rd = jl.simulate(_plant(), dual_c, 3, jax.random.key(0))
+    rg = jl.simulate(_plant(), gen, 3, jax.random.key(0))
+    first = [ok for k, ok in calls if k == 3]
+    wide = [ok for k, ok in calls if k == 6]
+    assert len(first) == 3 * N and 0 < len(wide) == first.count(False) and all(wide)
+    assert np.all(np.asarray(rd.status) == SOLVED)
+    np.testing.assert_allclose(np.asarray(rd.u), np.asarray(rg.u), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(rd.y), np.asarray(rg.y), rtol=0, atol=1e-9)
+
+
 def test_box_path_dual_equals_general():
     gen, dual = _both(u_bounds=(-0.3, 0.3), Du_bounds=(-0.2, 0.2))
     assert dual.box

@@ -158,6 +158,23 @@ def _soft_objective(H, f, A, lo, hi, soft, z):
     return 0.5 * z @ H @ z + f @ z + 0.5 * np.sum(soft[sr] * dz ** 2)
 
 
+def _check_soft_qp(H, A, soft, f, lo, hi, x, y):
+    """A heavy-soft-row QP's answer: x within 1e-5 of Clarabel's (its interior point reaches
+    about 1e-7 of max|x| on these), an objective no larger than Clarabel's, and the KKT
+    residuals in NumPy, each against the float64 size of the sum it is made of."""
+    xr = clarabel_qp(H, f, A, lo, hi, soft)
+    x, y = np.asarray(x), np.asarray(y)
+    np.testing.assert_allclose(x, xr, rtol=0, atol=1e-5 * np.abs(xr).max())
+    obj, obj_ref = (_soft_objective(H, f, A, lo, hi, soft, z) for z in (x, xr))
+    assert obj <= obj_ref + 1e-14 * abs(obj_ref)
+    hard = ~np.isfinite(soft)
+    Ax = A @ x
+    assert np.max(np.abs(H @ x + f + A.T @ y)) <= 1e-12 * (1 + np.max(np.abs(A).T @ np.abs(y)))
+    assert np.max(np.maximum(np.maximum(Ax - hi, lo - Ax), 0)[hard]) <= 1e-12 * (1 + np.abs(Ax).max())
+    dist = Ax - np.clip(Ax, lo, hi)
+    assert np.max(np.abs(dist - y / np.where(hard, 1.0, soft))[~hard]) <= 2e-12 * (1 + np.abs(Ax).max())
+
+
 def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
     """Four QPs of ch4-example1's closed loop at R = 1e-3, P = 1e-5 (tests/data, captured from
     jl.simulate): soft output rows of weight 1e4 at |a_iᵀx| ≈ 40, multipliers up to 7e4 that
@@ -173,15 +190,51 @@ def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
         H, A, soft, f, lo, hi, y0 = (d[k][i] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
         x, y, ok, _ = _solve(prepare_dual(H, A, soft), f, lo, hi, y0, k_max=20, max_iter=48)
         assert bool(ok), i
-        xr = clarabel_qp(H, f, A, lo, hi, soft)
-        x, y = np.asarray(x), np.asarray(y)
-        np.testing.assert_allclose(x, xr, rtol=0, atol=1e-5 * np.abs(xr).max())
-        hard = ~np.isfinite(soft)
-        obj, obj_ref = (_soft_objective(H, f, A, lo, hi, soft, z) for z in (x, xr))
-        assert obj <= obj_ref + 1e-14 * abs(obj_ref)
-        # the residuals in NumPy, each against the float64 size of the sum it is made of
-        Ax = A @ x
-        assert np.max(np.abs(H @ x + f + A.T @ y)) <= 1e-12 * (1 + np.max(np.abs(A).T @ np.abs(y)))
-        assert np.max(np.maximum(np.maximum(Ax - hi, lo - Ax), 0)[hard]) <= 1e-12 * (1 + np.abs(Ax).max())
-        dist = Ax - np.clip(Ax, lo, hi)
-        assert np.max(np.abs(dist - y / np.where(hard, 1.0, soft))[~hard]) <= 2e-12 * (1 + np.abs(Ax).max())
+        _check_soft_qp(H, A, soft, f, lo, hi, x, y)
+
+
+def test_capacity_failures_are_solved_by_the_wider_second_solve():
+    """Three QPs of ch4-example1's weight sweep (benchmarks/sweep.py, R and P in [1e-5, 1e-3];
+    tests/data, captured from jl.simulate) whose working set must grow past n_z = 20 rows on
+    the way to the solution (soft output rows of weight 1e4: only hard rows must be
+    independent). At capacity 20 the solve fails (for these, with any iteration budget);
+    with ``k_wide=40`` the second solve, warm from the first one's multipliers, is accepted,
+    and its answer is checked as in the heavy-soft-row test (_check_soft_qp)."""
+    d = np.load(__file__.rsplit("/", 1)[0] + "/data/dual_ch4_capacity_qps.npz")
+    solve = jax.jit(solve_dual, static_argnames=("k_max", "max_iter", "k_wide", "wide_iter"))
+    for i in range(d["f"].shape[0]):
+        H, A, soft, f, lo, hi, y0 = (d[k][i] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
+        fac = prepare_dual(H, A, soft)
+        _, _, ok1, it1 = solve(fac, f, lo, hi, y0, k_max=20, max_iter=300)
+        assert not bool(ok1), i
+        _, y1, _, it1 = solve(fac, f, lo, hi, y0, k_max=20, max_iter=48)
+        x, y, ok, it = solve(fac, f, lo, hi, y0, k_max=20, max_iter=48, k_wide=40, wide_iter=88)
+        assert bool(ok), i
+        # the second solve is the one warm-started from the first's multipliers
+        x2, _, ok2, it2 = solve(fac, f, lo, hi, y1, k_max=40, max_iter=88)
+        assert bool(ok2) and int(it) == int(it1) + int(it2), i
+        np.testing.assert_allclose(np.asarray(x), np.asarray(x2), rtol=0,
+                                   atol=1e-12 * np.abs(np.asarray(x2)).max())  # two compilations
+        _check_soft_qp(H, A, soft, f, lo, hi, x, y)
+
+
+def test_wide_solve_under_vmap_changes_only_the_lanes_that_need_it():
+    # one capacity-failure QP among lanes the first solve accepts: those lanes' answers are
+    # the single-tier solve's, the failing lane's its solve alone (to the rounding of two
+    # compilations)
+    d = np.load(__file__.rsplit("/", 1)[0] + "/data/dual_ch4_capacity_qps.npz")
+    H, A, soft, f, lo, hi, y0 = (d[k][0] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
+    fac = prepare_dual(H, A, soft)
+    rng = np.random.default_rng(0)
+    fs = np.stack([f] + [f * (1 + 0.01 * rng.standard_normal(f.shape)) for _ in range(3)])
+    one = jax.jit(jax.vmap(lambda g: solve_dual(fac, g, lo, hi, y0, k_max=20, max_iter=48)))
+    two = jax.jit(jax.vmap(lambda g: solve_dual(fac, g, lo, hi, y0, k_max=20, max_iter=48,
+                                                k_wide=40, wide_iter=88)))
+    (x1, _, ok1, _), (x2, _, ok2, _) = one(fs), two(fs)
+    ok1 = np.asarray(ok1)
+    assert not ok1[0] and np.all(np.asarray(ok2))
+    tol = 1e-12 * np.abs(np.asarray(x1)).max()
+    np.testing.assert_allclose(np.asarray(x2)[ok1], np.asarray(x1)[ok1], rtol=0, atol=tol)
+    alone = jax.jit(lambda g: solve_dual(fac, g, lo, hi, y0, k_max=20, max_iter=48, k_wide=40,
+                                         wide_iter=88))(fs[0])
+    np.testing.assert_allclose(np.asarray(x2)[0], np.asarray(alone[0]), rtol=0, atol=tol)

@@ -234,8 +234,10 @@ class ILMPC(AbstractController):
             method of :mod:`jilmpc.qp.dual` over factors of H_t, A_t computed once offline
             and shared by every realisation, warm-started from the shifted previous
             multipliers and accepted only at the polish's tight KKT test; a step where it
-            does not converge falls back to ``jl.qp.solve_prepared`` (``qp_settings``), as
-            does every step under ``qp_settings.unroll``. ``"general"``: always
+            fails for want of capacity (more than n_z active rows, which soft output rows
+            allow) is solved again at twice the capacity from its result, and a step still
+            unsolved falls back to ``jl.qp.solve_prepared`` (``qp_settings``), as does every
+            step under ``qp_settings.unroll``. ``"general"``: always
             ``jl.qp.solve_prepared`` (ADMM or box FISTA + polish).
         Gamma_bar: state-noise input Γ̄ of (2.56) for the gain design (default I).
 
@@ -665,7 +667,8 @@ class ILMPCRunner(AbstractRunner):
 
     def _solve(self, t, prep, f, lo, hi, x0, y0):
         """The step's QP: (x, y, status, iterations). With ``qp_method="dual"`` the dual
-        active-set solve on the shared factors; lanes it does not solve run
+        active-set solve on the shared factors (with soft output rows, a second tier at twice
+        the capacity); lanes it does not solve run
         ``jl.qp.solve_prepared`` inside a ``lax.while_loop`` whose predicate is that need
         (under vmap no lane pays for it when none needs it). Gradients: the implicit
         function VJP at the returned (x, y)."""
@@ -679,7 +682,14 @@ class ILMPCRunner(AbstractRunner):
         k_max = min(c.n_rows, c.n_z)
         # a cold start adds each active row once and may drop a few: 2 k_max + 8 changes
         budget = max(1, min(2 * k_max + 8, settings.max_iter))
-        x, y, ok, it = solve_dual(fac, f, lo, hi, y0, k_max=k_max, max_iter=budget)
+        # with soft output rows more than n_z rows can be active (only hard rows must be
+        # independent): a lane that fails for want of capacity is solved again at 2·k_max
+        # from its result (solve_dual's second tier), which accepted every such lane of the
+        # weight sweep in benchmarks/sweep.py (ch4-example1, R and P down to 1e-5)
+        k_wide = min(c.n_rows, 2 * k_max) if "y" in c.blocks else None
+        wide_iter = None if k_wide is None else max(1, min(2 * k_wide + 8, settings.max_iter))
+        x, y, ok, it = solve_dual(fac, f, lo, hi, y0, k_max=k_max, max_iter=budget,
+                                  k_wide=k_wide, wide_iter=wide_iter)
         sf, slo, shi = sg(f), sg(lo), sg(hi)
         data = sg((fac.H, fac.A, fac.soft))
 

@@ -19,7 +19,10 @@ wrong-sign multipliers leave, violated rows enter; Hintermüller, Ito & Kunisch 
 from a warm start (the signs of a previous y), until it repeats. A result is accepted
 only at the tight KKT test of the polish (relative 1e-12 on the unscaled residuals,
 :func:`jilmpc.qp.kkt.kkt_ok`); otherwise ``ok`` is False (budget, capacity or a
-singular M_SS) and the caller falls back to :func:`jilmpc.qp.solve_prepared`.
+singular M_SS) and the caller falls back to :func:`jilmpc.qp.solve_prepared`. Soft rows
+let the working set grow past n (only hard rows must be independent); ``k_wide`` solves
+such a right-hand side again at a larger capacity, from the first solve's multipliers,
+only where a lane needs it.
 """
 
 from __future__ import annotations
@@ -150,7 +153,8 @@ def _drop(Ninv, rows_k, slot, w=None):
     return Nn, jnp.where(es, -1, rows_k), jnp.where(es, 0.0, w - col * (w[slot] / piv))
 
 
-def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: int):
+def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: int,
+               k_wide: int | None = None, wide_iter: int | None = None):
     """Dual active-set solve of one right-hand side (module docstring); jit/vmap-able.
 
     The working set S starts from the warm start and its inverse (M_SS)⁻¹ is built by
@@ -167,11 +171,17 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
             with a finite bound on that side only). None: start from the empty set.
         k_max: capacity of the working set (static); a larger set gives ``ok = False``.
         max_iter: most iterations after the warm set is built (static).
+        k_wide: a second capacity (static, > k_max) for a right-hand side the first solve
+            does not accept: solved again at k_wide from the first solve's multipliers
+            (its working set kept), inside a ``lax.while_loop`` whose predicate is that need,
+            so that under vmap no lane pays for it unless one needs it. Soft rows are why:
+            only hard rows must be independent, so more than n rows can be active.
+        wide_iter: the second solve's iteration budget (default 2·k_wide + 8).
 
     Returns:
         (x (n,), y (m,), ok, iterations): y > 0 at an upper bound (H x + f + Aᵀy = 0);
-        ``ok`` is the tight KKT test (relative 1e-12). Not differentiable: wrap the
-        result with :func:`jilmpc.qp.implicit.implicit_xy`.
+        ``ok`` is the tight KKT test (relative 1e-12); iterations count both solves. Not
+        differentiable: wrap the result with :func:`jilmpc.qp.implicit.implicit_xy`.
 
     Example:
         >>> from jilmpc.qp.dual import prepare_dual, solve_dual
@@ -181,6 +191,27 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         >>> print(np.round(np.asarray(x), 6), np.round(np.asarray(y), 6), bool(ok), int(it))
         [0.5 0.5] [0.5] True 3
     """
+    fac = lax.stop_gradient(fac)
+    dt = fac.Hinv.dtype
+    f, lo, hi = (jnp.asarray(a, dt) for a in (f, lo, hi))
+    x, y, ok, it = _solve(fac, f, lo, hi, y0, k_max, max_iter)
+    if k_wide is None or min(int(k_wide), fac.A.shape[0]) <= max(1, min(int(k_max), fac.A.shape[0])):
+        return x, y, ok, it
+    wide_iter = 2 * int(k_wide) + 8 if wide_iter is None else int(wide_iter)
+
+    def wider(carry):
+        # the carried y passes a barrier: a body whose inputs are all loop-invariant is
+        # hoisted out of the loop by XLA's invariant code motion and runs for every lane
+        _, yw, _, itw, _ = carry
+        x2, y2, ok2, it2 = _solve(fac, f, lo, hi, lax.optimization_barrier(yw), k_wide, wide_iter)
+        return x2, y2, ok2, itw + it2, jnp.asarray(False)
+
+    x, y, ok, it, _ = lax.while_loop(lambda c: c[4], wider, (x, y, ok, it, ~ok))
+    return x, y, ok, it
+
+
+def _solve(fac, f, lo, hi, y0, k_max, max_iter):
+    """One solve at capacity k_max (:func:`solve_dual` without the second tier)."""
     sg = lax.stop_gradient
     H, Hinv, G, M, e, A = sg(fac.H), sg(fac.Hinv), sg(fac.G), sg(fac.M), fac.e, sg(fac.A)
     dt = Hinv.dtype
