@@ -421,6 +421,45 @@ def test_gradient_finite_at_degenerate_point_and_box_path():
     np.testing.assert_allclose(gh, [1.0, 0.0, 0.0], atol=1e-9)
 
 
+def _adjoint_reference(H, A, soft, y, xbar, ybar):
+    """K [u; v] = [x̄; ȳ_S] solved densely in NumPy, K = [[H, A_Sᵀ], [A_S, −E_S]]."""
+    act = y != 0
+    e = np.where(np.isfinite(soft), 1.0 / np.where(np.isfinite(soft), soft, 1.0), 0.0)
+    As = A[act]
+    K = np.block([[H, As.T], [As, -np.diag(e[act])]])
+    sol = np.linalg.solve(K, np.concatenate([xbar, ybar[act]]))
+    v = np.zeros(A.shape[0])
+    v[act] = sol[H.shape[0]:]
+    return sol[:H.shape[0]], v
+
+
+def test_adjoint_on_gathered_active_rows_and_on_all_rows():
+    """The implicit VJP's KKT solve gathers the active rows into n slots (m = 12 rows, n = 4
+    here); a lane with more active rows (soft ones: 7 > n) is solved on all m rows. Both,
+    alone and as lanes of one vmap, against NumPy's dense solve of K (1e-10 relative: K's
+    condition number here is about 1e3, and the 1e-13 regularisation is refined away)."""
+    from jilmpc.qp.implicit import _kkt_adjoint
+    rng = np.random.default_rng(3)
+    n, m = 4, 12
+    B = rng.standard_normal((n, n))
+    H = B @ B.T + n * np.eye(n)
+    A = rng.standard_normal((m, n))
+    soft = np.where(np.arange(m) < 4, np.inf, 5.0)       # rows 0-3 hard, 4-11 soft
+    y_few = np.zeros(m)
+    y_few[[1, 6, 9]] = [0.7, -1.3, 2.0]                  # 3 active rows ≤ n: gathered
+    y_many = np.zeros(m)
+    y_many[[0, 2, 4, 5, 7, 8, 10]] = rng.standard_normal(7)  # 7 active rows > n: all rows
+    xbar, ybar = rng.standard_normal(n), rng.standard_normal(m)
+    adj = jax.jit(lambda y: _kkt_adjoint(H, A, soft, jnp.zeros(n), y, xbar, ybar)[:2])
+    lanes = jax.jit(jax.vmap(lambda y: _kkt_adjoint(H, A, soft, jnp.zeros(n), y, xbar, ybar)[:2]))
+    uv = lanes(jnp.stack([y_few, y_many, y_few]))
+    for i, y in enumerate((y_few, y_many, y_few)):
+        u_ref, v_ref = _adjoint_reference(H, A, soft, y, xbar, ybar)
+        for u, v in (adj(jnp.asarray(y)), (uv[0][i], uv[1][i])):
+            np.testing.assert_allclose(np.asarray(u), u_ref, rtol=0, atol=1e-10 * np.abs(u_ref).max())
+            np.testing.assert_allclose(np.asarray(v), v_ref, rtol=0, atol=1e-10 * np.abs(v_ref).max())
+
+
 def test_residual_scales_are_those_of_the_sums():
     """jl.qp.residuals against NumPy: dual_scale = max(‖Hx‖, ‖|A|ᵀ|y|‖, ‖f‖) (multipliers
     that cancel in Aᵀy count at their size), prim_scale = max(‖Ax‖, ‖Π(Ax)‖ on hard rows),

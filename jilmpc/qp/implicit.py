@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 
 @jax.custom_vjp
@@ -36,34 +37,67 @@ def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
 
     K is quasi-definite once regularised (H + σI ≻ 0, E_S + δI ≻ 0), so it is solved by the
     Schur complement S = A_S (H + σI)⁻¹ A_Sᵀ + E_S + δI with two Cholesky factorisations
-    (n and m) instead of an LU of the (n + m) system, then refined against the exact K.
+    (n and |S|) instead of an LU of the (n + m) system, then refined against the exact K.
+    The active rows are gathered into min(m, n) slots (independent hard rows number at most
+    n; only soft or dependent rows make more), so the cost follows n, not m; a larger set is
+    solved on all m rows masked, inside a ``lax.while_loop`` that runs only while some lane
+    needs it.
     """
-    n = H.shape[0]
+    H, A, soft, xbar, ybar = (jnp.asarray(a) for a in (H, A, soft, xbar, ybar))
+    n, m = H.shape[0], A.shape[0]
     act = y != 0
+    k = min(m, n)
+    if k == m:
+        u, v = _adjoint_rows(H, A, soft, act, jnp.arange(m), xbar, ybar, n_refine)
+        return u, v, act
+    pos = jnp.cumsum(act, dtype=jnp.int32) - 1
+    idx = jnp.full((k,), m, jnp.int32).at[jnp.where(act, pos, k)].set(
+        jnp.arange(m, dtype=jnp.int32), mode="drop")
+    u, v = _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine)
+
+    def all_rows(carry):
+        # the carried u passes a barrier with the data: a body whose inputs are all
+        # loop-invariant is hoisted out of the loop by XLA and runs for every lane
+        (h, a, w, ac, xb, yb), _ = lax.optimization_barrier(((H, A, soft, act, xbar, ybar), carry[0]))
+        u2, v2 = _adjoint_rows(h, a, w, ac, jnp.arange(m), xb, yb, n_refine)
+        return u2, v2, jnp.asarray(False)
+
+    u, v, _ = lax.while_loop(lambda c: c[2], all_rows, (u, v, jnp.sum(act) > k))
+    return u, v, act
+
+
+def _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine):
+    """:func:`_kkt_adjoint` on the rows ``idx`` (slots; m marks an empty one), which must hold
+    every active row. Returns (u (n,), v (m,), zero off the active rows)."""
+    n, m = H.shape[0], A.shape[0]
+    valid = idx < m
+    ii = jnp.minimum(idx, m - 1)
+    on = valid & act[ii]
     e = jnp.where(jnp.isfinite(soft), 1.0 / jnp.where(jnp.isfinite(soft), soft, 1.0), 0.0)
     hs = jnp.maximum(jnp.max(jnp.abs(H)), 1e-300)
     as2 = jnp.maximum(jnp.max(jnp.abs(A), initial=0.0) ** 2, 1e-300)
     sig = 1e-13 * hs
     dlt = 1e-13 * as2 / hs
-    Am = A * act[:, None]
-    d_exact = jnp.where(act, e, 1.0)
+    Am = A[ii] * on[:, None]
+    es = e[ii]
+    d_exact = jnp.where(on, es, 1.0)
     Lh = jnp.linalg.cholesky(H + sig * jnp.eye(n, dtype=H.dtype))
     W = jax.scipy.linalg.solve_triangular(Lh, Am.T, lower=True)          # L_h W = A_Sᵀ
-    Ls = jnp.linalg.cholesky(W.T @ W + jnp.diag(jnp.where(act, e + dlt, 1.0)))
+    Ls = jnp.linalg.cholesky(W.T @ W + jnp.diag(jnp.where(on, es + dlt, 1.0)))
 
     def solve(r1, r2):
         t = jax.scipy.linalg.cho_solve((Lh, True), r1)
         v = jax.scipy.linalg.cho_solve((Ls, True), Am @ t - r2)
         return jax.scipy.linalg.cho_solve((Lh, True), r1 - Am.T @ v), v
 
-    r1, r2 = xbar, jnp.where(act, ybar, 0.0)
+    r1, r2 = xbar, jnp.where(on, ybar[ii], 0.0)
     u, v = solve(r1, r2)
     for _ in range(n_refine):
         du, dv = solve(r1 - H @ u - Am.T @ v, r2 - Am @ u + d_exact * v)
         u, v = u + du, v + dv
     u = jnp.where(jnp.isfinite(u), u, 0.0)
-    v = jnp.where(jnp.isfinite(v), v, 0.0)
-    return u, jnp.where(act, v, 0.0), act
+    v = jnp.where(on & jnp.isfinite(v), v, 0.0)
+    return u, jnp.zeros((m,), H.dtype).at[jnp.where(on, idx, m)].add(v, mode="drop")
 
 
 def _bwd(res, ct):
