@@ -332,8 +332,12 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     first = time.perf_counter() - t0
     warm = _median_time(call, repeats)
     rate = side * side * n_real * K / warm
-    # the daqp loop over the first settings: design + solver set-up per setting, then the loops
+    # the daqp loop over the first settings: design + solver set-up per setting, then the loops.
+    # One unmeasured setting (the last) runs first: the design's JAX functions compile once per
+    # controller structure, and jl.sweep's rate above excludes its compilation too
     keys = jax.random.split(jax.random.key(3), n_real)
+    with _quiet_stdout():
+        DaqpReference(jl.with_weights(ctrl, R=grid["R"][-1], P=grid["P"][-1])).run(plant, 1, keys[0])
     t0 = time.perf_counter()
     dev = 0.0
     for i in range(ref_settings):
@@ -347,7 +351,8 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"[1e-5, 1e-3] × {n_real} realisations, K = {K}")
     lines.append(f"jl.sweep over jl.grid (each lane its own H): {rate:,.1f} batch sims/s "
                  f"(compile {first - warm:.1f} s); NumPy + daqp loop over {ref_settings} of the "
-                 f"settings (design and set-up included): {ref_rate:,.2f} batch sims/s → "
+                 f"settings (design and set-up included, after one warm-up setting): "
+                 f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
     return {"ratio": rate / ref_rate}
 
