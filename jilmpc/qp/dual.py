@@ -195,7 +195,9 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     dt = fac.Hinv.dtype
     f, lo, hi = (jnp.asarray(a, dt) for a in (f, lo, hi))
     x, y, ok, it = _solve(fac, f, lo, hi, y0, k_max, max_iter)
-    if k_wide is None or min(int(k_wide), fac.A.shape[0]) <= max(1, min(int(k_max), fac.A.shape[0])):
+    m = fac.A.shape[0]
+    capacity = lambda kk: max(1, min(int(kk), m))   # as _solve clamps it
+    if k_wide is None or capacity(k_wide) <= capacity(k_max):
         return x, y, ok, it
     wide_iter = 2 * int(k_wide) + 8 if wide_iter is None else int(wide_iter)
 
