@@ -205,7 +205,7 @@ def test_capacity_failures_are_solved_by_the_wider_second_solve():
     for i in range(d["f"].shape[0]):
         H, A, soft, f, lo, hi, y0 = (d[k][i] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
         fac = prepare_dual(H, A, soft)
-        _, _, ok1, it1 = solve(fac, f, lo, hi, y0, k_max=20, max_iter=300)
+        _, _, ok1, _ = solve(fac, f, lo, hi, y0, k_max=20, max_iter=300)
         assert not bool(ok1), i
         _, y1, _, it1 = solve(fac, f, lo, hi, y0, k_max=20, max_iter=48)
         x, y, ok, it = solve(fac, f, lo, hi, y0, k_max=20, max_iter=48, k_wide=40, wide_iter=88)

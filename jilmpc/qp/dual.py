@@ -193,9 +193,10 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     """
     fac = lax.stop_gradient(fac)
     dt = fac.Hinv.dtype
-    f, lo, hi = (jnp.asarray(a, dt) for a in (f, lo, hi))
-    x, y, ok, it = _solve(fac, f, lo, hi, y0, k_max, max_iter)
+    f, lo, hi = (lax.stop_gradient(jnp.asarray(a, dt)) for a in (f, lo, hi))
     m = fac.A.shape[0]
+    y0 = jnp.zeros((m,), dt) if y0 is None else lax.stop_gradient(jnp.asarray(y0, dt))
+    x, y, ok, it = _solve(fac, f, lo, hi, y0, k_max, max_iter)
     capacity = lambda kk: max(1, min(int(kk), m))   # as _solve clamps it
     if k_wide is None or capacity(k_wide) <= capacity(k_max):
         return x, y, ok, it
@@ -213,11 +214,10 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
 
 
 def _solve(fac, f, lo, hi, y0, k_max, max_iter):
-    """One solve at capacity k_max (:func:`solve_dual` without the second tier)."""
-    sg = lax.stop_gradient
-    H, Hinv, G, M, e, A = sg(fac.H), sg(fac.Hinv), sg(fac.G), sg(fac.M), fac.e, sg(fac.A)
+    """One solve at capacity k_max (:func:`solve_dual` without the second tier), on the
+    gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares."""
+    H, Hinv, G, M, e, A = fac.H, fac.Hinv, fac.G, fac.M, fac.e, fac.A
     dt = Hinv.dtype
-    f, lo, hi = sg(jnp.asarray(f, dt)), sg(jnp.asarray(lo, dt)), sg(jnp.asarray(hi, dt))
     m = A.shape[0]
     k = max(1, min(int(k_max), m))
     hard = e == 0
@@ -233,7 +233,6 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
 
     xu = -(Hinv @ f)
     v = rows(xu)
-    y0 = jnp.zeros((m,), dt) if y0 is None else sg(jnp.asarray(y0, dt))
     wup = ((y0 > 0) & fin_hi) | eq
     wact = wup | ((y0 < 0) & fin_lo)
     n_warm = jnp.minimum(jnp.sum(wact, dtype=jnp.int32), k)
@@ -375,6 +374,6 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
     x = x + Hinv @ r1 - scatter(rows_k, dy) @ G
     # multipliers within the set margin of the wrong sign are zero (weakly active rows)
     y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
-    res = kkt.residuals(H, f, A, lo, hi, sg(fac.soft), x, y)
+    res = kkt.residuals(H, f, A, lo, hi, fac.soft, x, y)
     ok = done & ~bad & kkt.kkt_ok(res, _TIGHT, _TIGHT)
     return x, y, ok, it
