@@ -158,14 +158,23 @@ def test_stochastic_plant_against_loop():
 
 def test_deterministic_law_against_numpy_loop():
     """Approach "deterministic" with p = N, noise-free identification: G_k = G_p exactly,
-    so u_{k+1} = u_k + G_p⁻¹(r_{k+1} − ỹ_k) (5.26) with the batch's measured outputs."""
-    N, K = 30, 4
+    so u_{k+1} = u_k + G_p⁻¹(r_{k+1} − ỹ_k) (5.26) with the batch's measured outputs.
+
+    "Exactly" holds in exact arithmetic: in floating point each batch's identification
+    residual Y_k − g_k U_k is rounding, which U_k^† amplifies by up to κ(U_k), and the law
+    by κ(G_p). N = 10 keeps every κ(U_k) below 1e7 (asserted), so the rounding bound
+    κ(G_p)·κ(U_k)·eps is below 4e-7 and the measured difference about 3e-13; 1e-9 sits
+    between. (At N = 30, κ(U_k) reaches 1e17 from the third batch and the comparison
+    agrees only to ~5e-8, depending on the SVD's rounding.)"""
+    N, K = 10, 4
     plant, refs = _example(N, K)
     rec = jl.simulate(plant, jl.StochasticILC("deterministic", refs, jnp.ones(N)), K, jax.random.key(5))
     G = np.asarray(block_toeplitz(markov(A5, B5, C5, N), N))
     u, R = np.ones(N), np.asarray(refs)
     for k in range(K):
-        np.testing.assert_allclose(np.asarray(rec.u[k, :, 0]), u, rtol=1e-7, atol=1e-7)
+        U = np.array([[u[i - j] if i >= j else 0.0 for j in range(N)] for i in range(N)])
+        assert np.linalg.cond(U) < 1e7
+        np.testing.assert_allclose(np.asarray(rec.u[k, :, 0]), u, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(np.asarray(rec.reference[k, :, 0]), R[k], atol=0)
         u = u + np.linalg.solve(G, R[k + 1] - np.asarray(rec.y_meas[k, 1:, 0]))
 
