@@ -35,12 +35,20 @@ def _both(**kw):
     return _ilmpc(qp_method="general", **kw), _ilmpc(qp_method="dual", **kw)
 
 
+# input-rate and soft output bounds, as two tests use them: both compile the same vmapped
+# loop (_compiled), so the second finds the first's program in the run's XLA cache
+RATE_AND_SOFT = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-2.0, 0.9), E=50.0)
+KEYS4 = jax.random.split(jax.random.key(0), 4)
+
+
+def _compiled(c):
+    """jl.simulate of c over KEYS4 (vmapped, 3 batches), compiled."""
+    return jax.jit(jax.vmap(lambda k: jl.simulate(_plant(), c, 3, k))).lower(KEYS4).compile()
+
+
 def test_dual_equals_general_with_input_rate_and_soft_output_bounds():
-    kw = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-2.0, 0.9), E=50.0)
-    gen, dual = _both(**kw)
-    keys = jax.random.split(jax.random.key(0), 4)
-    run = lambda c: jax.vmap(lambda k: jl.simulate(_plant(), c, 3, k))(keys)
-    rg, rd = run(gen), run(dual)
+    gen, dual = _both(**RATE_AND_SOFT)
+    rg, rd = (_compiled(c)(KEYS4) for c in (gen, dual))
     assert np.all(np.asarray(rd.status) == SOLVED) and np.all(np.asarray(rg.status) == SOLVED)
     assert np.isclose(np.abs(np.asarray(rd.du)).max(), 0.15, atol=1e-9)   # δu bound active
     np.testing.assert_allclose(np.asarray(rd.u), np.asarray(rg.u), rtol=0, atol=1e-9)
@@ -115,12 +123,9 @@ def test_the_general_solve_stays_inside_the_fallback_loop():
     # of the general path's solve must sit exactly one while loop deeper in the dual path,
     # and the rest of the dual path's loop calls are the fallback's own preparation (made
     # there, not offline: qp.prepare's data-status Cholesky) at depth 3; none at depth 1-2.
-    kw = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-2.0, 0.9), E=50.0)
-    keys = jax.random.split(jax.random.key(0), 4)
     depths = []
-    for c in _both(**kw):
-        loop = jax.jit(jax.vmap(lambda k, c=c: jl.simulate(_plant(), c, 2, k).u))
-        text = loop.lower(keys).compile().as_text()
+    for c in _both(**RATE_AND_SOFT):
+        text = _compiled(c).as_text()
         depths.append(sorted(d for *_, d in lapack_loop_depths(text) if d > 0))
     general, dual = depths
     assert general and min(general) > 2 and min(dual) >= 3
