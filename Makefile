@@ -31,7 +31,7 @@ demo: $(STAMP_RUN)
 # CI's suite: every test, including a quick run of every experiment (8-12 min on the
 # 2-core dev VM; the root conftest.py compiles the tests with XLA's fast-compile flags).
 test: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --durations=25
+	$(PY) -m pytest -n 2 --dist loadgroup --durations=25
 
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py

@@ -9,6 +9,7 @@ KKT test, and H ≻ 0, so the closed loops must agree to rounding: 1e-9 on u and
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jilmpc as jl
 from jilmpc.status import MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
@@ -35,20 +36,26 @@ def _both(**kw):
     return _ilmpc(qp_method="general", **kw), _ilmpc(qp_method="dual", **kw)
 
 
-# input-rate and soft output bounds, as two tests use them: both compile the same vmapped
-# loop (_compiled), so the second finds the first's program in the run's XLA cache
+# input-rate and soft output bounds: two tests use the same compiled vmapped loops (one
+# per method), built once by a module fixture; the xdist group keeps both tests on one
+# worker (make test runs xdist with --dist loadgroup)
 RATE_AND_SOFT = dict(u_bounds=(-1.0, 0.8), du_bounds=(-0.15, 0.15), y_bounds=(-2.0, 0.9), E=50.0)
 KEYS4 = jax.random.split(jax.random.key(0), 4)
 
 
-def _compiled(c):
-    """jl.simulate of c over KEYS4 (vmapped, 3 batches), compiled."""
-    return jax.jit(jax.vmap(lambda k: jl.simulate(_plant(), c, 3, k))).lower(KEYS4).compile()
+@pytest.fixture(scope="module")
+def rate_and_soft_loops():
+    """{"general", "dual"}: jl.simulate over KEYS4 (vmapped, 3 batches), compiled."""
+    out = {}
+    for c in _both(**RATE_AND_SOFT):
+        loop = jax.jit(jax.vmap(lambda k, c=c: jl.simulate(_plant(), c, 3, k)))
+        out[c.qp_method] = loop.lower(KEYS4).compile()
+    return out
 
 
-def test_dual_equals_general_with_input_rate_and_soft_output_bounds():
-    gen, dual = _both(**RATE_AND_SOFT)
-    rg, rd = (_compiled(c)(KEYS4) for c in (gen, dual))
+@pytest.mark.xdist_group("rate_and_soft_loops")
+def test_dual_equals_general_with_input_rate_and_soft_output_bounds(rate_and_soft_loops):
+    rg, rd = (rate_and_soft_loops[m](KEYS4) for m in ("general", "dual"))
     assert np.all(np.asarray(rd.status) == SOLVED) and np.all(np.asarray(rg.status) == SOLVED)
     assert np.isclose(np.abs(np.asarray(rd.du)).max(), 0.15, atol=1e-9)   # δu bound active
     np.testing.assert_allclose(np.asarray(rd.u), np.asarray(rg.u), rtol=0, atol=1e-9)
@@ -116,7 +123,8 @@ def test_gradient_through_the_dual_path_equals_general_and_finite_differences():
     assert abs(gd - fd) <= 1e-4 * max(1.0, abs(fd))
 
 
-def test_the_general_solve_stays_inside_the_fallback_loop():
+@pytest.mark.xdist_group("rate_and_soft_loops")
+def test_the_general_solve_stays_inside_the_fallback_loop(rate_and_soft_loops):
     # XLA's while-loop invariant code motion hoists a loop body whose inputs are all
     # loop-invariant: the fallback's general solve then ran at every step for every lane.
     # Compiled (loops: 1 the batches, 2 the time steps, 3 the fallback), every LAPACK call
@@ -124,8 +132,8 @@ def test_the_general_solve_stays_inside_the_fallback_loop():
     # and the rest of the dual path's loop calls are the fallback's own preparation (made
     # there, not offline: qp.prepare's data-status Cholesky) at depth 3; none at depth 1-2.
     depths = []
-    for c in _both(**RATE_AND_SOFT):
-        text = _compiled(c).as_text()
+    for method in ("general", "dual"):
+        text = rate_and_soft_loops[method].as_text()
         depths.append(sorted(d for *_, d in lapack_loop_depths(text) if d > 0))
     general, dual = depths
     assert general and min(general) > 2 and min(dual) >= 3
