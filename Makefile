@@ -28,8 +28,10 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: every test, including a quick run of every experiment (8-12 min on the
-# 2-core dev VM; the root conftest.py compiles the tests with XLA's fast-compile flags).
+# CI's suite: every test, including a quick run of every experiment (8-18 min on the
+# 2-core dev VM, whose speed varies; the root conftest.py compiles the tests with XLA's
+# fast-compile flags). --dist loadgroup keeps tests that share a compiled fixture
+# (pytest.mark.xdist_group) on one worker; other tests are distributed as with load.
 test: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 --dist loadgroup --durations=25
 
