@@ -285,9 +285,9 @@ def test_vmap_1000_problems_equals_loop():
     batched = _batch_solve(H, f, A, lo, hi)
     one = jax.jit(lambda *a: qp.solve_prepared(qp.prepare(a[0], a[2]), a[1], a[3], a[4]))
     # every 4th lane (250, spread over the batch) solved alone, one problem per call
-    lanes = range(0, K, 4)
+    lanes = np.arange(0, K, 4)
     xs = np.stack([np.asarray(one(*(z[k] for z in (H, f, A, lo, hi))).x) for k in lanes])
-    np.testing.assert_allclose(np.asarray(batched.x)[::4], xs, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(batched.x)[lanes], xs, rtol=0, atol=1e-10)
     assert np.all(np.asarray(batched.status) == qp.SOLVED)
 
 

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.linalg import toeplitz
 
 import jilmpc as jl
 from jilmpc import analysis
@@ -172,8 +173,7 @@ def test_deterministic_law_against_numpy_loop():
     G = np.asarray(block_toeplitz(markov(A5, B5, C5, N), N))
     u, R = np.ones(N), np.asarray(refs)
     for k in range(K):
-        U = np.array([[u[i - j] if i >= j else 0.0 for j in range(N)] for i in range(N)])
-        assert np.linalg.cond(U) < 1e7
+        assert np.linalg.cond(toeplitz(u, np.zeros(N))) < 1e7   # U_k (transposed)
         np.testing.assert_allclose(np.asarray(rec.u[k, :, 0]), u, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(np.asarray(rec.reference[k, :, 0]), R[k], atol=0)
         u = u + np.linalg.solve(G, R[k + 1] - np.asarray(rec.y_meas[k, 1:, 0]))
