@@ -28,6 +28,7 @@ from jax import lax
 from ._misc import as_key, as_positive_int, check_x64
 from .controllers.base import AbstractController
 from .plants.base import AbstractPlant, open_loop
+from .qp import SOLUTION_NAME
 from .status import NONFINITE, PLANT_FAILED, SOLVED, STATUS_NAMES
 
 __all__ = ["Failure", "Record", "simulate", "run_batch"]
@@ -177,8 +178,9 @@ def _simulate(plant, controller, n_batches, key, remat):
         mem, out = run_batch(plant, runner, mem, key_k, k, bad)
         return (mem, out[4][-1] == NONFINITE), (*out, ref, mask)
 
-    if remat:  # reverse mode keeps only the memory between batches, recomputes each batch
-        batch = jax.checkpoint(batch)
+    if remat:  # reverse mode keeps only the memory between batches and each step's QP
+        # solution, and recomputes the rest of each batch (not its QP solves)
+        batch = jax.checkpoint(batch, policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME))
 
     _, (yt, ym, u, sl, st, it, ref, mask) = lax.scan(
         batch, (mem, jnp.asarray(False)), (jnp.arange(1, n_batches + 1, dtype=jnp.int32), keys[1:]))
@@ -206,9 +208,9 @@ def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> 
             uses the (k+1)-th of ``split(key, K + 1)``.
         remat: ``jax.checkpoint`` the body of the scan over batches: reverse-mode
             gradients store the controller memory between batches (K × one memory)
-            instead of every time step's intermediates of all K batches, and recompute
-            one batch at a time (about one extra forward pass). Same values and
-            gradients; static.
+            and each step's QP solution (``jl.qp.SOLUTION_NAME``) instead of every time
+            step's intermediates of all K batches, and recompute the rest of one batch
+            at a time (no QP is solved again). Same values and gradients; static.
 
     Returns:
         :class:`Record`; a non-finite value or a failed plant step is a status in it

@@ -17,11 +17,12 @@ controller from the weights → simulate several batches for several
 realisations → mean over realisations of Σ_k ‖e_k‖² + λ·Σ_k Σ_t ‖u_k(t) − u_k(t−1)‖².
 Gradients pass through the QP by its implicit (KKT) VJP. ``remat="batch"``
 checkpoints each batch of the simulation (``simulate(..., remat=True)``): the
-backward pass stores only the controller memory between batches and recomputes
-one batch at a time, so memory grows with K by one memory (not by K batches of
-per-step intermediates); ``remat="realisation"`` checkpoints each realisation's
-whole simulation (recomputed in the backward pass with all its intermediates:
-it defers rather than bounds memory). Off by default.
+backward pass stores only the controller memory between batches and each step's QP
+solution (``jl.qp.SOLUTION_NAME``), and recomputes the rest of one batch at a time
+(never a QP solve), so memory grows with K by one memory and K·N QP solutions (not by
+K batches of per-step intermediates); ``remat="realisation"`` checkpoints each
+realisation's whole simulation the same way (recomputed in the backward pass with all
+its intermediates: it defers rather than bounds memory). Off by default.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import optax
 from tqdm.auto import tqdm
 
 from ._misc import as_key, as_positive_int, check_x64, concrete, positive_vector, weight
+from .qp import SOLUTION_NAME
 from .simulate import simulate as jl_simulate  # closed_loop_loss has a simulate= argument
 
 __all__ = [
@@ -346,7 +348,7 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
         return tracking_loss(simulate(plant, design(weights), n_batches, k, **kw), roughness)
 
     if remat == "realisation":
-        one = jax.checkpoint(one)
+        one = jax.checkpoint(one, policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME))
 
     def loss(weights, key):
         keys = jax.random.split(key, n_realisations)

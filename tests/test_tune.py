@@ -124,7 +124,10 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
 def test_per_batch_remat_same_gradient_less_memory():
     """simulate(remat=True) / closed_loop_loss(remat="batch"): jax.checkpoint over batches
     gives the gradient of the plain loss (to 1e-12) with a smaller compiled temporary
-    buffer (XLA's memory analysis of the jitted value_and_grad), K = 16 batches."""
+    buffer (XLA's memory analysis of the jitted value_and_grad), K = 16 batches; the saved
+    QP solutions (jl.qp.SOLUTION_NAME) keep every solver loop out of the recomputation: the
+    remat program has one while loop more than the plain one, the batch's time-step scan
+    that it runs again (without the policy it held the solvers' loops twice: 33 against 21)."""
     plant, ctrl = _case()
     design = lambda w: with_weights(ctrl, W=w["W"], S=w["S"])
     w0 = {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
@@ -132,10 +135,13 @@ def test_per_batch_remat_same_gradient_less_memory():
     out = {}
     for remat in (False, "batch"):
         loss = closed_loop_loss(design, plant, 16, n_realisations=2, roughness=0.1, remat=remat)
-        compiled = jax.jit(jax.value_and_grad(loss)).lower(w0, key).compile()
-        out[remat] = (compiled(w0, key), compiled.memory_analysis().temp_size_in_bytes)
-    (v0, g0), temp0 = out[False]
-    (v1, g1), temp1 = out["batch"]
+        lowered = jax.jit(jax.value_and_grad(loss)).lower(w0, key)
+        compiled = lowered.compile()
+        out[remat] = (compiled(w0, key), compiled.memory_analysis().temp_size_in_bytes,
+                      lowered.as_text().count("stablehlo.while"))
+    (v0, g0), temp0, loops0 = out[False]
+    (v1, g1), temp1, loops1 = out["batch"]
+    assert loops1 == loops0 + 1 and loops0 > 0, (loops1, loops0)
     np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)
     for name in w0:
         np.testing.assert_allclose(float(g1[name]), float(g0[name]), rtol=1e-12)

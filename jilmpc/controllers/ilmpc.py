@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 
 from .. import qp
 from .._misc import after, as_bounds, as_matrix, as_positive_int, positive_vector, weight
@@ -708,7 +709,8 @@ class ILMPCRunner(AbstractRunner):
 
         carry = (x, y, jnp.asarray(qp.SOLVED, jnp.int32), it, ~ok, sg(x0), sg(y0))
         x, y, status, it, *_ = lax.while_loop(lambda cr: cr[4], fallback, carry)
-        x, y = implicit_xy(fac.H, fac.A, fac.soft, f, lo, hi, sg(x), sg(y))
+        x, y, status = checkpoint_name((sg(x), sg(y), status), qp.SOLUTION_NAME)
+        x, y = implicit_xy(fac.H, fac.A, fac.soft, f, lo, hi, x, y)
         return x, y, status, it
 
     def _safe_input(self, u_prev_batch, u_last, u):

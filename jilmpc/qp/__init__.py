@@ -19,6 +19,7 @@ from .types import (
     NON_CONVEX,
     NONFINITE,
     PRIMAL_INFEASIBLE,
+    SOLUTION_NAME,
     SOLVED,
     STATUS_NAMES,
     Prepared,
@@ -29,5 +30,5 @@ from .types import (
 __all__ = [
     "solve", "prepare", "solve_prepared", "residuals", "QPSettings", "QPSolution", "Prepared",
     "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE", "NON_CONVEX", "NONFINITE",
-    "STATUS_NAMES",
+    "STATUS_NAMES", "SOLUTION_NAME",
 ]

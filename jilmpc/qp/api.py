@@ -7,13 +7,22 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from .._misc import after
 from . import kkt
 from .admm import admm_solve, prepare_admm
 from .box import box_solve, prepare_box
 from .implicit import implicit_xy
-from .types import NONFINITE, PRIMAL_INFEASIBLE, SOLVED, Prepared, QPSettings, QPSolution
+from .types import (
+    NONFINITE,
+    PRIMAL_INFEASIBLE,
+    SOLUTION_NAME,
+    SOLVED,
+    Prepared,
+    QPSettings,
+    QPSolution,
+)
 
 PSD_RTOL = 1e-10   # solve's concrete check: λ_min(H) ≥ −PSD_RTOL·‖H‖₂
 
@@ -131,6 +140,7 @@ def solve_prepared(prepared: Prepared, f, lo=None, hi=None, x0=None, y0=None) ->
         sg = jax.lax.stop_gradient
         out = impl(sg(pp), sg(f), sg(lo), sg(hi), x0, y0)
         x, y = sg(_clean(out["x"])), sg(_clean(out["y"]))
+        x, y, out["status"] = checkpoint_name((x, y, out["status"]), SOLUTION_NAME)
         x, y = implicit_xy(pp.H, pp.A, pp.soft, f, lo, hi, x, y)
     x = jnp.where(bad, 0.0, x)
     y = jnp.where(bad, 0.0, y)

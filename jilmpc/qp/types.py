@@ -15,6 +15,13 @@ from ..status import (  # noqa: F401  (re-exported by jilmpc.qp)
     STATUS_NAMES,
 )
 
+# The checkpoint name (jax.ad_checkpoint.checkpoint_name) that every solve gives its
+# solution (x, y, solver status). A jax.checkpoint whose policy saves it
+# (jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME), as simulate(remat=True)
+# does) recomputes the rest in reverse mode but never the solve: the solve is in the
+# program once, and the backward pass needs only the implicit VJP at the saved (x, y).
+SOLUTION_NAME = "jilmpc.qp.solution"
+
 
 class QPSettings(eqx.Module):
     """Solver settings (all static: they fix the traced program, never differentiated).
