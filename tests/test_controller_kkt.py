@@ -161,7 +161,7 @@ def _example(seed, amp, y_frac, u_frac, du_frac, q2, r, pw, w, s, e):
     return stats
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**20), amp=st.floats(0.8, 1.5), y_frac=st.floats(0.3, 0.7),
        u_frac=st.floats(1.0, 2.0), du_frac=st.floats(0.15, 0.35), q2=st.floats(0.5, 2.0),
        r=st.floats(0.01, 0.1), pw=st.floats(0.01, 0.05), w=st.floats(0.05, 0.2),
