@@ -221,26 +221,33 @@ def polish(P, q, A, lo, hi, e, x, y, *, settings, rounds=8):
         return nu, nl, stuck
 
     def body(c):
+        # round 0 solves on the first set from (x, y); each later round on the next set.
+        # One solve in the loop, not a first one before it: the KKT factorisation and its
+        # refinement are traced (and compiled) once.
         up, low, xe, ye, ok, mer, bx, by, bm, stuck, k = c
-        up, low, stuck = next_set(up, low, xe, ye)
+        first = k == 0
+        nu, nl, nstuck = next_set(up, low, xe, ye)
+        up, low = jnp.where(first, up, nu), jnp.where(first, low, nl)
+        stuck = ~first & nstuck
         xn, yn = solve(up, low, xe, ye)
         okn, mern = judge(xn, yn)
-        better = okn | (mern < bm)
+        better = first | okn | (mern < bm)
         bx = jnp.where(better & ~ok, xn, bx)
         by = jnp.where(better & ~ok, yn, by)
         bm = jnp.where(better & ~ok, mern, bm)
         return up, low, xn, yn, ok | okn, mern, bx, by, bm, stuck, k + 1
 
     up, low = sg(active_set(A, lo, hi, x, y))
-    xe, ye = solve(up, low, sg(x), sg(y))
-    ok, mer = judge(xe, ye)
-    c0 = (up, low, xe, ye, ok, mer, xe, ye, mer, jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    xs, ys = sg(x), sg(y)
+    inf = jnp.asarray(jnp.inf, q.dtype)
+    c0 = (up, low, xs, ys, jnp.asarray(False), inf, xs, ys, inf, jnp.asarray(False),
+          jnp.asarray(0, jnp.int32))
     if settings.unroll:   # reverse-differentiable: fixed trip count, guarded body
         def guarded(_, c):
             new = body(c)
             run = ~c[4] & ~c[9]
             return jax.tree.map(lambda a, b: jnp.where(run, a, b), new, c)
-        c = lax.fori_loop(0, rounds, guarded, c0)
+        c = lax.fori_loop(0, rounds + 1, guarded, c0)
     else:
-        c = lax.while_loop(lambda c: ~c[4] & ~c[9] & (c[10] < rounds), body, c0)
+        c = lax.while_loop(lambda c: ~c[4] & ~c[9] & (c[10] <= rounds), body, c0)
     return c[6], c[7], c[4]
