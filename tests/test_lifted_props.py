@@ -19,7 +19,7 @@ from jilmpc.lifted import cumulative_matrix, difference_matrix, horizon_matrices
 from helpers import ILMPCReference, kalman, lifted_np, random_model, simulate_np
 
 
-@settings(max_examples=6, deadline=None)
+@settings(max_examples=6, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), nx=st.integers(1, 3), nu=st.integers(1, 2),
        ny=st.integers(1, 2), N=st.integers(1, 6), data=st.data())
 def test_lifted_identities(seed, nx, nu, ny, N, data):
@@ -62,7 +62,7 @@ def _step(runner, mem, bs, t, y):
     return runner.step(mem, bs, t, y, jnp.zeros(0))
 
 
-@settings(max_examples=8, deadline=None)
+@settings(max_examples=8, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), t=st.integers(0, _N - 1))
 def test_constrained_step_solution_equals_explicitly_shrunk_qp(seed, t):
     rng = np.random.default_rng(seed)

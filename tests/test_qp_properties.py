@@ -25,7 +25,7 @@ from jilmpc import qp
 N = 3
 EPS = 1e-9      # QPSettings' eps_abs = eps_rel
 FAULTS = ["none", "H", "f", "A", "lo", "hi", "soft", "flip", "swap"]
-HYP = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 def problem(seed, box, with_soft):
@@ -165,7 +165,7 @@ def test_empty_and_bad_shapes():
     np.testing.assert_allclose(np.asarray(sol.x), -np.linalg.solve(H, f), atol=1e-12)
 
 
-@settings(max_examples=3, deadline=None)
+@settings(max_examples=3, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_large_box_problem(seed):
     """n = 120 box-only, H = BBᵀ/n + 1e-3·I (one compile of the large shape): SOLVED with
