@@ -127,7 +127,10 @@ def test_per_batch_remat_same_gradient_less_memory():
     buffer (XLA's memory analysis of the jitted value_and_grad), K = 16 batches; the saved
     QP solutions (jl.qp.SOLUTION_NAME) keep every solver loop out of the recomputation: the
     remat program has one while loop more than the plain one, the batch's time-step scan
-    that it runs again (without the policy it held the solvers' loops twice: 33 against 21)."""
+    that it runs again (without the policy it held the solvers' loops twice: 31 against 20).
+    remat="realisation" (each realisation's simulation checkpointed; lowered only) recomputes
+    four of the simulation's scans and none of the solvers' loops: four while loops more
+    than the plain program (without the policy, 15 more)."""
     plant, ctrl = _case()
     design = lambda w: with_weights(ctrl, W=w["W"], S=w["S"])
     w0 = {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
@@ -141,7 +144,10 @@ def test_per_batch_remat_same_gradient_less_memory():
                       lowered.as_text().count("stablehlo.while"))
     (v0, g0), temp0, loops0 = out[False]
     (v1, g1), temp1, loops1 = out["batch"]
-    assert loops1 == loops0 + 1 and loops0 > 0, (loops1, loops0)
+    loss = closed_loop_loss(design, plant, 16, n_realisations=2, roughness=0.1,
+                            remat="realisation")
+    loops2 = jax.jit(jax.value_and_grad(loss)).lower(w0, key).as_text().count("stablehlo.while")
+    assert loops1 == loops0 + 1 and loops2 == loops0 + 4 and loops0 > 0, (loops0, loops1, loops2)
     np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)
     for name in w0:
         np.testing.assert_allclose(float(g1[name]), float(g0[name]), rtol=1e-12)
