@@ -408,6 +408,17 @@ def ilmpc_closed_loop(ref, A, B, C, n_batches):
     return Y, U
 
 
+def compilation_cache_env():
+    """Environment variables that give a subprocess (an xdist run's notebook kernel, a
+    jax.distributed worker) this run's XLA disk cache (root conftest.py), every program
+    cached; empty when the run has no cache."""
+    cache = jax.config.jax_compilation_cache_dir
+    if not cache:
+        return {}
+    return {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
+
+
 def assert_thesis_rows_resolve(name, results, absent=()):
     """Every registered thesis number of experiment ``name`` has a value in ``results`` (its
     report row is not the missing marker), except rows whose quantity is in ``absent`` (what

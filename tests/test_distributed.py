@@ -18,6 +18,8 @@ import _dist_worker as worker
 import jax
 import numpy as np
 
+from helpers import compilation_cache_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "_dist_worker.py")
 TIMEOUT_S = 180  # per group of processes; a hang (a lost collective) fails the test
@@ -33,11 +35,7 @@ def _start(n_proc, out, *extra):
     # the suite's XLA flags (root conftest.py) plus two host devices; this run's XLA disk
     # cache, so the processes of a group compile a shared program once between them
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
-    cache = jax.config.jax_compilation_cache_dir
-    if cache:
-        env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip(), **compilation_cache_env())
     port = str(_free_port())
     return [subprocess.Popen([sys.executable, WORKER, str(i), str(n_proc), port, str(out),
                               *map(str, extra)], cwd=ROOT, env=env,

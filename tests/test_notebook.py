@@ -15,6 +15,8 @@ import numpy as np
 
 import jilmpc as jl
 
+from helpers import compilation_cache_env
+
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 NOTEBOOK = EXAMPLES / "quickstart.ipynb"
 SMALL = {"JILMPC_NB_N": "40", "JILMPC_NB_BATCHES": "3", "JILMPC_NB_REALISATIONS": "4",
@@ -24,11 +26,7 @@ OWN_PLANT_REALISATIONS = 4
 
 def _kernel_env(monkeypatch, sizes):
     """The notebook's sizes, CPU, no display, and this run's XLA disk cache for the kernel."""
-    env = {**sizes, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
-    cache = jax.config.jax_compilation_cache_dir
-    if cache:
-        env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+    env = {**sizes, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu", **compilation_cache_env()}
     for k, v in env.items():
         monkeypatch.setenv(k, v)
 
