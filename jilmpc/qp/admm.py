@@ -217,8 +217,8 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         limit = jnp.where(st["round"] == 0, min(first, n_blocks), n_blocks)
         return (~st["stop"]) & (~st["done"]) & (st["blocks"] < limit)
 
-    def inner_body(st, rung=None):
-        x, z, y, dx, dy = block(st["rung"] if rung is None else rung, st["x"], st["z"], st["y"])
+    def inner_body(st):
+        x, z, y, dx, dy = block(st["rung"], st["x"], st["z"], st["y"])
         prim, dual, ps, ds = _admm_residuals(pp, q, x, z, y)
         tol = st["tol"]
         conv = (prim <= tol + tol * ps) & (dual <= tol + tol * ds)
@@ -249,16 +249,14 @@ def admm_solve(pp, f, lo, hi, x0, y0):
         return dict(x=xo, y=yo, status=status.astype(jnp.int32),
                     iterations=jnp.asarray(n_blocks * ce, jnp.int32), res=res)
 
-    def outer_cond(st):   # round 0 always runs (its first block may be done already)
+    def outer_cond(st):   # round 0 always runs (polish_after = 0: it only polishes the warm start)
         return ((~st["done"]) & (st["round"] < s.polish_rounds)
                 & ((st["round"] == 0) | (st["blocks"] < n_blocks)))
 
     def outer_body(st):
         tol = jnp.maximum(s.admm_eps * 0.01 ** st["round"].astype(f.dtype),
                           min(s.eps_abs, s.eps_rel))
-        # round 0 keeps the verdict of the block run before the loop (with a static rung)
-        stop = (st["round"] == 0) & st["stop"]
-        st = lax.while_loop(inner_cond, inner_body, dict(st, tol=tol, stop=stop))
+        st = lax.while_loop(inner_cond, inner_body, dict(st, tol=tol, stop=jnp.asarray(False)))
         infeasible = st["infeas"] >= 0
         res_a = full_res(st["x"], st["y"])
         ok_a = solved(res_a, st["x"])
@@ -307,8 +305,6 @@ def admm_solve(pp, f, lo, hi, x0, y0):
               round=jnp.asarray(0, jnp.int32), done=jnp.asarray(False),
               status=jnp.asarray(MAX_ITER, jnp.int32), bx=x, by=y,
               bm=jnp.asarray(jnp.inf, f.dtype))
-    if first > 0:   # the first block on the middle rung, known when tracing (one product)
-        st = inner_body(st, rung=mid)
     st = lax.while_loop(outer_cond, outer_body, st)
     infeasible = (st["status"] == PRIMAL_INFEASIBLE) | (st["status"] == DUAL_INFEASIBLE)
     xs = jnp.where(infeasible, st["x"], st["bx"])

@@ -85,11 +85,15 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
             h = frac * g
             b1 = -rx - A.T @ jnp.where(eq, 0.0, St * rp + h)
             b2 = jnp.where(eq, -rp, 0.0)
-            dx, dye = reg_solve(L, b1, b2)
-            for _ in range(2):   # refine against the exact saddle system
+            def refine(_, d):   # against the exact saddle system
+                dx, dye = d
                 k1 = P @ dx + A.T @ (St * (A @ dx) + dye)
                 cx, cy = reg_solve(L, b1 - k1, b2 - jnp.where(eq, A @ dx, 0.0))
-                dx, dye = dx + cx, dye + cy
+                return dx + cx, dye + cy
+
+            # loops, not unrolled copies: each traced solve is compiled code in every
+            # closed loop that carries the fallback
+            dx, dye = lax.fori_loop(0, 2, refine, reg_solve(L, b1, b2))
             dy = jnp.where(eq, dye, St * (A @ dx + rp) + h)
             has = fl | fu
             dv = jnp.where(pin, 0.0, jnp.where(has, (dy - g) / jnp.where(has, Sig, 1.0),
@@ -106,12 +110,20 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
             return jnp.minimum(jnp.minimum(max_step(sl, dv, fl), max_step(su, -dv, fu)),
                                jnp.minimum(max_step(zl, dzl, fl), max_step(zu, dzu, fu)))
 
+        def stage(_, c):
+            # pass 0: the affine predictor (targets 0); pass 1: the corrector, with the
+            # targets pass 0 derived from its direction (one traced direction for both)
+            d = direction(*c[:2])
+            _, dva, dzla, dzua, _ = d
+            a_aff = jnp.minimum(1.0, step_len(dva, dzla, dzua))
+            mu_aff = mu_of(sl + a_aff * dva, su - a_aff * dva, zl + a_aff * dzla,
+                           zu + a_aff * dzua)
+            sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
+            return sigma * mu - dva * dzla, sigma * mu + dva * dzua, d
+
         zero = jnp.zeros_like(v)
-        _, dva, dzla, dzua, _ = direction(zero, zero)              # affine predictor
-        a_aff = jnp.minimum(1.0, step_len(dva, dzla, dzua))
-        mu_aff = mu_of(sl + a_aff * dva, su - a_aff * dva, zl + a_aff * dzla, zu + a_aff * dzua)
-        sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
-        dx, dv, dzl, dzu, dy = direction(sigma * mu - dva * dzla, sigma * mu + dva * dzua)
+        d0 = (jnp.zeros_like(x), zero, zero, zero, zero)
+        _, _, (dx, dv, dzl, dzu, dy) = lax.fori_loop(0, 2, stage, (zero, zero, d0))
         a = jnp.minimum(1.0, 0.99 * step_len(dv, dzl, dzu))
         ok = (jnp.all(jnp.isfinite(dx)) & jnp.all(jnp.isfinite(dv)) & jnp.all(jnp.isfinite(dy))
               & jnp.isfinite(a))

@@ -162,10 +162,9 @@ def masked_kkt_solve(P, A, e, act, rx, ry, *, sigma, delta, n_refine, x0=None, y
         return x + dx, y + dy
 
     if x0 is None:
-        xy = reg_solve(rx, ry)
-    else:
-        xy = body(0, (x0, jnp.where(act, y0, 0.0)))
-    return lax.fori_loop(0, n_refine, body, xy)
+        return lax.fori_loop(0, n_refine, body, reg_solve(rx, ry))
+    # from a guess the first pass is a refinement step too: one traced solve
+    return lax.fori_loop(0, n_refine + 1, body, (x0, jnp.where(act, y0, 0.0)))
 
 
 def active_set(A, lo, hi, x, y, c=1.0):
