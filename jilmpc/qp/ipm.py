@@ -85,15 +85,11 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
             h = frac * g
             b1 = -rx - A.T @ jnp.where(eq, 0.0, St * rp + h)
             b2 = jnp.where(eq, -rp, 0.0)
-            def refine(_, d):   # against the exact saddle system
-                dx, dye = d
+            dx, dye = reg_solve(L, b1, b2)
+            for _ in range(2):   # refine against the exact saddle system
                 k1 = P @ dx + A.T @ (St * (A @ dx) + dye)
                 cx, cy = reg_solve(L, b1 - k1, b2 - jnp.where(eq, A @ dx, 0.0))
-                return dx + cx, dye + cy
-
-            # loops, not unrolled copies: each traced solve is compiled code in every
-            # closed loop that carries the fallback
-            dx, dye = lax.fori_loop(0, 2, refine, reg_solve(L, b1, b2))
+                dx, dye = dx + cx, dye + cy
             dy = jnp.where(eq, dye, St * (A @ dx + rp) + h)
             has = fl | fu
             dv = jnp.where(pin, 0.0, jnp.where(has, (dy - g) / jnp.where(has, Sig, 1.0),
@@ -112,7 +108,8 @@ def ipm(P, q, A, lo, hi, w, x, *, max_iter, active):
 
         def stage(_, c):
             # pass 0: the affine predictor (targets 0); pass 1: the corrector, with the
-            # targets pass 0 derived from its direction (one traced direction for both)
+            # targets pass 0 derived from its direction: one traced direction (and its
+            # solves) for both, which every closed loop carrying the fallback compiles
             d = direction(*c[:2])
             _, dva, dzla, dzua, _ = d
             a_aff = jnp.minimum(1.0, step_len(dva, dzla, dzua))
