@@ -34,8 +34,13 @@ demo: $(STAMP_RUN)
 # 2-core dev VM, whose speed varies; the root conftest.py compiles the tests with XLA's
 # fast-compile flags). --dist loadgroup keeps tests that share a compiled fixture
 # (pytest.mark.xdist_group) on one worker; other tests are distributed as with load.
+# Bytecode is cached even where the environment sets PYTHONDONTWRITEBYTECODE: the suite
+# starts some twenty Python processes (workers, CLI and jax.distributed subprocesses,
+# notebook kernels), and each would parse jax, scipy and the rest from source (on the dev
+# VM a worker's imports take 10-11 s from source and 4.5 s from bytecode; jilmpc's 6.4 s
+# and 3.3 s).
 test: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --dist loadgroup --durations=25
+	env -u PYTHONDONTWRITEBYTECODE $(PY) -m pytest -n 2 --dist loadgroup --durations=25
 
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py
