@@ -30,7 +30,7 @@ $(STAMP_BENCH): pyproject.toml | $(PY)
 demo: $(STAMP_RUN)
 	$(VENV)/bin/jilmpc reproduce --out results
 
-# CI's suite: every test, including a quick run of every experiment (14-25 min on the
+# CI's suite: every test, including a quick run of every experiment (9-25 min on the
 # 2-core dev VM, whose speed varies; the root conftest.py compiles the tests with XLA's
 # fast-compile flags). --dist loadgroup keeps tests that share a compiled fixture
 # (pytest.mark.xdist_group) on one worker; other tests are distributed as with load.
