@@ -35,7 +35,7 @@ demo: $(STAMP_RUN)
 # fast-compile flags). --dist loadgroup keeps tests that share a compiled fixture
 # (pytest.mark.xdist_group) on one worker; other tests are distributed as with load.
 # Bytecode is cached even where the environment sets PYTHONDONTWRITEBYTECODE: the suite
-# starts some twenty Python processes (workers, CLI and jax.distributed subprocesses,
+# starts some 25 Python processes (workers, CLI and jax.distributed subprocesses,
 # notebook kernels), and each would parse jax, scipy and the rest from source (on the dev
 # VM a worker's imports take 10-11 s from source and 4.5 s from bytecode; jilmpc's 6.4 s
 # and 3.3 s).
