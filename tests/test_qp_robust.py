@@ -185,6 +185,40 @@ def test_degenerate_family_against_clarabel(family):
             assert np.all(viol <= 1e-9 + 1e-9 * size)
 
 
+def test_cycling_infeasible_lp_is_proved_infeasible():
+    """Problem 35 of the infeasible family (seed 0): ADMM's δy cycles with the ρ ladder and
+    OSQP's certificate test never fires (MAX_ITER before the end-of-budget Farkas check);
+    Clarabel calls it primal infeasible, and so must the solver."""
+    rng = np.random.default_rng(0)
+    for _ in range(36):
+        H, f, A, lo, hi = bench.fam_infeasible(rng)
+    assert bench.ref_clarabel(H, f, A, lo, hi)[0] == qp.PRIMAL_INFEASIBLE
+    assert int(qp.solve(H, f, A, lo, hi).status) == qp.PRIMAL_INFEASIBLE
+
+
+def test_farkas_check_against_farkas_lemma():
+    """_farkas accepts a perturbed certificate of two disjoint copies of one row (a, [0, 1])
+    and (a, [2, 3]): y = (1, −1)·(1 + noise) has Aᵀy ≠ 0 until projected, support −1; and
+    it never accepts any y for a feasible problem (Farkas: no certificate exists), here 200
+    random y, also concentrated on two rows, for rows around a known feasible point."""
+    from jilmpc.qp.admm import _farkas
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal(4)
+    A = np.stack([a, a, rng.standard_normal(4)])
+    lo, hi = np.array([0.0, 2.0, -np.inf]), np.array([1.0, 3.0, np.inf])
+    check = jax.jit(lambda A, l, u, y: _farkas(A, l, u, jnp.ones(len(l), bool), y))
+    for noise in (0.0, 1e-3, 0.1):
+        assert bool(check(A, lo, hi, np.array([1.0 + noise, -1.0, 0.0])))
+    assert not bool(check(A, lo, hi, np.array([-1.0, 1.0, 0.0])))     # support +1
+    A2 = rng.standard_normal((12, 5))
+    Ax = A2 @ rng.standard_normal(5)
+    lo2, hi2 = Ax - rng.uniform(0.0, 1.0, 12), Ax + rng.uniform(0.0, 1.0, 12)
+    for k in range(200):
+        y = rng.standard_normal(12) if k % 2 else np.where(np.arange(12) < 2,
+                                                            rng.standard_normal(12), 0.0)
+        assert not bool(check(A2, lo2, hi2, y))
+
+
 # ------------------------------------------------------------------ interior-point fallback (#17.5)
 
 

@@ -161,6 +161,50 @@ def _certificates(pp, q, l, u, dx, dy, s):
     return pinf, dinf
 
 
+def _farkas(As, l, u, hard, y):
+    """Whether y, projected onto null(Asᵀ) within its own support, proves the scaled
+    problem's hard rows l ≤ As x ≤ u infeasible (Farkas' lemma); traced, no LAPACK.
+
+    ADMM's OSQP test (:func:`_certificates`) reads the certificate off δy, which on some
+    infeasible LPs cycles (period ~100 iterations) instead of settling, so that test never
+    fires. Here a candidate y (the diverging multipliers, or δy) is restricted to the hard
+    rows and the finite side of each bound, then y' = y − A_S w with w the least-squares
+    solution of A_Sᵀ A_S w = A_Sᵀ y (conjugate gradients, two passes, S = y's support).
+    Accepted when y' keeps to finite bounds on S, ‖Asᵀy'‖∞ ≤ 1e-12·‖|As|ᵀ|y'|‖∞ and its
+    support Σ u_i y'_i⁺ + l_i y'_i⁻ ≤ −1e-6·Σ|b_i y'_i|. Then every feasible x would have
+    ‖x‖₁ ≥ 1e6·Σ|b_i y'_i| / ‖|As|ᵀ|y'|‖∞ (≈ 10⁶ times the scale the bounds give x), since
+    support(y') ≥ y'ᵀAs x = (Asᵀy')ᵀx: no x within that radius is feasible.
+    """
+    y = jnp.where(hard, y, 0.0)
+    y = jnp.where((y > 0) & ~jnp.isfinite(u), 0.0, y)
+    y = jnp.where((y < 0) & ~jnp.isfinite(l), 0.0, y)
+    S = y != 0
+    Am = jnp.where(S[:, None], As, 0.0)
+    reg = 1e-14 * jnp.maximum(jnp.sum(Am * Am), 1e-300)   # A_S may be rank-deficient
+
+    def cg(b):   # (A_SᵀA_S + reg I) w = b, n steps
+        def body(_, c):
+            w, r, p, rr = c
+            Ap = Am.T @ (Am @ p) + reg * p
+            pAp = p @ Ap
+            a = rr / jnp.where(pAp > 0, pAp, 1.0)
+            w, r = w + a * p, r - a * Ap
+            rn = r @ r
+            return w, r, r + (rn / jnp.where(rr > 0, rr, 1.0)) * p, rn
+        return lax.fori_loop(0, As.shape[1], body, (jnp.zeros_like(b), b, b, b @ b))[0]
+
+    yp = y
+    for _ in range(2):   # the second pass removes the first's rounding
+        yp = yp - Am @ cg(Am.T @ yp)
+    terms = (jnp.where(yp > 0, kkt._finite_or(u, 0.0) * yp, 0.0)
+             + jnp.where(yp < 0, kkt._finite_or(l, 0.0) * yp, 0.0))
+    valid = jnp.all(jnp.where(yp > 0, jnp.isfinite(u) & S, True)
+                    & jnp.where(yp < 0, jnp.isfinite(l) & S, True))
+    scale = jnp.max(jnp.abs(As).T @ jnp.abs(yp), initial=0.0)
+    return (valid & (scale > 0) & (jnp.max(jnp.abs(As.T @ yp), initial=0.0) <= 1e-12 * scale)
+            & (jnp.sum(terms) <= -1e-6 * jnp.sum(jnp.abs(terms))))
+
+
 def admm_solve(pp, f, lo, hi, x0, y0):
     """Solve with a :class:`~jilmpc.qp.types.Prepared` (ADMM kind). Returns a dict."""
     s = pp.settings
@@ -306,6 +350,12 @@ def admm_solve(pp, f, lo, hi, x0, y0):
               status=jnp.asarray(MAX_ITER, jnp.int32), bx=x, by=y,
               bm=jnp.asarray(jnp.inf, f.dtype))
     st = lax.while_loop(outer_cond, outer_body, st)
+    # the budget is spent: the multipliers (diverging if the rows are infeasible) or their
+    # last step may still prove primal infeasibility (_farkas)
+    hard = ~jnp.isfinite(pp.ws)
+    proof = jax.vmap(lambda c: _farkas(As, l, u, hard, c))(jnp.stack([st["y"], st["dy"]]))
+    st = dict(st, status=jnp.where((st["status"] == MAX_ITER) & jnp.any(proof),
+                                   PRIMAL_INFEASIBLE, st["status"]).astype(jnp.int32))
     infeasible = (st["status"] == PRIMAL_INFEASIBLE) | (st["status"] == DUAL_INFEASIBLE)
     xs = jnp.where(infeasible, st["x"], st["bx"])
     ys = jnp.where(infeasible, st["y"], st["by"])
