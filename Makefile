@@ -45,6 +45,7 @@ test: $(STAMP_TEST)
 bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py
 	$(PY) benchmarks/sweep.py
+	$(PY) benchmarks/profile_dual.py
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check .

@@ -1,0 +1,145 @@
+"""Where ch4-example1's closed-loop QP time goes: jl.qp.dual.solve_dual on the loop's own QPs.
+
+benchmarks/sweep.py finds that the QP and its bounds take almost all of ch4-example1's
+lane-step. This script splits that time. It runs the sweep once (256 realisations, K = 3,
+as sweep.py) and records every step's QP data (f, lo, hi and the warm start y0 of each
+lane) through a profiling hook on the controller's solve, a ``jax.debug.callback``, which
+is slow (a minute or two). It then times ``solve_dual`` alone, vmapped over the lanes as
+in the loop, at each recorded step:
+
+* as in the loop (capacity, budget and the second tier as ``ILMPCRunner._solve`` sets them);
+* with ``max_iter=0`` and no second tier: building the warm set's (M_SS)⁻¹, its solution,
+  the refinement and the KKT test, which is all that a lane whose warm set is optimal runs;
+  the rest is the active-set iterations, which under vmap run, at each step, as many
+  times as the slowest lane needs;
+* from a cold start (y0 = None), to show what the warm start saves.
+
+It also prints the iteration counts (mean, the slowest lane's, the share of lane-steps
+that end at the warm set) by batch. Usage: ``python benchmarks/profile_dual.py
+[--lanes 256] [--repeats 5]``; prints only. Times are medians of interleaved repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sweep as sw  # noqa: E402
+
+import jilmpc as jl  # noqa: E402
+from jilmpc.controllers import ilmpc  # noqa: E402
+from jilmpc.qp.dual import solve_dual  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+
+def capture(lanes: int, K: int):
+    """The closed loop's per-step QP data: dict of (lanes·K·N, ...) arrays (t, f, lo, hi, y0)
+    and the sweep's iteration counts (lanes, K, N)."""
+    store = []
+    solve = ilmpc.ILMPCRunner._solve
+
+    def hooked(self, t, prep, f, lo, hi, x0, y0):
+        jax.debug.callback(lambda *a: store.append([np.asarray(v) for v in a]), t, f, lo, hi, y0)
+        return solve(self, t, prep, f, lo, hi, x0, y0)
+
+    plant, ctrl, _ = sw.ch4_example1()
+    fn = lambda k, p: jl.simulate(plant, ctrl, K, k).iterations
+    ilmpc.ILMPCRunner._solve = hooked
+    try:
+        iters = jl.sweep(fn, jax.random.key(2), lanes, chunk_size=lanes, progress=False)
+    finally:
+        ilmpc.ILMPCRunner._solve = solve
+    data = {name: np.stack([s[i] for s in store]) for i, name in enumerate(("t", "f", "lo", "hi", "y0"))}
+    return ctrl, data, np.asarray(iters)
+
+
+def groups(data, lanes: int, N: int):
+    """The recorded QPs as (t, f, lo, hi, y0) groups of ``lanes`` right-hand sides."""
+    out = []
+    for t in range(N):
+        idx = np.flatnonzero(data["t"] == t)
+        for g in range(len(idx) // lanes):
+            ii = idx[g * lanes:(g + 1) * lanes]
+            out.append((jnp.asarray(t), *(jnp.asarray(data[k][ii]) for k in ("f", "lo", "hi", "y0"))))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lanes", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    K, L = 3, args.lanes
+    t0 = time.perf_counter()
+    ctrl, data, iters = capture(L, K)
+    print(f"captured {len(data['t'])} lane-step QPs in {time.perf_counter() - t0:.0f} s")
+    fac_all = ctrl.prepare().dual
+    k_max = min(ctrl.n_rows, ctrl.n_z)
+    budget = max(1, min(2 * k_max + 8, ctrl.qp_settings.max_iter))
+    k_wide = min(ctrl.n_rows, 2 * k_max)
+    variants = {
+        "as in the loop": dict(k_max=k_max, max_iter=budget, k_wide=k_wide),
+        "warm set only (max_iter=0)": dict(k_max=k_max, max_iter=0),
+        "cold start (y0 = None)": dict(k_max=k_max, max_iter=budget, k_wide=k_wide, cold=True),
+    }
+
+    def make(kw):
+        kw = dict(kw)
+        cold = kw.pop("cold", False)
+
+        @jax.jit
+        def step(t, f, lo, hi, y0):
+            fac = jax.tree.map(lambda a: a[t], fac_all)
+            one = lambda f, lo, hi, y0: solve_dual(fac, f, lo, hi, None if cold else y0, **kw)
+            return jax.vmap(one)(f, lo, hi, y0)
+        return step
+
+    gs = groups(data, L, ctrl.N)
+    steps = {name: make(kw) for name, kw in variants.items()}
+    stats = {}
+    for name, step in steps.items():
+        res = [step(*g) for g in gs]
+        stats[name] = (np.mean([np.asarray(r[2]) for r in res]),
+                       np.mean([np.asarray(r[3]).max() for r in res]))
+
+    def timed(step):
+        t0 = time.perf_counter()
+        for g in gs:
+            out = step(*g)
+        jax.block_until_ready(out)
+        return (time.perf_counter() - t0) / (len(gs) * L) * 1e6
+
+    times = {name: [] for name in steps}
+    for _ in range(args.repeats):
+        for name, step in steps.items():
+            times[name].append(timed(step))
+    med = {name: float(np.median(v)) for name, v in times.items()}
+
+    print(f"\nch4-example1, {L} lanes, K = {K}: jl.qp.dual.solve_dual alone on the loop's QPs "
+          f"(capacity {k_max}, budget {budget}, second tier {k_wide}; {len(gs)} vmapped steps)")
+    print("| variant | µs per lane-step | accepted | slowest lane's iterations (mean over steps) |")
+    print("|---|---:|---:|---:|")
+    for name in steps:
+        print(f"| {name} | {med[name]:.2f} | {stats[name][0]:.4f} | {stats[name][1]:.2f} |")
+    loop, warm = med["as in the loop"], med["warm set only (max_iter=0)"]
+    print(f"→ the iterations take {loop - warm:.2f} µs of {loop:.2f} ({(loop - warm) / loop:.0%}); "
+          "a lane at its warm set pays the rest")
+    it = iters.astype(float)                       # (lanes, K, N), as the sweep recorded them
+    print("iterations per lane-step by batch (1 = the warm set was optimal): mean "
+          + ", ".join(f"{v:.2f}" for v in it.mean(axis=(0, 2)))
+          + "; slowest of the lanes, mean over steps "
+          + ", ".join(f"{v:.2f}" for v in it.max(axis=0).mean(axis=1))
+          + "; share ending at the warm set "
+          + ", ".join(f"{v:.0%}" for v in (it <= 1).mean(axis=(0, 2))))
+
+
+if __name__ == "__main__":
+    main()
