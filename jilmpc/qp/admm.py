@@ -12,6 +12,10 @@ horizon (lo = −inf, hi = +inf) need no special ρ: their multiplier stays 0.
 After ADMM reaches a moderate tolerance (or at once from the warm start, with
 ``polish_after=0``), :func:`jilmpc.qp.kkt.polish` solves the active set's KKT system
 exactly; if that fails ADMM continues with a tighter tolerance (``polish_rounds`` rounds).
+Infeasibility: OSQP's tests on δy and δx at every check (:func:`_certificates`); when the
+budget is spent without a verdict, the multipliers and their last step are each tried as a
+Farkas certificate after projection onto null(A_Sᵀ) (:func:`_farkas`), since on some
+infeasible LPs δy cycles instead of settling.
 
 Iteration (scaled problem, reduced KKT form of OSQP):
     x̃ = (P̄ + σI + ρĀᵀĀ)⁻¹(σx − q̄ + Āᵀ(ρz − y)),  z̃ = Āx̃,
