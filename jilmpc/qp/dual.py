@@ -358,22 +358,35 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
           done1, jnp.asarray(False), done1.astype(jnp.int32))
     Ninv, rows_k, up, yc, x, r, p, done, bad, it = lax.while_loop(cond, body, c0)
     valid = rows_k >= 0
-    # one step of iterative refinement on the final set's KKT system (module docstring of
-    # jilmpc.qp.kkt), solved through the same Schur complement: with the stationarity
-    # residual r1 = −(Hx + f + A_Sᵀy_S) and the set's r2 = b_S + e_S y_S − A_S x,
+    # the final set's solution is accepted at the tight KKT test as it is; a lane that fails
+    # it gets one step of iterative refinement on the set's KKT system (module docstring of
+    # jilmpc.qp.kkt) and is tested again, inside a while loop whose predicate is that need
+    # (under vmap no lane pays for it unless one needs it). The step is solved through the
+    # same Schur complement: with the stationarity residual r1 = −(Hx + f + A_Sᵀy_S) and the
+    # set's r2 = b_S + e_S y_S − A_S x,
     #     M_SS δy = G_S r1 − r2,   δx = H⁻¹ r1 − G_Sᵀ δy.
     # Both residuals are needed: x = x_u − G_Sᵀ y loses digits to cancellation when
     # x_u = −H⁻¹f is far larger than x (strongly active rows), and a correction of y alone
     # through G would leave H·G_Sᵀ − A_Sᵀ's rounding in the stationarity residual
     ri = jnp.maximum(rows_k, 0)
-    y = scatter(rows_k, yc)
-    r1 = -(H @ x + f + cols(y))
-    r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yc - r[ri], 0.0)
-    dy = Ninv @ jnp.where(valid, (G @ r1)[ri] - r2, 0.0)   # zero on empty slots (Ninv's rows)
-    y = scatter(rows_k, yc + dy)
-    x = x + Hinv @ r1 - scatter(rows_k, dy) @ G
-    # multipliers within the set margin of the wrong sign are zero (weakly active rows)
-    y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
-    res = kkt.residuals(H, f, A, lo, hi, fac.soft, x, y)
-    ok = done & ~bad & kkt.kkt_ok(res, _TIGHT, _TIGHT)
+    reached = done & ~bad
+
+    def accept(x, yk):
+        # multipliers within the set margin of the wrong sign are zero (weakly active rows)
+        y = scatter(rows_k, yk)
+        y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
+        res = kkt.residuals(H, f, A, lo, hi, fac.soft, x, y)
+        return y, reached & kkt.kkt_ok(res, _TIGHT, _TIGHT)
+
+    def refine(c):
+        x, yk, _, _, _ = c
+        r1 = -(H @ x + f + cols(scatter(rows_k, yk)))
+        r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yk - r[ri], 0.0)
+        dy = Ninv @ jnp.where(valid, (G @ r1)[ri] - r2, 0.0)   # zero on empty slots (Ninv's rows)
+        x = x + Hinv @ r1 - scatter(rows_k, dy) @ G
+        y, ok = accept(x, yk + dy)
+        return x, yk + dy, y, ok, jnp.asarray(False)
+
+    y, ok = accept(x, yc)
+    x, _, y, ok, _ = lax.while_loop(lambda c: c[4], refine, (x, yc, y, ok, reached & ~ok))
     return x, y, ok, it
