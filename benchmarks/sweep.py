@@ -292,7 +292,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         lines.append(f"| {n} | {r:,.1f} | {r / daqp_rate:,.1f} | {r / osqp_rate:,.1f} | "
                      f"{cr:,.1f} | {ls * 1e6:.2f} | {comp:.1f} |")
     lines.append(f"lane-step at {at[0]} realisations / daqp's solve of the same QP: "
-                 f"{lane / t_qp:.2f} warm, {lane / t_cold:.2f} from scratch "
+                 f"{lane / t_qp:.3g} warm, {lane / t_cold:.3g} from scratch "
                  f"(goal ≤ {0.25 if 'ch2' in name else 0.02})")
     lines.append(f"floor: {fl['total']:,} FLOPs per lane-step (f: {fl['f']:,}, H⁻¹ solve: "
                  f"{fl['solve']:,}, A z: {fl['Az']:,}) / {g_rate / 1e9:.2f} GFLOP/s "
@@ -448,7 +448,7 @@ def main(argv=None):
     for name, goal in (("ch2-case2", "≤ 0.25"), ("ch4-example1", "≤ 0.02")):
         if name in res:
             lines.append(f"| {name}: lane-step / daqp's QP solve (warm; from scratch) | "
-                         f"{res[name]['lane_over_qp']:.2f}; {res[name]['lane_over_cold']:.2f} "
+                         f"{res[name]['lane_over_qp']:.3g}; {res[name]['lane_over_cold']:.3g} "
                          f"| {goal} |")
     for name in ("ch2-case2", "ch4-example1"):
         if name in res:
