@@ -7,7 +7,7 @@ lane) through a profiling hook on the controller's solve, a ``jax.debug.callback
 is slow (a minute or two). It then times ``solve_dual`` alone, vmapped over the lanes as
 in the loop, at each recorded step:
 
-* as in the loop (capacity, budget and the second tier as ``ILMPCRunner._solve`` sets them);
+* as in the loop (capacity, budget and the second tier of ``ILMPCRunner.dual_sizes``);
 * with ``max_iter=0`` and no second tier: building the warm set's (M_SS)⁻¹, its solution,
   the refinement and the KKT test, which is all that a lane whose warm set is optimal runs;
   the rest is the active-set iterations, which under vmap run, at each step, as many
@@ -81,14 +81,14 @@ def main(argv=None):
     t0 = time.perf_counter()
     ctrl, data, iters = capture(L, K)
     print(f"captured {len(data['t'])} lane-step QPs in {time.perf_counter() - t0:.0f} s")
-    fac_all = ctrl.prepare().dual
-    k_max = min(ctrl.n_rows, ctrl.n_z)
-    budget = max(1, min(2 * k_max + 8, ctrl.qp_settings.max_iter))
-    k_wide = min(ctrl.n_rows, 2 * k_max)
+    runner = ctrl.prepare()
+    fac_all = runner.dual
+    sizes = runner.dual_sizes()    # as the closed loop's solve passes them
+    k_max, budget, k_wide = sizes["k_max"], sizes["max_iter"], sizes["k_wide"]
     variants = {
-        "as in the loop": dict(k_max=k_max, max_iter=budget, k_wide=k_wide),
+        "as in the loop": sizes,
         "warm set only (max_iter=0)": dict(k_max=k_max, max_iter=0),
-        "cold start (y0 = None)": dict(k_max=k_max, max_iter=budget, k_wide=k_wide, cold=True),
+        "cold start (y0 = None)": dict(sizes, cold=True),
     }
 
     def make(kw):

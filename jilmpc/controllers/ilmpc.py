@@ -680,17 +680,7 @@ class ILMPCRunner(AbstractRunner):
         sg = lax.stop_gradient
         fac = jax.tree.map(lambda a: a[t], self.dual)
         settings = c.qp_settings
-        k_max = min(c.n_rows, c.n_z)
-        # a cold start adds each active row once and may drop a few: 2 k_max + 8 changes
-        budget = max(1, min(2 * k_max + 8, settings.max_iter))
-        # with soft output rows more than n_z rows can be active (only hard rows must be
-        # independent): a lane that fails for want of capacity is solved again at 2·k_max
-        # from its result (solve_dual's second tier), which accepted every such lane of the
-        # weight sweep in benchmarks/sweep.py (ch4-example1, R and P down to 1e-5)
-        k_wide = min(c.n_rows, 2 * k_max) if "y" in c.blocks else None
-        wide_iter = None if k_wide is None else max(1, min(2 * k_wide + 8, settings.max_iter))
-        x, y, ok, it = solve_dual(fac, f, lo, hi, y0, k_max=k_max, max_iter=budget,
-                                  k_wide=k_wide, wide_iter=wide_iter)
+        x, y, ok, it = solve_dual(fac, f, lo, hi, y0, **self.dual_sizes())
         sf, slo, shi = sg(f), sg(lo), sg(hi)
         data = sg((fac.H, fac.A, fac.soft))
 
@@ -712,6 +702,22 @@ class ILMPCRunner(AbstractRunner):
         x, y, status = checkpoint_name((sg(x), sg(y), status), qp.SOLUTION_NAME)
         x, y = implicit_xy(fac.H, fac.A, fac.soft, f, lo, hi, x, y)
         return x, y, status, it
+
+    def dual_sizes(self) -> dict:
+        """The static capacities and budgets :meth:`_solve` passes to
+        :func:`jilmpc.qp.dual.solve_dual` (``k_max``, ``max_iter``, ``k_wide``, ``wide_iter``)."""
+        c = self.ctrl
+        max_iter = c.qp_settings.max_iter
+        k_max = min(c.n_rows, c.n_z)
+        # a cold start adds each active row once and may drop a few: 2 k_max + 8 changes
+        budget = max(1, min(2 * k_max + 8, max_iter))
+        # with soft output rows more than n_z rows can be active (only hard rows must be
+        # independent): a lane that fails for want of capacity is solved again at 2·k_max
+        # from its result (solve_dual's second tier), which accepted every such lane of the
+        # weight sweep in benchmarks/sweep.py (ch4-example1, R and P down to 1e-5)
+        k_wide = min(c.n_rows, 2 * k_max) if "y" in c.blocks else None
+        wide_iter = None if k_wide is None else max(1, min(2 * k_wide + 8, max_iter))
+        return dict(k_max=k_max, max_iter=budget, k_wide=k_wide, wide_iter=wide_iter)
 
     def _safe_input(self, u_prev_batch, u_last, u):
         """u projected onto the hard u / δu / Δu intervals in that priority (class docstring)."""

@@ -143,16 +143,25 @@ def _admm_residuals(pp, q, x, z, y):
     return prim, dual, ps, ds
 
 
+def _on_bounds(hard, l, u, y):
+    """A candidate certificate y restricted to the hard rows and each row's finite side."""
+    y = jnp.where(hard, y, 0.0)
+    y = jnp.where((y > 0) & ~jnp.isfinite(u), 0.0, y)
+    return jnp.where((y < 0) & ~jnp.isfinite(l), 0.0, y)
+
+
+def _support_terms(l, u, y):
+    """The terms u_i y_i⁺ + l_i y_i⁻ of y's support function (y on finite sides only)."""
+    return (jnp.where(y > 0, kkt._finite_or(u, 0.0) * y, 0.0)
+            + jnp.where(y < 0, kkt._finite_or(l, 0.0) * y, 0.0))
+
+
 def _certificates(pp, q, l, u, dx, dy, s):
     """OSQP's primal (from δy) and dual (from δx) infeasibility tests."""
     D, E, c, P, As = pp.D, pp.E, pp.c, pp.P, pp.As
-    hard = ~jnp.isfinite(pp.ws)
-    dy = jnp.where(hard, dy, 0.0)
-    dy = jnp.where((dy > 0) & ~jnp.isfinite(u), 0.0, dy)
-    dy = jnp.where((dy < 0) & ~jnp.isfinite(l), 0.0, dy)
+    dy = _on_bounds(~jnp.isfinite(pp.ws), l, u, dy)
     ny = jnp.max(jnp.abs(E * dy), initial=0.0)
-    support = jnp.sum(jnp.where(dy > 0, kkt._finite_or(u, 0.0) * dy, 0.0)
-                      + jnp.where(dy < 0, kkt._finite_or(l, 0.0) * dy, 0.0))
+    support = jnp.sum(_support_terms(l, u, dy))
     pinf = ((ny > 1e-30) & (jnp.max(jnp.abs(As.T @ dy) / D) <= s.eps_pinf * ny)
             & (support <= -s.eps_pinf * ny))
     nx = jnp.max(jnp.abs(D * dx))
@@ -179,9 +188,7 @@ def _farkas(As, l, u, hard, y):
     ‖x‖₁ ≥ 1e6·Σ|b_i y'_i| / ‖|As|ᵀ|y'|‖∞ (≈ 10⁶ times the scale the bounds give x), since
     support(y') ≥ y'ᵀAs x = (Asᵀy')ᵀx: no x within that radius is feasible.
     """
-    y = jnp.where(hard, y, 0.0)
-    y = jnp.where((y > 0) & ~jnp.isfinite(u), 0.0, y)
-    y = jnp.where((y < 0) & ~jnp.isfinite(l), 0.0, y)
+    y = _on_bounds(hard, l, u, y)
     S = y != 0
     Am = jnp.where(S[:, None], As, 0.0)
     reg = 1e-14 * jnp.maximum(jnp.sum(Am * Am), 1e-300)   # A_S may be rank-deficient
@@ -200,10 +207,11 @@ def _farkas(As, l, u, hard, y):
     yp = y
     for _ in range(2):   # the second pass removes the first's rounding
         yp = yp - Am @ cg(Am.T @ yp)
-    terms = (jnp.where(yp > 0, kkt._finite_or(u, 0.0) * yp, 0.0)
-             + jnp.where(yp < 0, kkt._finite_or(l, 0.0) * yp, 0.0))
-    valid = jnp.all(jnp.where(yp > 0, jnp.isfinite(u) & S, True)
-                    & jnp.where(yp < 0, jnp.isfinite(l) & S, True))
+    terms = _support_terms(l, u, yp)
+    # y' is zero off S by construction; the projection may still flip a sign onto an
+    # infinite side
+    valid = jnp.all(jnp.where(yp > 0, jnp.isfinite(u), True)
+                    & jnp.where(yp < 0, jnp.isfinite(l), True))
     scale = jnp.max(jnp.abs(As).T @ jnp.abs(yp), initial=0.0)
     return (valid & (scale > 0) & (jnp.max(jnp.abs(As.T @ yp), initial=0.0) <= 1e-12 * scale)
             & (jnp.sum(terms) <= -1e-6 * jnp.sum(jnp.abs(terms))))
