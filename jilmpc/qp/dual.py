@@ -158,11 +158,14 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     """Dual active-set solve of one right-hand side (module docstring); jit/vmap-able.
 
     The working set S starts from the warm start and its inverse (M_SS)⁻¹ is built by
-    bordered updates; then each iteration (Goldfarb–Idnani) either drops a wrong-sign row
-    (only while the warm set is not dual feasible), adds the most violated row p, or
-    moves along the segment to the solution on S ∪ {p}, dropping the first row whose
-    multiplier reaches zero; a row p dependent on hard rows of S first takes a pure dual
-    step (x fixed) that frees one of them. Each change is a rank-one update of (M_SS)⁻¹.
+    bordered updates; then each iteration (Goldfarb–Idnani) makes one change and solves
+    on the new set: on the way from the iterate to S's own solution (a pending row p just
+    added) it moves to the first multiplier that reaches zero and drops that row; at S's
+    solution (a full step) it drops a wrong-sign row (only while the warm set is not dual
+    feasible) or adds the most violated row, or stops (optimal). A row dependent on hard
+    rows of S first takes a pure dual step (x fixed) that frees one of them. Each change is
+    a rank-one update of (M_SS)⁻¹; the test for the next change runs on the new set's
+    solution in the same iteration, so a lane needs one iteration per change.
 
     Args:
         fac: from :func:`prepare_dual`.
@@ -170,7 +173,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         y0: (m,) warm start; the signs of its entries give the first working set (rows
             with a finite bound on that side only). None: start from the empty set.
         k_max: capacity of the working set (static); a larger set gives ``ok = False``.
-        max_iter: most iterations after the warm set is built (static).
+        max_iter: most working-set changes after the warm set is built (static).
         k_wide: a second capacity (static, > k_max) for a right-hand side the first solve
             does not accept: solved again at k_wide from the first solve's multipliers
             (its working set kept), inside a ``lax.while_loop`` whose predicate is that need,
@@ -180,7 +183,8 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
 
     Returns:
         (x (n,), y (m,), ok, iterations): y > 0 at an upper bound (H x + f + Aᵀy = 0);
-        ``ok`` is the tight KKT test (relative 1e-12); iterations count both solves. Not
+        ``ok`` is the tight KKT test (relative 1e-12); iterations: 1 (the warm set's
+        solution) + the working-set changes, of both solves. Not
         differentiable: wrap the result with :func:`jilmpc.qp.implicit.implicit_xy`.
 
     Example:
@@ -189,7 +193,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         >>> x, y, ok, it = solve_dual(fac, jnp.array([-1.0, -1.0]), jnp.array([-jnp.inf]),
         ...                           jnp.array([1.0]), k_max=1, max_iter=5)
         >>> print(np.round(np.asarray(x), 6), np.round(np.asarray(y), 6), bool(ok), int(it))
-        [0.5 0.5] [0.5] True 3
+        [0.5 0.5] [0.5] True 2
     """
     fac = lax.stop_gradient(fac)
     dt = fac.Hinv.dtype
@@ -265,35 +269,42 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         xk = xu - scatter(rows_k, yk) @ G     # a dense product with the shared G
         return yk, xk, rows(xk)
 
-    def body(c):
-        Ninv, rows_k, up, yc, x, r, p, done, bad, it = c
+    def decide(rows_k, up, yc, p, yt, rt):
+        """The next change from the set's own solution (yt, rt) and the iterate yc: with a
+        pending row p, the step towards (yt, rt) and its first blocking row; at the set's
+        solution (no pending row, or a full step to it) its worst wrong-sign row, else the
+        most violated row q, else optimal."""
         valid = rows_k >= 0
         ri = jnp.maximum(rows_k, 0)
         sup, seq = up[ri], eq[ri]
-        yt, xt, rt = solve_set(Ninv, rows_k, up)
         ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(yt), initial=0.0))
         tr = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(rt), initial=0.0))
-        has_p = p >= 0
-        # no pending row: S's own solution; drop its worst wrong-sign row, else add the
-        # most violated row (or stop: optimal)
+        # pending row p: the first multiplier of S that reaches zero blocks (its row leaves)
+        blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
+        ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
+        jb = jnp.argmin(ratio)
+        step = jnp.clip(ratio[jb], 0.0, 1.0)
+        partial = (p >= 0) & (step < 1.0)
         wrong = valid & ~seq & ((sup & (yt < -ty)) | (~sup & (yt > ty)))
         any_wrong = jnp.any(wrong)
         jw = jnp.argmax(jnp.where(wrong, jnp.abs(yt), -1.0))
         ins = jnp.zeros((m,), bool).at[ri].max(valid)
         viol = jnp.where(ins, 0.0, jnp.maximum(rt - hi, lo - rt))
         q = jnp.argmax(viol).astype(jnp.int32)
-        optimal = ~has_p & ~any_wrong & (viol[q] <= tr)
-        adding = ~has_p & ~any_wrong & ~optimal
-        # pending row p: step towards the solution on S ∪ {p}; the first multiplier of S
-        # that reaches zero blocks (its row leaves)
-        blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
-        ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
-        jb = jnp.argmin(ratio)
-        step = jnp.clip(ratio[jb], 0.0, 1.0)
-        partial = has_p & (step < 1.0)
-        # the one change of this iteration
-        drop_slot = jnp.where(has_p, jb, jw)
-        dropping = partial | (~has_p & any_wrong)
+        optimal = ~partial & ~any_wrong & (viol[q] <= tr)
+        return jb, step, partial, any_wrong, jw, q, optimal
+
+    def body(c):
+        Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it = c
+        jb, step, partial, any_wrong, jw, q, _ = dec
+        valid = rows_k >= 0
+        has_p = p >= 0
+        # the one change of this iteration: at the set's solution drop a wrong-sign row or
+        # add q; on the way to it (partial step) drop the blocking row
+        free = ~partial
+        adding = free & ~any_wrong
+        drop_slot = jnp.where(partial, jb, jw)
+        dropping = partial | (free & any_wrong)
         # q's coefficients on the current set: independent (enters), dependent on hard rows
         # of S (a pure dual step first frees one of them), or no free slot
         u, w = _coeffs(M, Ninv, rows_k, q)
@@ -306,12 +317,12 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
         sig = jnp.where(rt[q] > hi[q], 1.0, -1.0)
         sw = sig * w
+        seq = eq[jnp.maximum(rows_k, 0)]
         tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
         jd = jnp.argmin(tdep)
         tstar = tdep[jd]
-        # the change of this iteration: at most one drop, then at most one add (both for a
-        # dependent q), each a rank-one update of (M_SS)⁻¹; q's coefficients come through
-        # the drop (no second product)
+        # at most one drop, then at most one add (both for a dependent q), each a rank-one
+        # update of (M_SS)⁻¹; q's coefficients come through the drop (no second product)
         slot = jnp.where(dependent, jd, drop_slot)
         do_drop = dropping | dependent
         Nd, rd, wd = _drop(Ninv, rows_k, slot, w)
@@ -327,7 +338,7 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         Ninv = jnp.where(adding, Na, Nb)
         rows_n = jnp.where(adding, ra, rb)
         up = jnp.where(adding, up.at[q].set(rt[q] > hi[q]), up)
-        # the iterate: S's solution (no pending row, or a full step), or the partial step
+        # the iterate: the set's solution, or the partial step towards it
         yp = yc + step * (yt - yc)
         yp = jnp.where(jnp.arange(k) == jb, 0.0, yp)
         new_y = jnp.where(partial, yp, yt)
@@ -337,26 +348,24 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         new_y = jnp.where(adding, jnp.where(rows_n == q, 0.0, new_y), new_y)
         new_y = jnp.where(dependent, ydep, new_y)
         new_p = jnp.where(adding, q, jnp.where(has_p & ~partial, -1, p))
-        return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, optimal,
+        # the new set's own solution and the next change
+        yt, xt, rt = solve_set(Ninv, rows_n, up)
+        dec = decide(rows_n, up, new_y, new_p, yt, rt)
+        return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, yt, xt, rt, dec,
                 bad | (adding & full) | dep_fail, it + 1)
 
     def cond(c):
-        return ~c[7] & ~c[8] & (c[9] < max_iter)
+        return ~c[10][6] & ~c[11] & (c[12] < max_iter)
 
     # the warm set's own solution: when it is optimal (the common case in a closed loop)
     # no lane enters the loop
     y1, x1, r1 = solve_set(N0, rows0, up0)
-    ri0 = jnp.maximum(rows0, 0)
-    ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(y1), initial=0.0))
-    tr = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(r1), initial=0.0))
-    sup = up0[ri0]
-    wrong1 = (rows0 >= 0) & ~eq[ri0] & ((sup & (y1 < -ty)) | (~sup & (y1 > ty)))
-    ins1 = jnp.zeros((m,), bool).at[ri0].max(rows0 >= 0)
-    viol1 = jnp.where(ins1, 0.0, jnp.maximum(r1 - hi, lo - r1))
-    done1 = ~jnp.any(wrong1) & (jnp.max(viol1, initial=0.0) <= tr)
-    c0 = (N0, rows0, up0, y1, x1, r1, jnp.asarray(-1, jnp.int32),
-          done1, jnp.asarray(False), done1.astype(jnp.int32))
-    Ninv, rows_k, up, yc, x, r, p, done, bad, it = lax.while_loop(cond, body, c0)
+    p0 = jnp.asarray(-1, jnp.int32)
+    c0 = (N0, rows0, up0, y1, x1, r1, p0, y1, x1, r1, decide(rows0, up0, y1, p0, y1, r1),
+          jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it = lax.while_loop(cond, body, c0)
+    done = dec[6]
+    it = it + 1   # the warm set's solution counts as one iteration
     valid = rows_k >= 0
     # the final set's solution is accepted at the tight KKT test as it is; a lane that fails
     # it gets one step of iterative refinement on the set's KKT system (module docstring of
