@@ -69,6 +69,31 @@ def test_wrong_warm_sets_reach_quadprogs_solution():
     assert n_drop > 50
 
 
+def test_warm_sets_one_row_off_reach_quadprogs_solution():
+    """The solution's working set with one active row taken out and one inactive row put in
+    (the closed loop's common case; the warm phase adds a violated row before dropping a
+    wrong-sign one), hard rows only, for 40 problems: every solve is accepted and equals
+    quadprog, and on average it needs under 6 iterations (the warm set's solution counted)."""
+    rng = np.random.default_rng(12)
+    its = []
+    for _ in range(40):
+        H, f, A, lo, hi = problem(rng)
+        xr = quadprog_ref(H, f, A, lo, hi)
+        fac = prepare_dual(H, A)
+        _, y, ok, _ = solve_dual(fac, f, lo, hi, k_max=18, max_iter=60)
+        y = np.asarray(y)
+        act, out = np.flatnonzero(y), np.flatnonzero((y == 0) & np.isfinite(hi))
+        assert bool(ok) and len(act) >= 2
+        y0 = y.copy()
+        y0[rng.choice(act)] = 0.0
+        y0[rng.choice(out)] = 1.0
+        x, _, ok, it = solve_dual(fac, f, lo, hi, jnp.asarray(y0), k_max=18, max_iter=60)
+        assert bool(ok)
+        np.testing.assert_allclose(np.asarray(x), xr, rtol=0, atol=1e-10 * max(1.0, np.abs(xr).max()))
+        its.append(int(it))
+    assert np.mean(its) < 6, its
+
+
 def test_dependent_violated_row_takes_the_pure_dual_step():
     """a₃ = a₁ + a₂ with hi₃ < hi₁ + hi₂: from the warm set {a₁, a₂} (both at their upper
     bound) row 3 is violated and dependent on the set, so the solve must free a₁ or a₂ by a

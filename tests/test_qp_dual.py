@@ -185,36 +185,79 @@ def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
     n_z = 20. Clarabel's interior point reaches only about 1e-7 of max|x| on these (its
     objective is above the dual solve's in all four), so the check is: x within 1e-5 of
     Clarabel's, an objective no larger than Clarabel's, and the KKT conditions in NumPy."""
-    d = np.load(__file__.rsplit("/", 1)[0] + "/data/dual_ch4_heavy_qps.npz")
-    for i in range(d["f"].shape[0]):
-        H, A, soft, f, lo, hi, y0 = (d[k][i] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
+    for i, (H, A, soft, f, lo, hi, y0) in enumerate(_qps("heavy")):
         x, y, ok, _ = _solve(prepare_dual(H, A, soft), f, lo, hi, y0, k_max=20, max_iter=48)
         assert bool(ok), i
         _check_soft_qp(H, A, soft, f, lo, hi, x, y)
 
 
+_solve_tiers = jax.jit(solve_dual, static_argnames=("k_max", "max_iter", "k_wide", "wide_iter"))
+_LOOP = dict(k_max=20, max_iter=48, k_wide=40, wide_iter=88)   # ILMPCRunner.dual_sizes, n_z = 20
+
+
+def _qps(name):
+    d = np.load(__file__.rsplit("/", 1)[0] + f"/data/dual_ch4_{name}_qps.npz")
+    keys = ("H", "A", "soft", "f", "lo", "hi", "y0")
+    return [tuple(d[k][i] for k in keys) for i in range(d["f"].shape[0])]
+
+
 def test_capacity_failures_are_solved_by_the_wider_second_solve():
     """Three QPs of ch4-example1's weight sweep (benchmarks/sweep.py, R and P in [1e-5, 1e-3];
-    tests/data, captured from jl.simulate) whose working set must grow past n_z = 20 rows on
-    the way to the solution (soft output rows of weight 1e4: only hard rows must be
-    independent). At capacity 20 the solve fails (for these, with any iteration budget);
-    with ``k_wide=40`` the second solve, warm from the first one's multipliers, is accepted,
-    and its answer is checked as in the heavy-soft-row test (_check_soft_qp)."""
-    d = np.load(__file__.rsplit("/", 1)[0] + "/data/dual_ch4_capacity_qps.npz")
-    solve = jax.jit(solve_dual, static_argnames=("k_max", "max_iter", "k_wide", "wide_iter"))
-    for i in range(d["f"].shape[0]):
-        H, A, soft, f, lo, hi, y0 = (d[k][i] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
+    tests/data, captured from jl.simulate). Two have more than n_z = 20 active rows at the
+    solution (31 and 22; soft output rows of weight 1e4: only hard rows must be independent)
+    and warm sets of more than 20 rows: at capacity 20 the solve fails with any iteration
+    budget, and with ``k_wide=40`` the warm set goes whole to the second solve, from y0 (the
+    first stops at once). The third (12 active rows, a warm set of 11) is solved at capacity
+    20. Each answer is checked as in the heavy-soft-row test (_check_soft_qp)."""
+    over = 0
+    for i, (H, A, soft, f, lo, hi, y0) in enumerate(_qps("capacity")):
         fac = prepare_dual(H, A, soft)
-        _, _, ok1, _ = solve(fac, f, lo, hi, y0, k_max=20, max_iter=300)
-        assert not bool(ok1), i
-        _, y1, _, it1 = solve(fac, f, lo, hi, y0, k_max=20, max_iter=48)
-        x, y, ok, it = solve(fac, f, lo, hi, y0, k_max=20, max_iter=48, k_wide=40, wide_iter=88)
+        x, y, ok, it = _solve_tiers(fac, f, lo, hi, y0, **_LOOP)
         assert bool(ok), i
-        # the second solve is the one warm-started from the first's multipliers
-        x2, _, ok2, it2 = solve(fac, f, lo, hi, y1, k_max=40, max_iter=88)
-        assert bool(ok2) and int(it) == int(it1) + int(it2), i
-        np.testing.assert_allclose(np.asarray(x), np.asarray(x2), rtol=0,
-                                   atol=1e-12 * np.abs(np.asarray(x2)).max())  # two compilations
+        _check_soft_qp(H, A, soft, f, lo, hi, x, y)
+        _, _, ok1, it1 = _solve_tiers(fac, f, lo, hi, y0, k_max=20, max_iter=300)
+        n_active, n_warm = int(np.sum(np.asarray(y) != 0)), int(np.sum(y0 != 0))
+        assert bool(ok1) == (n_active <= 20), i
+        if n_warm > 20:
+            over += 1
+            x2, _, ok2, it2 = _solve_tiers(fac, f, lo, hi, y0, k_max=40, max_iter=88)
+            assert bool(ok2) and int(it) == int(it2), i
+            np.testing.assert_allclose(np.asarray(x), np.asarray(x2), rtol=0,
+                                       atol=1e-12 * np.abs(np.asarray(x2)).max())
+        else:
+            assert int(it) == int(it1), i
+    assert over == 2
+
+
+def test_second_solve_starts_from_the_first_solves_multipliers():
+    """The first capacity QP from a warm set cut to 15 of its 29 rows: the first solve (capacity
+    20) runs out of room on the way to the 31-row solution; the second starts from its
+    multipliers, so the iterations add up and x is that solve's."""
+    H, A, soft, f, lo, hi, y0 = _qps("capacity")[0]
+    y0 = np.where(np.cumsum(y0 != 0) <= 15, y0, 0.0)
+    fac = prepare_dual(H, A, soft)
+    _, y1, ok1, it1 = _solve_tiers(fac, f, lo, hi, y0, k_max=20, max_iter=48)
+    assert not bool(ok1)
+    x, y, ok, it = _solve_tiers(fac, f, lo, hi, y0, **_LOOP)
+    x2, _, ok2, it2 = _solve_tiers(fac, f, lo, hi, y1, k_max=40, max_iter=88)
+    assert bool(ok) and bool(ok2) and int(it) == int(it1) + int(it2)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(x2), rtol=0,
+                               atol=1e-12 * np.abs(np.asarray(x2)).max())  # two compilations
+    _check_soft_qp(H, A, soft, f, lo, hi, x, y)
+
+
+def test_shifted_warm_set_one_row_off_is_repaired_in_a_few_changes():
+    """Two QPs of the weight sweep's closed loop (R = 2.7e-4, P = 1e-5, batch 3, t = 1 and 5;
+    tests/data, captured from jl.simulate), warm-started as in the loop from the previous
+    step's shifted multipliers. The warm sets (27 and 26 rows) differ from the solutions'
+    (27 and 25) by one or two rows, the hard input row at the end of the active stretch moved
+    the wrong way by the shift, and without it the warm set's multipliers have the wrong
+    sign on many soft rows (|y| up to 2.5e3). The warm phase adds the violated row before
+    it drops any: at most 8 iterations, where dropping first took 35 and 38 (17 rows
+    dropped one by one and added back). Answers checked as in the heavy-soft-row test."""
+    for i, (H, A, soft, f, lo, hi, y0) in enumerate(_qps("shifted")):
+        x, y, ok, it = _solve_tiers(prepare_dual(H, A, soft), f, lo, hi, y0, **_LOOP)
+        assert bool(ok) and int(it) <= 8, (i, int(it))
         _check_soft_qp(H, A, soft, f, lo, hi, x, y)
 
 
@@ -222,8 +265,7 @@ def test_wide_solve_under_vmap_changes_only_the_lanes_that_need_it():
     # one capacity-failure QP among lanes the first solve accepts: those lanes' answers are
     # the single-tier solve's, the failing lane's its solve alone (to the rounding of two
     # compilations)
-    d = np.load(__file__.rsplit("/", 1)[0] + "/data/dual_ch4_capacity_qps.npz")
-    H, A, soft, f, lo, hi, y0 = (d[k][0] for k in ("H", "A", "soft", "f", "lo", "hi", "y0"))
+    H, A, soft, f, lo, hi, y0 = _qps("capacity")[0]
     fac = prepare_dual(H, A, soft)
     rng = np.random.default_rng(0)
     fs = np.stack([f] + [f * (1 + 0.01 * rng.standard_normal(f.shape)) for _ in range(3)])

@@ -16,13 +16,16 @@ so :func:`solve_dual` costs, per right-hand side, two products with H⁻¹-sized
 one with A, and a small elimination on the gathered M_SS (fixed capacity ``k_max``,
 masked). The working set is updated by the primal–dual active-set rule (rows with
 wrong-sign multipliers leave, violated rows enter; Hintermüller, Ito & Kunisch 2002)
-from a warm start (the signs of a previous y), until it repeats. A result is accepted
+from a warm start (the signs of a previous y), until it repeats; a warm set that is not
+dual feasible first takes in up to two violated rows (its wrong signs are most often those
+of a missing row) before wrong-sign rows leave. A result is accepted
 only at the tight KKT test of the polish (relative 1e-12 on the unscaled residuals,
 :func:`jilmpc.qp.kkt.kkt_ok`); otherwise ``ok`` is False (budget, capacity or a
 singular M_SS) and the caller falls back to :func:`jilmpc.qp.solve_prepared`. Soft rows
 let the working set grow past n (only hard rows must be independent); ``k_wide`` solves
-such a right-hand side again at a larger capacity, from the first solve's multipliers,
-only where a lane needs it.
+such a right-hand side again at a larger capacity, from the first solve's multipliers
+(from the warm start itself when it has more than ``k_max`` rows), only where a lane
+needs it.
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ __all__ = ["DualFactors", "prepare_dual", "solve_dual"]
 _TIGHT = 1e-12   # the polish's acceptance test (kkt.polish)
 _SET_TOL = 1e-14  # relative margin below which a row neither enters nor leaves
 _GAMMA_TOL = 1e-12  # a row whose Schur complement is below this (relative) is dependent
+_WARM_ADDS = 2      # most rows a warm set not yet dual feasible takes in before it drops
+_WARM_GAMMA = 1e-6  # ... each well independent of the set (relative Schur complement)
 
 
 class DualFactors(eqx.Module):
@@ -93,8 +98,10 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=H.dtype), lower=True)
     Hinv = Linv.T @ Linv
     B = As @ Linv.T                      # A L⁻ᵀ
-    # B Bᵀ is symmetric to rounding; a symmetrising pass would cost as much as the product
-    # (M is the largest array of a weight sweep's preparation: (N, m, m) per setting)
+    # the Gram form keeps the Schur complements γ of M_SS ≥ 0 to rounding, which the
+    # dependence test reads at 1e-12 (G Aᵀ, cheaper across a weight sweep's settings, does
+    # not). B Bᵀ is symmetric to rounding; a symmetrising pass would cost as much as the
+    # product (M is the largest array of a weight sweep's preparation)
     M = (B @ B.T).at[jnp.arange(m), jnp.arange(m)].add(sg(e))
     G = B @ Linv                         # A H⁻¹
     return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, M=M, e=sg(e), box=box)
@@ -162,7 +169,9 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     on the new set: on the way from the iterate to S's own solution (a pending row p just
     added) it moves to the first multiplier that reaches zero and drops that row; at S's
     solution (a full step) it drops a wrong-sign row (only while the warm set is not dual
-    feasible) or adds the most violated row, or stops (optimal). A row dependent on hard
+    feasible, and after that set has taken in up to two violated rows, each well
+    independent of it while its hard rows leave a direction of x free) or adds the most
+    violated row, or stops (optimal). A row dependent on hard
     rows of S first takes a pure dual step (x fixed) that frees one of them. Each change is
     a rank-one update of (M_SS)⁻¹; the test for the next change runs on the new set's
     solution in the same iteration, so a lane needs one iteration per change.
@@ -176,7 +185,8 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         max_iter: most working-set changes after the warm set is built (static).
         k_wide: a second capacity (static, > k_max) for a right-hand side the first solve
             does not accept: solved again at k_wide from the first solve's multipliers
-            (its working set kept), inside a ``lax.while_loop`` whose predicate is that need,
+            (its working set kept; from y0 when the warm set has more than k_max rows,
+            and then the first solve stops at once), inside a ``lax.while_loop`` whose predicate is that need,
             so that under vmap no lane pays for it unless one needs it. Soft rows are why:
             only hard rows must be independent, so more than n rows can be active.
         wide_iter: the second solve's iteration budget (default 2·k_wide + 8).
@@ -200,29 +210,35 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     f, lo, hi = (lax.stop_gradient(jnp.asarray(a, dt)) for a in (f, lo, hi))
     m = fac.A.shape[0]
     y0 = jnp.zeros((m,), dt) if y0 is None else lax.stop_gradient(jnp.asarray(y0, dt))
-    x, y, ok, it = _solve(fac, f, lo, hi, y0, k_max, max_iter)
     capacity = lambda kk: max(1, min(int(kk), m))   # as _solve clamps it
-    if k_wide is None or capacity(k_wide) <= capacity(k_max):
+    tiers = k_wide is not None and capacity(k_wide) > capacity(k_max)
+    # with a second tier, a warm set larger than k_max goes to it whole, from y0
+    x, y, ok, it, over = _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=tiers)
+    if not tiers:
         return x, y, ok, it
     wide_iter = 2 * int(k_wide) + 8 if wide_iter is None else int(wide_iter)
+    y = jnp.where(over, y0, y)
 
     def wider(carry):
         # the carried y passes a barrier: a body whose inputs are all loop-invariant is
         # hoisted out of the loop by XLA's invariant code motion and runs for every lane
         _, yw, _, itw, _ = carry
-        x2, y2, ok2, it2 = _solve(fac, f, lo, hi, lax.optimization_barrier(yw), k_wide, wide_iter)
+        x2, y2, ok2, it2, _ = _solve(fac, f, lo, hi, lax.optimization_barrier(yw), k_wide,
+                                     wide_iter)
         return x2, y2, ok2, itw + it2, jnp.asarray(False)
 
     x, y, ok, it, _ = lax.while_loop(lambda c: c[4], wider, (x, y, ok, it, ~ok))
     return x, y, ok, it
 
 
-def _solve(fac, f, lo, hi, y0, k_max, max_iter):
+def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     """One solve at capacity k_max (:func:`solve_dual` without the second tier), on the
-    gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares."""
+    gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares.
+    Returns (x, y, ok, iterations, over): over, the warm set has more than k_max rows
+    (with ``skip_over`` such a solve stops at once, not accepted; else the set is cut)."""
     H, Hinv, G, M, e, A = fac.H, fac.Hinv, fac.G, fac.M, fac.e, fac.A
     dt = Hinv.dtype
-    m = A.shape[0]
+    m, n = A.shape
     k = max(1, min(int(k_max), m))
     hard = e == 0
     eq = hard & (lo == hi) & jnp.isfinite(lo)
@@ -239,7 +255,8 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
     v = rows(xu)
     wup = ((y0 > 0) & fin_hi) | eq
     wact = wup | ((y0 < 0) & fin_lo)
-    n_warm = jnp.minimum(jnp.sum(wact, dtype=jnp.int32), k)
+    over = jnp.sum(wact, dtype=jnp.int32) > k
+    n_warm = jnp.where(over & skip_over, 0, jnp.minimum(jnp.sum(wact, dtype=jnp.int32), k))
     pos = jnp.cumsum(wact, dtype=jnp.int32) - 1
     warm = jnp.zeros((k,), jnp.int32).at[jnp.where(wact, pos, k)].set(
         jnp.arange(m, dtype=jnp.int32), mode="drop")
@@ -291,20 +308,15 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         ins = jnp.zeros((m,), bool).at[ri].max(valid)
         viol = jnp.where(ins, 0.0, jnp.maximum(rt - hi, lo - rt))
         q = jnp.argmax(viol).astype(jnp.int32)
-        optimal = ~partial & ~any_wrong & (viol[q] <= tr)
-        return jb, step, partial, any_wrong, jw, q, optimal
+        violated = viol[q] > tr
+        optimal = ~partial & ~any_wrong & ~violated
+        return jb, step, partial, any_wrong, jw, q, optimal, violated
 
     def body(c):
-        Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it = c
-        jb, step, partial, any_wrong, jw, q, _ = dec
+        Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it, wphase = c
+        jb, step, partial, any_wrong, jw, q, _, violated = dec
         valid = rows_k >= 0
         has_p = p >= 0
-        # the one change of this iteration: at the set's solution drop a wrong-sign row or
-        # add q; on the way to it (partial step) drop the blocking row
-        free = ~partial
-        adding = free & ~any_wrong
-        drop_slot = jnp.where(partial, jb, jw)
-        dropping = partial | (free & any_wrong)
         # q's coefficients on the current set: independent (enters), dependent on hard rows
         # of S (a pure dual step first frees one of them), or no free slot
         u, w = _coeffs(M, Ninv, rows_k, q)
@@ -312,6 +324,23 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         gam = mqq - u @ w
         full = jnp.all(valid)
         ok_add = _independent(gam, mqq, full, _GAMMA_TOL)
+        free = ~partial
+        # warm phase (the set not yet dual feasible, at most _WARM_ADDS times): a violated
+        # row enters before any wrong-sign row leaves, as a change of the set (the iterate
+        # jumps to the new set's solution; no pending row). A shifted closed-loop warm set
+        # one row off has wrong-sign multipliers because that row is missing: one add and
+        # one drop instead of dropping most of the set one by one and adding it back. Only
+        # a row well independent of the set, and only while the set's hard rows (q counted)
+        # leave a direction of x free: a set pushed to a vertex by guesses is where
+        # near-dependent rows spoil (M_SS)⁻¹
+        n_hard = jnp.sum(valid & hard[jnp.maximum(rows_k, 0)]) + hard[q]
+        wadd = ((wphase > 0) & free & any_wrong & violated & ~full & (n_hard < n)
+                & (gam > _WARM_GAMMA * jnp.abs(mqq)))
+        # the one change of this iteration: at the set's solution drop a wrong-sign row or
+        # add q; on the way to it (partial step) drop the blocking row
+        adding = free & (~any_wrong | wadd)
+        drop_slot = jnp.where(partial, jb, jw)
+        dropping = partial | (free & any_wrong & ~wadd)
         dependent = adding & ~ok_add & ~full
         # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
         # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
@@ -347,12 +376,15 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
         # a new row keeps its slot's multiplier at 0 until the next step moves it
         new_y = jnp.where(adding, jnp.where(rows_n == q, 0.0, new_y), new_y)
         new_y = jnp.where(dependent, ydep, new_y)
-        new_p = jnp.where(adding, q, jnp.where(has_p & ~partial, -1, p))
+        new_p = jnp.where(adding & ~wadd, q, jnp.where(has_p & ~partial, -1, p))
         # the new set's own solution and the next change
         yt, xt, rt = solve_set(Ninv, rows_n, up)
+        new_y, new_x, new_r = (jnp.where(wadd, a, b) for a, b in ((yt, new_y), (xt, new_x), (rt, new_r)))
         dec = decide(rows_n, up, new_y, new_p, yt, rt)
+        # the warm phase ends at the first dual-feasible set (then Goldfarb–Idnani steps)
+        wphase = jnp.where(dec[3], wphase - wadd, 0)
         return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, yt, xt, rt, dec,
-                bad | (adding & full) | dep_fail, it + 1)
+                bad | (adding & full) | dep_fail, it + 1, wphase)
 
     def cond(c):
         return ~c[10][6] & ~c[11] & (c[12] < max_iter)
@@ -361,11 +393,12 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
     # no lane enters the loop
     y1, x1, r1 = solve_set(N0, rows0, up0)
     p0 = jnp.asarray(-1, jnp.int32)
-    c0 = (N0, rows0, up0, y1, x1, r1, p0, y1, x1, r1, decide(rows0, up0, y1, p0, y1, r1),
-          jnp.asarray(False), jnp.asarray(0, jnp.int32))
-    Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it = lax.while_loop(cond, body, c0)
+    d0 = decide(rows0, up0, y1, p0, y1, r1)
+    c0 = (N0, rows0, up0, y1, x1, r1, p0, y1, x1, r1, d0,
+          over & skip_over, jnp.asarray(0, jnp.int32), jnp.where(d0[3], _WARM_ADDS, 0))
+    Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it, _ = lax.while_loop(cond, body, c0)
     done = dec[6]
-    it = it + 1   # the warm set's solution counts as one iteration
+    it = it + jnp.where(over & skip_over, 0, 1)   # the warm set's solution counts as one
     valid = rows_k >= 0
     # the final set's solution is accepted at the tight KKT test as it is; a lane that fails
     # it gets one step of iterative refinement on the set's KKT system (module docstring of
@@ -398,4 +431,4 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter):
 
     y, ok = accept(x, yc)
     x, _, y, ok, _ = lax.while_loop(lambda c: c[4], refine, (x, yc, y, ok, reached & ~ok))
-    return x, y, ok, it
+    return x, y, ok, it, over
