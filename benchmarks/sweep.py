@@ -325,13 +325,35 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     side = int(round(n_w ** 0.5))
     Rs, Ps = np.logspace(-5, -3, side).tolist(), np.logspace(-5, -3, side).tolist()
     grid = jl.grid({"R": Rs, "P": Ps})
-    fn = lambda k, p: jl.simulate(plant, jl.with_weights(ctrl, R=p["R"], P=p["P"]), K, k).y
-    call = lambda: jl.sweep(fn, jax.random.key(3), n_real, params=grid, progress=False)
+
+    def fn(k, p):
+        out = jl.simulate(plant, jl.with_weights(ctrl, R=p["R"], P=p["P"]), K, k)
+        return out.y, out.iterations
+
+    sweep_of = lambda params: jl.sweep(fn, jax.random.key(3), n_real, params=params, progress=False)
+    call = lambda: sweep_of(grid)
     t0 = time.perf_counter()
-    y = call()
+    y, iters = call()
     first = time.perf_counter() - t0
     warm = _median_time(call, repeats)
     rate = side * side * n_real * K / warm
+    # where the time goes: the settings' design alone (vmapped as jl.sweep runs it), and the
+    # same sweep with every setting at the controller's own weights (each lane its own
+    # factors, the QPs of the shared-H case); under vmap a step costs its slowest lane's
+    # iterations, so their sum over the steps is printed for both
+    def factors(r, p):   # what depends on the weights (the rest is shared by the settings)
+        run = jl.with_weights(ctrl, R=r, P=p).prepare()
+        return run.gains, run.dual.Hinv, run.dual.G, run.dual.M
+
+    design = jax.jit(jax.vmap(factors))
+    rp = (jnp.asarray(grid["R"]), jnp.asarray(grid["P"]))
+    jax.block_until_ready(design(*rp))
+    t_design = _median_time(lambda: design(*rp), repeats)
+    own = {"R": np.full(side * side, float(np.ravel(ctrl.R)[0])),
+           "P": np.full(side * side, float(np.ravel(ctrl.P)[0]))}
+    _, iters_own = sweep_of(own)
+    t_own = _median_time(lambda: sweep_of(own), repeats)
+    slowest = lambda it: int(np.asarray(it).reshape(-1, K, ctrl.N).max(axis=0).sum())
     # the daqp loop over the first settings: design + solver set-up per setting, then the loops.
     # One unmeasured setting (the last) runs first: the design's JAX functions compile once per
     # controller structure, and jl.sweep's rate above excludes its compilation too
@@ -354,6 +376,11 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"settings (design and set-up included, after one warm-up setting): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
+    lines.append(f"where jl.sweep's {warm:.2f} s go: the {side * side} settings' design "
+                 f"(ILMPC.prepare's gains, H⁻¹, G and M, vmapped) {t_design:.2f} s; the same sweep with every setting at "
+                 f"R = {own['R'][0]:g}, P = {own['P'][0]:g} {t_own:.2f} s; the slowest lane's "
+                 f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "
+                 f"grid, {slowest(iters_own):,} at those weights")
     return {"ratio": rate / ref_rate}
 
 

@@ -75,19 +75,20 @@ def test_warm_sets_one_row_off_reach_quadprogs_solution():
     wrong-sign one), hard rows only, for 40 problems: every solve is accepted and equals
     quadprog, and on average it needs under 6 iterations (the warm set's solution counted)."""
     rng = np.random.default_rng(12)
+    solve = jax.jit(solve_dual, static_argnames=("k_max", "max_iter"))
     its = []
     for _ in range(40):
         H, f, A, lo, hi = problem(rng)
         xr = quadprog_ref(H, f, A, lo, hi)
         fac = prepare_dual(H, A)
-        _, y, ok, _ = solve_dual(fac, f, lo, hi, k_max=18, max_iter=60)
+        _, y, ok, _ = solve(fac, f, lo, hi, k_max=18, max_iter=60)
         y = np.asarray(y)
         act, out = np.flatnonzero(y), np.flatnonzero((y == 0) & np.isfinite(hi))
         assert bool(ok) and len(act) >= 2
         y0 = y.copy()
         y0[rng.choice(act)] = 0.0
         y0[rng.choice(out)] = 1.0
-        x, _, ok, it = solve_dual(fac, f, lo, hi, jnp.asarray(y0), k_max=18, max_iter=60)
+        x, _, ok, it = solve(fac, f, lo, hi, jnp.asarray(y0), k_max=18, max_iter=60)
         assert bool(ok)
         np.testing.assert_allclose(np.asarray(x), xr, rtol=0, atol=1e-10 * max(1.0, np.abs(xr).max()))
         its.append(int(it))

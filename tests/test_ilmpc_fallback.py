@@ -72,8 +72,8 @@ def test_capacity_failures_take_the_wide_tier_and_equal_general(monkeypatch):
     calls = []
     one = dual._solve
 
-    def spy(fac, f, lo, hi, y0, k_max, max_iter):
-        out = one(fac, f, lo, hi, y0, k_max, max_iter)
+    def spy(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
+        out = one(fac, f, lo, hi, y0, k_max, max_iter, skip_over)
         jax.debug.callback(lambda ok, k=k_max: calls.append((k, bool(ok))), out[2])
         return out
 
