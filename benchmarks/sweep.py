@@ -377,8 +377,9 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
     lines.append(f"where jl.sweep's {warm:.2f} s go: the {side * side} settings' design "
-                 f"(ILMPC.prepare's gains, H⁻¹, G and M, vmapped) {t_design:.2f} s; the same sweep with every setting at "
-                 f"R = {own['R'][0]:g}, P = {own['P'][0]:g} {t_own:.2f} s; the slowest lane's "
+                 f"(ILMPC.prepare's gains, H⁻¹, G and M, vmapped) {t_design:.2f} s; the same "
+                 f"sweep with every setting at R = {own['R'][0]:g}, P = {own['P'][0]:g} "
+                 f"{t_own:.2f} s; the slowest lane's "
                  f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "
                  f"grid, {slowest(iters_own):,} at those weights")
     return {"ratio": rate / ref_rate}

@@ -30,6 +30,8 @@ needs it.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -44,6 +46,19 @@ _SET_TOL = 1e-14  # relative margin below which a row neither enters nor leaves
 _GAMMA_TOL = 1e-12  # a row whose Schur complement is below this (relative) is dependent
 _WARM_ADDS = 2      # most rows a warm set not yet dual feasible takes in before it drops
 _WARM_GAMMA = 1e-6  # ... each well independent of the set (relative Schur complement)
+
+
+class _Change(NamedTuple):
+    """The next working-set change, decided on a set's own solution (``_solve``'s decide)."""
+
+    jb: jax.Array          # slot of the first blocking multiplier on the way to the solution
+    step: jax.Array        # step length towards the set's solution, in [0, 1]
+    partial: jax.Array     # a pending row and a step < 1 (the blocking row leaves)
+    any_wrong: jax.Array   # a multiplier of the set has the wrong sign
+    jw: jax.Array          # slot of the worst wrong-sign multiplier
+    q: jax.Array           # the most violated row off the set
+    optimal: jax.Array
+    violated: jax.Array    # row q is violated beyond the set margin
 
 
 class DualFactors(eqx.Module):
@@ -186,8 +201,9 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         k_wide: a second capacity (static, > k_max) for a right-hand side the first solve
             does not accept: solved again at k_wide from the first solve's multipliers
             (its working set kept; from y0 when the warm set has more than k_max rows,
-            and then the first solve stops at once), inside a ``lax.while_loop`` whose predicate is that need,
-            so that under vmap no lane pays for it unless one needs it. Soft rows are why:
+            and then the first solve stops at once), inside a ``lax.while_loop`` whose
+            predicate is that need, so that under vmap no lane pays for it unless one needs
+            it. Soft rows are why:
             only hard rows must be independent, so more than n rows can be active.
         wide_iter: the second solve's iteration budget (default 2·k_wide + 8).
 
@@ -255,8 +271,9 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     v = rows(xu)
     wup = ((y0 > 0) & fin_hi) | eq
     wact = wup | ((y0 < 0) & fin_lo)
-    over = jnp.sum(wact, dtype=jnp.int32) > k
-    n_warm = jnp.where(over & skip_over, 0, jnp.minimum(jnp.sum(wact, dtype=jnp.int32), k))
+    n_all = jnp.sum(wact, dtype=jnp.int32)
+    over = n_all > k
+    n_warm = jnp.where(over & skip_over, 0, jnp.minimum(n_all, k))
     pos = jnp.cumsum(wact, dtype=jnp.int32) - 1
     warm = jnp.zeros((k,), jnp.int32).at[jnp.where(wact, pos, k)].set(
         jnp.arange(m, dtype=jnp.int32), mode="drop")
@@ -310,12 +327,13 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         q = jnp.argmax(viol).astype(jnp.int32)
         violated = viol[q] > tr
         optimal = ~partial & ~any_wrong & ~violated
-        return jb, step, partial, any_wrong, jw, q, optimal, violated
+        return _Change(jb, step, partial, any_wrong, jw, q, optimal, violated)
 
     def body(c):
         Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it, wphase = c
         jb, step, partial, any_wrong, jw, q, _, violated = dec
         valid = rows_k >= 0
+        ri = jnp.maximum(rows_k, 0)
         has_p = p >= 0
         # q's coefficients on the current set: independent (enters), dependent on hard rows
         # of S (a pure dual step first frees one of them), or no free slot
@@ -333,7 +351,7 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         # a row well independent of the set, and only while the set's hard rows (q counted)
         # leave a direction of x free: a set pushed to a vertex by guesses is where
         # near-dependent rows spoil (M_SS)⁻¹
-        n_hard = jnp.sum(valid & hard[jnp.maximum(rows_k, 0)]) + hard[q]
+        n_hard = jnp.sum(valid & hard[ri]) + hard[q]
         wadd = ((wphase > 0) & free & any_wrong & violated & ~full & (n_hard < n)
                 & (gam > _WARM_GAMMA * jnp.abs(mqq)))
         # the one change of this iteration: at the set's solution drop a wrong-sign row or
@@ -346,7 +364,7 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
         sig = jnp.where(rt[q] > hi[q], 1.0, -1.0)
         sw = sig * w
-        seq = eq[jnp.maximum(rows_k, 0)]
+        seq = eq[ri]
         tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
         jd = jnp.argmin(tdep)
         tstar = tdep[jd]
@@ -379,15 +397,18 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         new_p = jnp.where(adding & ~wadd, q, jnp.where(has_p & ~partial, -1, p))
         # the new set's own solution and the next change
         yt, xt, rt = solve_set(Ninv, rows_n, up)
-        new_y, new_x, new_r = (jnp.where(wadd, a, b) for a, b in ((yt, new_y), (xt, new_x), (rt, new_r)))
+        # a warm-phase add: the iterate is the new set's solution
+        new_y, new_x, new_r = (jnp.where(wadd, a, b)
+                               for a, b in ((yt, new_y), (xt, new_x), (rt, new_r)))
         dec = decide(rows_n, up, new_y, new_p, yt, rt)
         # the warm phase ends at the first dual-feasible set (then Goldfarb–Idnani steps)
-        wphase = jnp.where(dec[3], wphase - wadd, 0)
+        wphase = jnp.where(dec.any_wrong, wphase - wadd, 0)
         return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, yt, xt, rt, dec,
                 bad | (adding & full) | dep_fail, it + 1, wphase)
 
     def cond(c):
-        return ~c[10][6] & ~c[11] & (c[12] < max_iter)
+        dec, bad, it = c[10:13]
+        return ~dec.optimal & ~bad & (it < max_iter)
 
     # the warm set's own solution: when it is optimal (the common case in a closed loop)
     # no lane enters the loop
@@ -395,9 +416,9 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     p0 = jnp.asarray(-1, jnp.int32)
     d0 = decide(rows0, up0, y1, p0, y1, r1)
     c0 = (N0, rows0, up0, y1, x1, r1, p0, y1, x1, r1, d0,
-          over & skip_over, jnp.asarray(0, jnp.int32), jnp.where(d0[3], _WARM_ADDS, 0))
+          over & skip_over, jnp.asarray(0, jnp.int32), jnp.where(d0.any_wrong, _WARM_ADDS, 0))
     Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it, _ = lax.while_loop(cond, body, c0)
-    done = dec[6]
+    done = dec.optimal
     it = it + jnp.where(over & skip_over, 0, 1)   # the warm set's solution counts as one
     valid = rows_k >= 0
     # the final set's solution is accepted at the tight KKT test as it is; a lane that fails
