@@ -15,14 +15,22 @@ in the loop, at each recorded step:
 * from a cold start (y0 = None), to show what the warm start saves.
 
 It also prints the iteration counts (mean, the slowest lane's, the share of lane-steps
-that end at the warm set) by batch. Usage: ``python benchmarks/profile_dual.py
+that end at the warm set) by batch, and, on the captured lane that takes the most
+iterations (its right-hand side replicated over L lanes, perturbed by 1e-3 relative so
+that each lane takes the same path), what an iteration costs per lane at L = 16 … 1024
+and which fused XLA passes take the time at the loop's lane count (a ``jax.profiler``
+trace; thunk durations per call). Usage: ``python benchmarks/profile_dual.py
 [--lanes 256] [--repeats 5]``; prints only. Times are medians of interleaved repeats.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import gzip
+import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -70,6 +78,56 @@ def groups(data, lanes: int, N: int):
             ii = idx[g * lanes:(g + 1) * lanes]
             out.append((jnp.asarray(t), *(jnp.asarray(data[k][ii]) for k in ("f", "lo", "hi", "y0"))))
     return out
+
+
+def per_lane_iteration(fac, qp, sizes, lane_counts, repeats):
+    """µs per lane and iteration of ``solve_dual`` (one tier) on one QP replicated over L
+    lanes: (full − max_iter=0) / (iterations − 1) / L, medians of interleaved calls.
+    Returns [(L, iterations, µs per lane-iteration, µs per lane at max_iter=0)]."""
+    f, lo, hi, y0 = qp
+    rng = np.random.default_rng(0)
+    rows = []
+    for n in lane_counts:
+        fs = jnp.asarray(np.asarray(f) * (1 + 1e-3 * rng.standard_normal((n, f.shape[0]))))
+        ys = jnp.asarray(np.tile(np.asarray(y0), (n, 1)))
+        fns = {mi: jax.jit(jax.vmap(lambda g, y, mi=mi: solve_dual(
+            fac, g, lo, hi, y, k_max=sizes["k_max"], max_iter=mi))) for mi in (0, sizes["max_iter"])}
+        its = int(np.asarray(fns[sizes["max_iter"]](fs, ys)[3]).max())
+        jax.block_until_ready(fns[0](fs, ys))
+        ts = {mi: [] for mi in fns}
+        for _ in range(repeats):
+            for mi, fn in fns.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(fs, ys))
+                ts[mi].append(time.perf_counter() - t0)
+        t0, tf = (float(np.median(ts[mi])) for mi in fns)
+        rows.append((n, its, (tf - t0) / max(its - 1, 1) / n * 1e6, t0 / n * 1e6))
+    return rows
+
+
+def xla_passes(fn, args, calls: int = 10, top: int = 12):
+    """The fused XLA passes (thunks) that take the most time in ``fn(*args)``: a
+    ``jax.profiler`` trace of ``calls`` calls; [(name, µs per call, runs per call)], or None
+    where the profiler wrote no trace."""
+    jax.block_until_ready(fn(*args))
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp, create_perfetto_trace=True):
+            for _ in range(calls):
+                jax.block_until_ready(fn(*args))
+        files = list(Path(tmp).rglob("*.trace.json.gz"))
+        if not files:
+            return None
+        events = json.load(gzip.open(files[0]))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    dur, runs = collections.Counter(), collections.Counter()
+    for e in events:
+        # the thunks of the compiled program (not the executor's own spans or Python's)
+        name = e.get("name", "")
+        if e.get("ph") == "X" and not name.startswith(("$", "end: ", "ThunkExecutor",
+                                                      "PjitFunction", "CommonPjRt", "Slinky")):
+            dur[name] += e.get("dur", 0)
+            runs[name] += 1
+    return [(k, v / calls, runs[k] / calls) for k, v in dur.most_common(top)]
 
 
 def main(argv=None):
@@ -139,6 +197,41 @@ def main(argv=None):
           + ", ".join(f"{v:.2f}" for v in it.max(axis=0).mean(axis=1))
           + "; share ending at the warm set "
           + ", ".join(f"{v:.0%}" for v in (it <= 1).mean(axis=(0, 2))))
+
+    # the captured lane with the most iterations that one tier accepts, replicated
+    single = make(dict(k_max=k_max, max_iter=budget))
+    best = None
+    for g in gs:
+        _, _, ok, its = single(*g)
+        its = np.where(np.asarray(ok), np.asarray(its), -1)
+        if best is None or its.max() > best[0]:
+            best = (int(its.max()), g, int(its.argmax()))
+    n_it, g, lane = best
+    fac = jax.tree.map(lambda a: a[g[0]], fac_all)
+    qp = tuple(a[lane] for a in g[1:])
+    rows = per_lane_iteration(fac, qp, sizes, sorted({16, 64, L, 4 * L}), 2 * args.repeats + 1)
+    print(f"\nper lane and iteration: the captured lane with the most iterations at one tier "
+          f"(t = {int(g[0])}, {n_it} iterations, warm set of "
+          f"{int(np.sum(np.asarray(qp[3]) != 0))} rows), replicated over L lanes")
+    print("| lanes L | iterations | µs per lane-iteration | µs per lane at max_iter=0 |")
+    print("|---:|---:|---:|---:|")
+    for n, its, per_it, base in rows:
+        print(f"| {n} | {its} | {per_it:.2f} | {base:.2f} |")
+    fs = jnp.asarray(np.asarray(qp[0]) * (1 + 1e-3 * np.random.default_rng(0).standard_normal(
+        (L, qp[0].shape[0]))))
+    ys = jnp.asarray(np.tile(np.asarray(qp[3]), (L, 1)))
+    fn = jax.jit(jax.vmap(lambda f, y: solve_dual(fac, f, qp[1], qp[2], y, k_max=k_max,
+                                                  max_iter=budget)))
+    passes = xla_passes(fn, (fs, ys))
+    if passes is None:
+        print("no profiler trace was written: the XLA pass split is not available here")
+        return
+    print(f"\nXLA passes of that solve at {L} lanes (jax.profiler trace, 10 calls; a while "
+          "loop's row holds its whole body, nested loops and passes have rows of their own)")
+    print("| pass (thunk) | µs per call | runs per call |")
+    print("|---|---:|---:|")
+    for name, us, runs in passes:
+        print(f"| {name} | {us:.1f} | {runs:.1f} |")
 
 
 if __name__ == "__main__":
