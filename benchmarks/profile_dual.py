@@ -80,18 +80,29 @@ def groups(data, lanes: int, N: int):
     return out
 
 
+def _replicated(qp, n, rng):
+    """One QP's (f, y0) over n lanes, f perturbed by 1e-3 relative: (fs (n, n_z), ys (n, m))."""
+    f, _, _, y0 = qp
+    fs = jnp.asarray(np.asarray(f) * (1 + 1e-3 * rng.standard_normal((n, f.shape[0]))))
+    return fs, jnp.asarray(np.tile(np.asarray(y0), (n, 1)))
+
+
+def _one_tier(fac, qp, k_max, max_iter):
+    """The jitted solve of the replicated QP over its lanes, one tier."""
+    _, lo, hi, _ = qp
+    return jax.jit(jax.vmap(lambda g, y: solve_dual(fac, g, lo, hi, y, k_max=k_max,
+                                                    max_iter=max_iter)))
+
+
 def per_lane_iteration(fac, qp, sizes, lane_counts, repeats):
     """µs per lane and iteration of ``solve_dual`` (one tier) on one QP replicated over L
     lanes: (full − max_iter=0) / (iterations − 1) / L, medians of interleaved calls.
     Returns [(L, iterations, µs per lane-iteration, µs per lane at max_iter=0)]."""
-    f, lo, hi, y0 = qp
     rng = np.random.default_rng(0)
     rows = []
     for n in lane_counts:
-        fs = jnp.asarray(np.asarray(f) * (1 + 1e-3 * rng.standard_normal((n, f.shape[0]))))
-        ys = jnp.asarray(np.tile(np.asarray(y0), (n, 1)))
-        fns = {mi: jax.jit(jax.vmap(lambda g, y, mi=mi: solve_dual(
-            fac, g, lo, hi, y, k_max=sizes["k_max"], max_iter=mi))) for mi in (0, sizes["max_iter"])}
+        fs, ys = _replicated(qp, n, rng)
+        fns = {mi: _one_tier(fac, qp, sizes["k_max"], mi) for mi in (0, sizes["max_iter"])}
         its = int(np.asarray(fns[sizes["max_iter"]](fs, ys)[3]).max())
         jax.block_until_ready(fns[0](fs, ys))
         ts = {mi: [] for mi in fns}
@@ -217,12 +228,7 @@ def main(argv=None):
     print("|---:|---:|---:|---:|")
     for n, its, per_it, base in rows:
         print(f"| {n} | {its} | {per_it:.2f} | {base:.2f} |")
-    fs = jnp.asarray(np.asarray(qp[0]) * (1 + 1e-3 * np.random.default_rng(0).standard_normal(
-        (L, qp[0].shape[0]))))
-    ys = jnp.asarray(np.tile(np.asarray(qp[3]), (L, 1)))
-    fn = jax.jit(jax.vmap(lambda f, y: solve_dual(fac, f, qp[1], qp[2], y, k_max=k_max,
-                                                  max_iter=budget)))
-    passes = xla_passes(fn, (fs, ys))
+    passes = xla_passes(_one_tier(fac, qp, k_max, budget), _replicated(qp, L, np.random.default_rng(0)))
     if passes is None:
         print("no profiler trace was written: the XLA pass split is not available here")
         return

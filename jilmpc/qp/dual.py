@@ -226,8 +226,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     f, lo, hi = (lax.stop_gradient(jnp.asarray(a, dt)) for a in (f, lo, hi))
     m = fac.A.shape[0]
     y0 = jnp.zeros((m,), dt) if y0 is None else lax.stop_gradient(jnp.asarray(y0, dt))
-    capacity = lambda kk: max(1, min(int(kk), m))   # as _solve clamps it
-    tiers = k_wide is not None and capacity(k_wide) > capacity(k_max)
+    tiers = k_wide is not None and _capacity(k_wide, m) > _capacity(k_max, m)
     # with a second tier, a warm set larger than k_max goes to it whole, from y0
     x, y, ok, it, over = _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=tiers)
     if not tiers:
@@ -247,6 +246,11 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     return x, y, ok, it
 
 
+def _capacity(k_max, m):
+    """The working set's slots for a capacity request: 1 … m (static)."""
+    return max(1, min(int(k_max), m))
+
+
 def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     """One solve at capacity k_max (:func:`solve_dual` without the second tier), on the
     gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares.
@@ -255,7 +259,7 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     H, Hinv, G, M, e, A = fac.H, fac.Hinv, fac.G, fac.M, fac.e, fac.A
     dt = Hinv.dtype
     m, n = A.shape
-    k = max(1, min(int(k_max), m))
+    k = _capacity(k_max, m)
     hard = e == 0
     eq = hard & (lo == hi) & jnp.isfinite(lo)
     fin_hi, fin_lo = jnp.isfinite(hi), jnp.isfinite(lo)
