@@ -12,6 +12,9 @@ in the loop, at each recorded step:
   the refinement and the KKT test, which is all that a lane whose warm set is optimal runs;
   the rest is the active-set iterations, which under vmap run, at each step, as many
   times as the slowest lane needs;
+* the same from an empty set (y0 = None): what every lane pays whatever its set (x_u, the
+  set's solution and next change, the KKT test), so that the difference is the warm
+  set's build;
 * from a cold start (y0 = None), to show what the warm start saves.
 
 It also prints the iteration counts (mean, the slowest lane's, the share of lane-steps
@@ -157,6 +160,7 @@ def main(argv=None):
     variants = {
         "as in the loop": sizes,
         "warm set only (max_iter=0)": dict(k_max=k_max, max_iter=0),
+        "empty set only (y0 = None, max_iter=0)": dict(k_max=k_max, max_iter=0, cold=True),
         "cold start (y0 = None)": dict(sizes, cold=True),
     }
 
@@ -199,8 +203,11 @@ def main(argv=None):
     for name in steps:
         print(f"| {name} | {med[name]:.2f} | {stats[name][0]:.4f} | {stats[name][1]:.2f} |")
     loop, warm = med["as in the loop"], med["warm set only (max_iter=0)"]
-    print(f"→ the iterations take {loop - warm:.2f} µs of {loop:.2f} ({(loop - warm) / loop:.0%}); "
-          "a lane at its warm set pays the rest")
+    empty = med["empty set only (y0 = None, max_iter=0)"]
+    print(f"→ of {loop:.2f} µs: the iterations {loop - warm:.2f} ({(loop - warm) / loop:.0%}), "
+          f"building the warm set's (M_SS)⁻¹ {warm - empty:.2f} ({(warm - empty) / loop:.0%}), "
+          f"and {empty:.2f} ({empty / loop:.0%}) that every lane pays with an empty set "
+          "(x_u, the set's solution and next change, the KKT test)")
     it = iters.astype(float)                       # (lanes, K, N), as the sweep recorded them
     print("iterations per lane-step by batch (1 = the warm set was optimal): mean "
           + ", ".join(f"{v:.2f}" for v in it.mean(axis=(0, 2)))
