@@ -80,6 +80,11 @@ _MAX_AUTO_CHUNK = 4096
 # is fastest at 64-256 lanes and slower beyond, where the lanes' working set leaves the
 # cache (benchmarks/results_sweep.txt).
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
+# Largest compiled chunk in an automatic chunk (bytes, XLA's memory analysis), by platform: on
+# CPU a chunk whose lanes carry large data of their own runs faster in fewer lanes (a weight
+# grid of ch4-example1, each lane its own factors: 1.15 GiB at 256 lanes, 1.5x faster in chunks
+# of 64-128; benchmarks/results_sweep.txt), while sweeps that share their factors stay below it
+_MAX_AUTO_BYTES = {"cpu": 512 * 2**20}
 # fn -> {(key impl, has params, devices): {(chunk items, params structure, shapes): bytes}}:
 # the compiled chunk's memory (arguments + outputs + temporaries) per chunk size
 _CHUNK_MEMORY: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -187,14 +192,16 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     compiled chunk function itself.
 
     First the largest chunk wanted (all items, capped per device on CPU) is compiled; if it
-    fits ``budget`` it is used, and its executable is the one the sweep then runs (no extra
-    compile). Otherwise a second compile on one unit (block × devices) of items gives a
+    fits ``budget`` (on CPU at most ``_MAX_AUTO_BYTES``) it is used, and its executable is the
+    one the sweep then runs (no extra compile). Otherwise a second compile on one unit (block × devices) of items gives a
     linear model (fixed + per-item bytes) and the model's chunk is shrunk until its compiled
-    program fits.
+    program fits; a shrunk chunk is evened out over the chunks it makes (the last chunk is
+    padded to the chunk size, so 256 items in chunks of at most 112 run as 3 × 88, not 3 × 112).
     Memory per chunk size is cached per function. Chunks are multiples of ``block`` × the
     device count.
     """
     unit = len(devices) * block
+    budget = min(budget, _MAX_AUTO_BYTES.get(devices[0].platform, budget))
 
     def used(size):
         probe = np.arange(size) % idx_n
@@ -218,11 +225,15 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     big = used(target)
     if big <= budget or target == unit:
         return target
+
+    def even(c):   # the same number of chunks, as equal as units allow (less padding)
+        return round_unit(-(-total // -(-total // c)))
+
     small = used(unit)
     slope = max((big - small) / (target - unit), 1.0)
-    chunk = round_unit(min(target - unit, unit + (budget - small) // slope))
+    chunk = even(round_unit(min(target - unit, unit + (budget - small) // slope)))
     while chunk > unit and used(chunk) > budget:
-        chunk = round_unit(chunk * 3 // 4 // unit * unit)
+        chunk = even(round_unit(chunk * 3 // 4 // unit * unit))
     return chunk
 
 
@@ -516,7 +527,9 @@ def sweep(
             ``None``: sized so a chunk fits ``memory_budget`` bytes
             by XLA's memory analysis of the chunk function compiled for one item
             per device (arguments, outputs and temporaries, all counted per item),
-            at most 256 items per device on CPU (larger vmaps run slower there).
+            at most 256 items per device and 512 MiB on CPU (larger vmaps run slower
+            there; the byte cap shrinks chunks whose items carry large data of their own,
+            such as a weight grid's per-setting factors).
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all processes' devices after ``jax.distributed.initialize``).
         checkpoint_dir: if given, finished chunks are saved there and a re-run

@@ -5,6 +5,7 @@ References are independent: an explicit Python loop over ``fn(key_i, p)``
 """
 
 import hashlib
+import importlib
 import json
 import os
 import signal
@@ -23,6 +24,8 @@ import jilmpc as jl
 from jilmpc import plotting
 from jilmpc.plotting import plot_sweep
 from jilmpc.sweep import grid, sweep, sweep_stats
+
+sweep_module = importlib.import_module("jilmpc.sweep")  # jl.sweep is the function
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -194,9 +197,10 @@ def test_grid_work_on_params_alone_runs_once_per_block_and_matches_a_loop(tmp_pa
     np.testing.assert_allclose(resumed["norm"], ref["norm"], rtol=0, atol=1e-12)
 
 
-def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
+def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path, monkeypatch):
     """chunk_size=None: the chunk XLA compiles fits memory_budget (its own memory analysis of
-    a vmap of that many items, measured here), and on CPU a chunk has at most 256 items."""
+    a vmap of that many items, measured here), on CPU a chunk has at most 256 items, and it
+    fits the CPU byte cap under the default budget."""
     key = jax.random.key(4)
 
     def compiled_bytes(b):
@@ -214,6 +218,12 @@ def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path):
     np.testing.assert_allclose(out["norm"], whole["norm"], rtol=0, atol=1e-12)
     sweep(toy, key, 600, checkpoint_dir=tmp_path / "b", progress=False)  # default 2 GiB budget
     assert json.loads((tmp_path / "b" / "manifest.json").read_text())["chunk_size"] == 256
+    # the CPU byte cap applies under the default budget (here set to what 40 items need)
+    monkeypatch.setitem(sweep_module._MAX_AUTO_BYTES, "cpu", budget)
+    capped = sweep(toy, key, 300, checkpoint_dir=tmp_path / "c", progress=False)
+    chunk = json.loads((tmp_path / "c" / "manifest.json").read_text())["chunk_size"]
+    assert 1 < chunk < 256 and compiled_bytes(chunk) <= budget
+    np.testing.assert_allclose(capped["norm"], whole["norm"], rtol=0, atol=1e-12)
 
 
 def test_stats_and_plot(tmp_path):
