@@ -82,8 +82,9 @@ _MAX_AUTO_CHUNK = 4096
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
 # Largest compiled chunk in an automatic chunk (bytes, XLA's memory analysis), by platform: on
 # CPU a chunk whose lanes carry large data of their own runs faster in fewer lanes (a weight
-# grid of ch4-example1, each lane its own factors: 1.15 GiB at 256 lanes, 1.5x faster in chunks
-# of 64-128; benchmarks/results_sweep.txt), while sweeps that share their factors stay below it
+# grid of ch4-example1, each lane its own factors: 1.15 GiB at 256 lanes, 1.3-1.6x faster in
+# chunks of 64-128; benchmarks/results_sweep.txt), while sweeps that share their factors
+# stay below it
 _MAX_AUTO_BYTES = {"cpu": 512 * 2**20}
 # fn -> {(key impl, has params, devices): {(chunk items, params structure, shapes): bytes}}:
 # the compiled chunk's memory (arguments + outputs + temporaries) per chunk size
@@ -193,10 +194,11 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
 
     First the largest chunk wanted (all items, capped per device on CPU) is compiled; if it
     fits ``budget`` (on CPU at most ``_MAX_AUTO_BYTES``) it is used, and its executable is the
-    one the sweep then runs (no extra compile). Otherwise a second compile on one unit (block × devices) of items gives a
-    linear model (fixed + per-item bytes) and the model's chunk is shrunk until its compiled
-    program fits; a shrunk chunk is evened out over the chunks it makes (the last chunk is
-    padded to the chunk size, so 256 items in chunks of at most 112 run as 3 × 88, not 3 × 112).
+    one the sweep then runs (no extra compile). Otherwise a second compile on one unit
+    (block × devices) of items gives a linear model (fixed + per-item bytes) and the model's
+    chunk is shrunk until its compiled program fits; a shrunk chunk is evened out over the
+    chunks it makes (the last chunk is padded to the chunk size, so 256 items in chunks of at
+    most 112 run as 3 × 88, not 3 × 112).
     Memory per chunk size is cached per function. Chunks are multiples of ``block`` × the
     device count.
     """
