@@ -200,7 +200,7 @@ def test_grid_work_on_params_alone_runs_once_per_block_and_matches_a_loop(tmp_pa
 def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path, monkeypatch):
     """chunk_size=None: the chunk XLA compiles fits memory_budget (its own memory analysis of
     a vmap of that many items, measured here), on CPU a chunk has at most 256 items, and it
-    fits the CPU byte cap under the default budget."""
+    fits the CPU byte cap under the default budget, spread evenly over the chunks it makes."""
     key = jax.random.key(4)
 
     def compiled_bytes(b):
@@ -223,6 +223,10 @@ def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path, monkeypatch):
     capped = sweep(toy, key, 300, checkpoint_dir=tmp_path / "c", progress=False)
     chunk = json.loads((tmp_path / "c" / "manifest.json").read_text())["chunk_size"]
     assert 1 < chunk < 256 and compiled_bytes(chunk) <= budget
+    # a shrunk chunk is spread evenly: the padded last chunk wastes less than one item per
+    # chunk (the memory model alone gave 134 on the development VM: 3 x 134 for 300 items)
+    n_chunks = -(-300 // chunk)
+    assert n_chunks * chunk - 300 < n_chunks, (chunk, n_chunks)
     np.testing.assert_allclose(capped["norm"], whole["norm"], rtol=0, atol=1e-12)
 
 
