@@ -218,7 +218,7 @@ def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path, monkeypatch):
     np.testing.assert_allclose(out["norm"], whole["norm"], rtol=0, atol=1e-12)
     sweep(toy, key, 600, checkpoint_dir=tmp_path / "b", progress=False)  # default 2 GiB budget
     assert json.loads((tmp_path / "b" / "manifest.json").read_text())["chunk_size"] == 256
-    # the CPU byte cap applies under the default budget (here set to what 40 items need)
+    # the CPU byte cap applies under the default budget (here set to 40 x one item's bytes)
     monkeypatch.setitem(sweep_module._MAX_AUTO_BYTES, "cpu", budget)
     capped = sweep(toy, key, 300, checkpoint_dir=tmp_path / "c", progress=False)
     chunk = json.loads((tmp_path / "c" / "manifest.json").read_text())["chunk_size"]
