@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 
 import jilmpc as jl
+from jilmpc.tune import mean_over_realisations
 
 from . import _figures
 from .registry import ThesisValue, at_most, nonneg, nonneg_int, positive, positive_int, register
@@ -70,16 +70,14 @@ def realisation(plant, ctrl, weights, key, n_batches: int, spread: float, roughn
 
 
 def make_loss(plant, ctrl, n_batches: int, n_real: int, spread: float, roughness: float):
-    """loss(weights, key): mean over ``n_real`` realisations (keys split from ``key``);
-    checkpointed per batch so the gradient's memory does not grow with K's intermediates."""
+    """loss(weights, key): mean over ``n_real`` realisations (keys split from ``key``,
+    :func:`jilmpc.tune.mean_over_realisations`); checkpointed per batch so the gradient's
+    memory does not grow with K's intermediates."""
 
-    def loss(weights, key):
-        keys = jax.random.split(key, n_real)
-        one = lambda k: realisation(plant, ctrl, weights, k, n_batches, spread, roughness,
-                                    remat=True)[0]
-        return jnp.mean(jax.vmap(one)(keys))
+    def one(weights, k):
+        return realisation(plant, ctrl, weights, k, n_batches, spread, roughness, remat=True)[0]
 
-    return loss
+    return lambda weights, key: mean_over_realisations(one, weights, key, n_real)
 
 
 def run(*, N, p, m, n_batches, n_train, n_test, steps, lr, dist_spread, roughness, seed, W0, E):

@@ -45,7 +45,7 @@ from .simulate import simulate as jl_simulate  # closed_loop_loss has a simulate
 __all__ = [
     "Transform", "LOG", "SOFTPLUS", "CHOLESKY", "IDENTITY", "TuneResult", "tune",
     "to_unconstrained", "from_unconstrained", "tracking_loss", "closed_loop_loss",
-    "cholesky_to_theta", "theta_to_spd", "with_weights",
+    "mean_over_realisations", "cholesky_to_theta", "theta_to_spd", "with_weights",
 ]
 
 
@@ -336,6 +336,7 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
     simulation, bounds memory) or ``"realisation"`` (module docstring). A custom
     ``simulate`` must accept ``remat=`` for ``"batch"``.
     """
+    n_realisations = as_positive_int(n_realisations, "n_realisations")
     if remat is True:
         remat = "batch"
     if remat not in (False, "batch", "realisation"):
@@ -351,7 +352,28 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
         one = jax.checkpoint(one, policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME))
 
     def loss(weights, key):
-        keys = jax.random.split(key, n_realisations)
-        return jnp.mean(jax.vmap(one, in_axes=(None, 0))(weights, keys))
+        return mean_over_realisations(one, weights, key, n_realisations)
 
     return loss
+
+
+def mean_over_realisations(one: Callable, weights, key, n: int):
+    """Mean of ``one(weights, k)`` (a scalar) over the keys ``jax.random.split(key, n)``.
+
+    The realisations run as one ``vmap``; a single one (n = 1, with the same key
+    ``split(key, 1)[0]``) is called directly: a size-1 vmap of a closed loop adds tracing
+    (batching rules) and compiling (batched loop predicates) and changes nothing else.
+
+    Example:
+        >>> from jilmpc.tune import mean_over_realisations
+        >>> one = lambda w, k: w * jax.random.uniform(k)
+        >>> key = jax.random.key(0)
+        >>> u = jax.random.uniform(jax.random.split(key, 1)[0])
+        >>> bool(mean_over_realisations(one, 2.0, key, 1) == 2.0 * u)
+        True
+    """
+    n = as_positive_int(n, "n")
+    keys = jax.random.split(key, n)
+    if n == 1:
+        return jnp.mean(one(weights, keys[0]))
+    return jnp.mean(jax.vmap(one, in_axes=(None, 0))(weights, keys))

@@ -121,6 +121,27 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
         np.testing.assert_allclose(float(res.grads[name][0]), float(fd), rtol=1e-4)
 
 
+def test_one_realisation_equals_the_vmapped_loss():
+    # n_realisations = 1 calls the closed loop directly on split(key, 1)[0]; the same mean
+    # written as a size-1 vmap (the form n > 1 takes) gives the same value and gradient
+    plant, ctrl = _case()
+    design = lambda w: with_weights(ctrl, W=w["W"], S=w["S"])
+    loss = closed_loop_loss(design, plant, 2, roughness=0.1)
+    key, w0 = jax.random.key(3), {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
+
+    def vmapped(w, k):
+        one = lambda kk: jl.tracking_loss(simulate(plant, design(w), 2, kk), 0.1)
+        return jnp.mean(jax.vmap(one)(jax.random.split(k, 1)))
+
+    (v1, g1), (v2, g2) = (jax.jit(jax.value_and_grad(fn))(w0, key) for fn in (loss, vmapped))
+    np.testing.assert_allclose(float(v1), float(v2), rtol=1e-12)
+    for name in w0:
+        np.testing.assert_allclose(float(g1[name]), float(g2[name]), rtol=1e-10)
+    for bad, err in ((0, ValueError), (2.0, TypeError)):
+        with pytest.raises(err, match="n_realisations"):
+            closed_loop_loss(design, plant, 2, n_realisations=bad)
+
+
 def test_per_batch_remat_same_gradient_less_memory():
     """simulate(remat=True) / closed_loop_loss(remat="batch"): jax.checkpoint over batches
     gives the gradient of the plain loss (to 1e-12) with a smaller compiled temporary
