@@ -18,6 +18,7 @@ from jilmpc.tune import (
     SOFTPLUS,
     closed_loop_loss,
     from_unconstrained,
+    mean_over_realisations,
     to_unconstrained,
     tune,
     with_weights,
@@ -121,25 +122,25 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
         np.testing.assert_allclose(float(res.grads[name][0]), float(fd), rtol=1e-4)
 
 
-def test_one_realisation_equals_the_vmapped_loss():
-    # n_realisations = 1 calls the closed loop directly on split(key, 1)[0]; the same mean
-    # written as a size-1 vmap (the form n > 1 takes) gives the same value and gradient
+def test_mean_over_realisations_one_key_and_many():
+    # n = 1 calls the function directly on split(key, 1)[0]: the same value and gradient as
+    # the size-1 vmap that n > 1 takes; n = 3 is the mean of an explicit loop over the keys
+    one = lambda w, k: jnp.sin(w["a"] * jax.random.normal(k, (3,))).sum() * w["b"] ** 2
+    w0, key = {"a": jnp.asarray(0.7), "b": jnp.asarray(1.3)}, jax.random.key(5)
+    vmapped = lambda w, n: jnp.mean(jax.vmap(one, in_axes=(None, 0))(w, jax.random.split(key, n)))
+    for n in (1, 3):
+        v, g = jax.value_and_grad(lambda w, n=n: mean_over_realisations(one, w, key, n))(w0)
+        vr, gr = jax.value_and_grad(vmapped)(w0, n)
+        loop = np.mean([float(one(w0, k)) for k in jax.random.split(key, n)])
+        np.testing.assert_allclose([float(v), float(vr)], loop, rtol=1e-14)
+        for name in w0:
+            np.testing.assert_allclose(float(g[name]), float(gr[name]), rtol=1e-14)
+    # closed_loop_loss (which takes its mean over realisations from this function) checks
+    # the count when the loss is built
     plant, ctrl = _case()
-    design = lambda w: with_weights(ctrl, W=w["W"], S=w["S"])
-    loss = closed_loop_loss(design, plant, 2, roughness=0.1)
-    key, w0 = jax.random.key(3), {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)}
-
-    def vmapped(w, k):
-        one = lambda kk: jl.tracking_loss(simulate(plant, design(w), 2, kk), 0.1)
-        return jnp.mean(jax.vmap(one)(jax.random.split(k, 1)))
-
-    (v1, g1), (v2, g2) = (jax.jit(jax.value_and_grad(fn))(w0, key) for fn in (loss, vmapped))
-    np.testing.assert_allclose(float(v1), float(v2), rtol=1e-12)
-    for name in w0:
-        np.testing.assert_allclose(float(g1[name]), float(g2[name]), rtol=1e-10)
     for bad, err in ((0, ValueError), (2.0, TypeError)):
         with pytest.raises(err, match="n_realisations"):
-            closed_loop_loss(design, plant, 2, n_realisations=bad)
+            closed_loop_loss(lambda w: with_weights(ctrl, W=w), plant, 2, n_realisations=bad)
 
 
 def test_per_batch_remat_same_gradient_less_memory():
