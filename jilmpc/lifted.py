@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -147,6 +148,13 @@ def horizon_matrices(sys: StateSpace, p: int, m: int):
     m = as_positive_int(m, "m")
     if m > p:
         raise ValueError(f"m (control horizon, {m}) must be ≤ p (prediction horizon, {p})")
+    return _horizon(sys, p, m)
+
+
+@eqx.filter_jit
+def _horizon(sys, p, m):
+    """(G, F) of :func:`horizon_matrices` as one compiled program per (structure, p, m):
+    a constructor called eagerly dispatches it once, not its dozens of operations."""
     M = markov_parameters(sys, p)
     return block_toeplitz(M, p, m), _observability_stack(sys, p)
 
@@ -177,6 +185,12 @@ def disturbance_matrix(sys: StateSpace, p: int, p_d: int, *, hold: bool = False)
         raise ValueError(f"p_d (disturbance horizon, {p_d}) must be ≤ p (prediction horizon, {p})")
     if sys.n_d == 0:
         return jnp.zeros((p * sys.n_y, 0))
+    return _disturbance(sys, p, p_d, hold)
+
+
+@eqx.filter_jit
+def _disturbance(sys, p, p_d, hold):
+    """G_d of :func:`disturbance_matrix`, one compiled program (see :func:`_horizon`)."""
     M = markov_parameters(sys, p, disturbance=True)
     Gd = block_toeplitz(M, p, p_d)
     if hold:
