@@ -123,18 +123,21 @@ def test_closed_loop_gradient_matches_finite_differences_and_tuning_lowers_loss(
 
 
 def test_mean_over_realisations_one_key_and_many():
-    # n = 1 calls the function directly on split(key, 1)[0]: the same value and gradient as
-    # the size-1 vmap that n > 1 takes; n = 3 is the mean of an explicit loop over the keys
+    # n = 1 calls the function directly on split(key, 1)[0], n = 3 vmaps it: both are the
+    # mean of an explicit loop over the keys, in value and gradient, and n = 1 equals the
+    # size-1 vmap that n > 1 would take
     one = lambda w, k: jnp.sin(w["a"] * jax.random.normal(k, (3,))).sum() * w["b"] ** 2
     w0, key = {"a": jnp.asarray(0.7), "b": jnp.asarray(1.3)}, jax.random.key(5)
     vmapped = lambda w, n: jnp.mean(jax.vmap(one, in_axes=(None, 0))(w, jax.random.split(key, n)))
     for n in (1, 3):
         v, g = jax.value_and_grad(lambda w, n=n: mean_over_realisations(one, w, key, n))(w0)
-        vr, gr = jax.value_and_grad(vmapped)(w0, n)
-        loop = np.mean([float(one(w0, k)) for k in jax.random.split(key, n)])
-        np.testing.assert_allclose([float(v), float(vr)], loop, rtol=1e-14)
+        keys = jax.random.split(key, n)
+        loop = np.mean([float(one(w0, k)) for k in keys])
+        np.testing.assert_allclose([float(v), float(vmapped(w0, n))], loop, rtol=1e-14)
+        grads = [jax.grad(one)(w0, k) for k in keys]
         for name in w0:
-            np.testing.assert_allclose(float(g[name]), float(gr[name]), rtol=1e-14)
+            np.testing.assert_allclose(float(g[name]), np.mean([float(d[name]) for d in grads]),
+                                       rtol=1e-14)
     # closed_loop_loss (which takes its mean over realisations from this function) checks
     # the count when the loss is built
     plant, ctrl = _case()
