@@ -4,9 +4,12 @@ minimise ½xᵀHx + fᵀx  s.t.  lo ≤ A x ≤ hi  (soft rows: ½·w·dist(a_i�
 for many (f, lo, hi) with the same H ≻ 0, A and soft weights, as in a closed loop where
 every realisation solves the same step's QP. :func:`prepare_dual` factorises once:
 
-    H⁻¹ (from the Cholesky factor L, H = L Lᵀ),   G = A H⁻¹,   M = A H⁻¹ Aᵀ + E,
+    H⁻¹ (from the Cholesky factor L, H = L Lᵀ),   G = A H⁻¹,   B = A L⁻ᵀ,
 
-E = diag(1/w) on soft rows (0 on hard rows: the soft penalty regularises the dual by 1/w).
+and the dual matrix M = A H⁻¹ Aᵀ + E = B Bᵀ + E, E = diag(1/w) on soft rows (0 on hard
+rows: the soft penalty regularises the dual by 1/w), is never formed: the solve reads only
+the entries M_Sp = B_S B_pᵀ of the rows it adds and the diagonal d = diag(M). (M is m × m
+per step; across a weight sweep's settings it would be the largest array by far.)
 On a working set S (row i at bound b_i, the upper one when y_i > 0) the KKT system of
 :mod:`jilmpc.qp.kkt` reduces to the dual system
 
@@ -66,8 +69,8 @@ class DualFactors(eqx.Module):
 
     Attributes:
         H, A, soft: (n, n), (m, n), (m,) the problem data (soft: inf on hard rows).
-        Hinv: (n, n) H⁻¹. G: (m, n) A H⁻¹. M: (m, m) A H⁻¹ Aᵀ + diag(e). e: (m,) 1/w
-            on soft rows, 0 on hard rows.
+        Hinv: (n, n) H⁻¹. G: (m, n) A H⁻¹. B: (m, n) A L⁻ᵀ (M = B Bᵀ + diag(e)).
+            d: (m,) diag(M). e: (m,) 1/w on soft rows, 0 on hard rows.
         box: A = I (row values are x itself; no product with A).
     """
 
@@ -76,7 +79,8 @@ class DualFactors(eqx.Module):
     soft: jax.Array
     Hinv: jax.Array
     G: jax.Array
-    M: jax.Array
+    B: jax.Array
+    d: jax.Array
     e: jax.Array
     box: bool = eqx.field(static=True)
 
@@ -96,7 +100,7 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     Example:
         >>> from jilmpc.qp.dual import prepare_dual
         >>> fac = prepare_dual(jnp.eye(2), jnp.ones((1, 2)))
-        >>> print(np.round(np.asarray(fac.M), 6))
+        >>> print(np.round(np.asarray(fac.B @ fac.B.T + jnp.diag(fac.e)), 6))   # M
         [[2.]]
     """
     H = jnp.asarray(H, dtype=jnp.result_type(float))
@@ -113,20 +117,19 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=H.dtype), lower=True)
     Hinv = Linv.T @ Linv
     B = As @ Linv.T                      # A L⁻ᵀ
-    # the Gram form keeps the Schur complements γ of M_SS ≥ 0 to rounding, which the
-    # dependence test reads at 1e-12 (G Aᵀ, cheaper across a weight sweep's settings, does
-    # not). B Bᵀ is symmetric to rounding; a symmetrising pass would cost as much as the
-    # product (M is the largest array of a weight sweep's preparation)
-    M = (B @ B.T).at[jnp.arange(m), jnp.arange(m)].add(sg(e))
     G = B @ Linv                         # A H⁻¹
-    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, M=M, e=sg(e), box=box)
+    # the Gram form (M_Sp = B_S B_pᵀ, diag B_i B_iᵀ + e_i) keeps the Schur complements γ of
+    # M_SS ≥ 0 to rounding, which the dependence test reads at 1e-12 (G Aᵀ does not)
+    d = jnp.sum(B * B, axis=1) + sg(e)
+    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, B=B, d=d, e=sg(e), box=box)
 
 
-def _coeffs(M, Ninv, rows_k, p):
-    """Row p's column on the set, u = M_Sp (zero on empty slots), and its coefficients
-    w = Ninv u. Ninv = (M_SS)⁻¹ in slot coordinates, zero on empty slots' rows and columns."""
+def _coeffs(B, Ninv, rows_k, p):
+    """Row p's column on the set, u = M_Sp = B_S B_pᵀ (zero on empty slots; p is not in
+    the set, so E adds nothing), and its coefficients w = Ninv u. Ninv = (M_SS)⁻¹ in slot
+    coordinates, zero on empty slots' rows and columns."""
     valid = rows_k >= 0
-    u = jnp.where(valid, M[jnp.maximum(rows_k, 0), p], 0.0)
+    u = jnp.where(valid, B[jnp.maximum(rows_k, 0)] @ B[p], 0.0)
     return u, Ninv @ u
 
 
@@ -150,14 +153,6 @@ def _border(Ninv, rows_k, p, u, w, mpp, tol):
     wq = jnp.where(es, -1.0, w)
     gi = jnp.where(ok, 1.0 / jnp.where(ok, gam, 1.0), 0.0)
     return Ninv + jnp.outer(wq, wq) * gi, jnp.where(ok & es, p, rows_k), ok, jnp.all(valid)
-
-
-def _add(M, Ninv, rows_k, p, tol):
-    """:func:`_border` for row p (its column and coefficients gathered here). Returns
-    (Ninv, rows_k, ok, full, w)."""
-    u, w = _coeffs(M, Ninv, rows_k, p)
-    Nn, rn, ok, full = _border(Ninv, rows_k, p, u, w, M[p, p], tol)
-    return Nn, rn, ok, full, w
 
 
 def _drop(Ninv, rows_k, slot, w=None):
@@ -256,7 +251,7 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares.
     Returns (x, y, ok, iterations, over): over, the warm set has more than k_max rows
     (with ``skip_over`` such a solve stops at once, not accepted; else the set is cut)."""
-    H, Hinv, G, M, e, A = fac.H, fac.Hinv, fac.G, fac.M, fac.e, fac.A
+    H, Hinv, G, B, dM, e, A = fac.H, fac.Hinv, fac.G, fac.B, fac.d, fac.e, fac.A
     dt = Hinv.dtype
     m, n = A.shape
     k = _capacity(k_max, m)
@@ -284,13 +279,20 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     rows0 = jnp.full((k,), -1, jnp.int32)
     N0 = jnp.zeros((k, k), dt)
 
-    def build(c):
-        i, Ninv, rows_k = c
-        Nn, rn, _, _, _ = _add(M, Ninv, rows_k, warm[i], _GAMMA_TOL)   # a dependent row is skipped
-        return i + 1, Nn, rn
+    # the warm set's rows of B in warm order, gathered once (src: the warm index each slot
+    # holds)
+    Bw = B[warm]
 
-    _, N0, rows0 = lax.while_loop(lambda c: c[0] < n_warm, build,
-                                  (jnp.asarray(0, jnp.int32), N0, rows0))
+    def build(c):
+        i, Ninv, rows_k, src = c
+        p = warm[i]
+        u = jnp.where(rows_k >= 0, (Bw @ Bw[i])[jnp.maximum(src, 0)], 0.0)
+        Nn, rn, _, _ = _border(Ninv, rows_k, p, u, Ninv @ u, dM[p], _GAMMA_TOL)
+        # a dependent row is skipped (its slot stays empty)
+        return i + 1, Nn, rn, jnp.where(rn != rows_k, i, src)
+
+    _, N0, rows0, _ = lax.while_loop(lambda c: c[0] < n_warm, build,
+                                     (jnp.asarray(0, jnp.int32), N0, rows0, rows0))
     up0 = wup   # side of each row while in the set
 
     def scatter(rows_k, yk):
@@ -341,8 +343,8 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         has_p = p >= 0
         # q's coefficients on the current set: independent (enters), dependent on hard rows
         # of S (a pure dual step first frees one of them), or no free slot
-        u, w = _coeffs(M, Ninv, rows_k, q)
-        mqq = M[q, q]
+        u, w = _coeffs(B, Ninv, rows_k, q)
+        mqq = dM[q]
         gam = mqq - u @ w
         full = jnp.all(valid)
         ok_add = _independent(gam, mqq, full, _GAMMA_TOL)
