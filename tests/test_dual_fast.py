@@ -147,3 +147,44 @@ def test_vmapped_gradient_through_the_implicit_vjp_matches_central_differences()
     fd = np.stack([(np.asarray(plus(fs + h * eye[j][None, :])) - np.asarray(plus(fs - h * eye[j][None, :]))) / (2 * h)
                    for j in range(H.shape[0])], axis=1)
     np.testing.assert_allclose(np.asarray(grads), fd, rtol=1e-7, atol=1e-7 * np.abs(fd).max())
+
+
+def test_unconstrained_lanes_take_x_u_and_the_rest_are_solved_beside_them():
+    """Lanes whose warm start is empty and whose unconstrained minimiser x_u = −H⁻¹f meets
+    every bound are answered by x_u, y = 0 and one iteration; beside them under vmap a lane
+    that violates a row, one with a warm set and one with a soft row outside its bounds are
+    solved as alone. Against the closed form (np.linalg.solve) and quadprog. (Before the
+    working set is touched the answer is exact to the rounding of H⁻¹f: 1e-12.)"""
+    rng = np.random.default_rng(5)
+    n, m = 6, 14
+    for _ in range(5):
+        Bm = rng.standard_normal((n, n))
+        H = Bm @ Bm.T + 0.5 * np.eye(n)
+        A = rng.standard_normal((m, n))
+        f = rng.standard_normal((5, n))
+        xu = -np.linalg.solve(H, f.T).T
+        r = xu @ A.T
+        lo, hi = np.tile(r.min(0) - 0.5, (5, 1)), np.tile(r.max(0) + 0.5, (5, 1))
+        hi[1, 3] = r[1, 3] - 0.3             # lane 1: x_u violates row 3
+        y0 = np.zeros((5, m))
+        y0[2, 5] = 1.0                       # lane 2: a warm set (row 5 not active)
+        soft = np.full(m, np.inf)
+        soft[7] = 50.0
+        lo[3, 7] = r[3, 7] + 0.2             # lane 3: a soft row below its bound
+        fac = prepare_dual(H, A, soft)
+        x, y, ok, it = jax.jit(jax.vmap(lambda fac, f, lo, hi, y0: solve_dual(
+            fac, f, lo, hi, y0, k_max=m, max_iter=40), in_axes=(None, 0, 0, 0, 0)))(
+                fac, f, lo, hi, y0)
+        x, y, it = np.asarray(x), np.asarray(y), np.asarray(it)
+        assert bool(jnp.all(ok))
+        for i in (0, 2, 4):                  # the unconstrained optimum (lane 2 from its set)
+            np.testing.assert_allclose(x[i], xu[i], rtol=0, atol=1e-12 * max(1, np.abs(xu[i]).max()))
+            assert np.all(y[i] == 0.0)
+        assert it[0] == it[4] == 1 and it[2] > 1
+        xr = quadprog_ref(H, f[1], A, lo[1], hi[1])
+        np.testing.assert_allclose(x[1], xr, rtol=0, atol=1e-10 * max(1, np.abs(xr).max()))
+        assert y[1, 3] > 0 and it[1] > 1
+        # the soft row: its penalty pulls the answer off x_u, y_7 = w·(a_7ᵀx − lo_7) < 0
+        assert y[3, 7] < 0 and np.abs(x[3] - xu[3]).max() > 1e-3
+        np.testing.assert_allclose(y[3, 7], 50.0 * (A[7] @ x[3] - lo[3, 7]), rtol=1e-10)
+        np.testing.assert_allclose(H @ x[3] + f[3] + A.T @ y[3], 0.0, atol=1e-10)

@@ -72,8 +72,8 @@ def test_capacity_failures_take_the_wide_tier_and_equal_general(monkeypatch):
     calls = []
     one = dual._solve
 
-    def spy(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
-        out = one(fac, f, lo, hi, y0, k_max, max_iter, skip_over)
+    def spy(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
+        out = one(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over)
         jax.debug.callback(lambda ok, k=k_max: calls.append((k, bool(ok))), out[2])
         return out
 
@@ -85,7 +85,9 @@ def test_capacity_failures_take_the_wide_tier_and_equal_general(monkeypatch):
     rg = jl.simulate(_plant(), gen, 3, jax.random.key(0))
     first = [ok for k, ok in calls if k == 3]
     wide = [ok for k, ok in calls if k == 6]
-    assert len(first) == 3 * N and 0 < len(wide) == first.count(False) and all(wide)
+    # the first solve runs at most once a step (not where the unconstrained minimiser
+    # answers), the second exactly where it fails
+    assert 0 < len(first) <= 3 * N and 0 < len(wide) == first.count(False) and all(wide)
     assert np.all(np.asarray(rd.status) == SOLVED)
     np.testing.assert_allclose(np.asarray(rd.u), np.asarray(rg.u), rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(rd.y), np.asarray(rg.y), rtol=0, atol=1e-9)

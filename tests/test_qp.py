@@ -490,3 +490,28 @@ def test_residual_scales_are_those_of_the_sums():
     c_hard = np.abs(y) * gap
     np.testing.assert_allclose(comp, np.max(np.where(hard, c_hard, c_soft)), rtol=1e-12)
     assert ds > 1e5                      # the cancelling pair sets the scale
+
+
+def test_residuals_with_zero_multipliers_given_as_none():
+    """jl.qp.residuals(..., y=None, Ax=...) against NumPy at y = 0: no products with A, the
+    row values taken as given (here A x itself and, to show they are read, a shifted copy:
+    the primal residual is then that copy's violation)."""
+    rng = np.random.default_rng(3)
+    n, m = 5, 8
+    Bm = rng.standard_normal((n, n))
+    H, A = Bm @ Bm.T + np.eye(n), rng.standard_normal((m, n))
+    x, f = rng.standard_normal(n), rng.standard_normal(n)
+    Ax = A @ x
+    lo, hi = Ax - 0.3, Ax + 0.3
+    hi[2] = Ax[2] - 0.1                  # a hard row violated by 0.1
+    soft = np.full(m, np.inf)
+    soft[5] = 7.0
+    lo[5] = Ax[5] + 0.2                  # a soft row 0.2 below its bound
+    got = [float(v) for v in qp.residuals(H, f, A, lo, hi, soft, x, None, Ax=jnp.asarray(Ax))]
+    ref = [float(v) for v in qp.residuals(H, f, A, lo, hi, soft, x, np.zeros(m))]
+    np.testing.assert_allclose(got, ref, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(got[:2], [0.1, np.abs(H @ x + f).max()], rtol=1e-12)
+    np.testing.assert_allclose(got[2], 7.0 * 0.2 / max(1.0, 7.0 / max(1.0, got[4])), rtol=1e-12)
+    shifted = [float(v) for v in qp.residuals(H, f, A, lo, hi, soft, x, None,
+                                              Ax=jnp.asarray(Ax + 0.5))]
+    assert np.isclose(shifted[0], 0.6, rtol=1e-12)   # row 2: (Ax + 0.5) − (Ax − 0.1)

@@ -15,7 +15,9 @@ On a working set S (row i at bound b_i, the upper one when y_i > 0) the KKT syst
 
     (M_SS) y_S = A_S x_u − b_S,   x = x_u − G_Sᵀ y_S,   x_u = −H⁻¹ f,
 
-so :func:`solve_dual` costs, per right-hand side, two products with H⁻¹-sized matrices,
+where a warm start gives no rows and x_u meets every bound, (x_u, 0) itself, accepted at
+the KKT test below without a working set; otherwise :func:`solve_dual` costs, per
+right-hand side, two products with H⁻¹-sized matrices,
 one with A, and a small elimination on the gathered M_SS (fixed capacity ``k_max``,
 masked). The working set is updated by the primal–dual active-set rule (rows with
 wrong-sign multipliers leave, violated rows enter; Hintermüller, Ito & Kunisch 2002)
@@ -174,7 +176,11 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
                k_wide: int | None = None, wide_iter: int | None = None):
     """Dual active-set solve of one right-hand side (module docstring); jit/vmap-able.
 
-    The working set S starts from the warm start and its inverse (M_SS)⁻¹ is built by
+    A right-hand side whose warm start gives an empty set and whose x_u = −H⁻¹f meets every
+    bound is answered by (x_u, 0) where that passes the KKT test (one iteration); the
+    working-set solve runs inside a ``lax.while_loop`` whose predicate is that some
+    right-hand side is not so answered. The working set S starts from the warm start and
+    its inverse (M_SS)⁻¹ is built by
     bordered updates; then each iteration (Goldfarb–Idnani) makes one change and solves
     on the new set: on the way from the iterate to S's own solution (a pending row p just
     added) it moves to the first multiplier that reaches zero and drops that row; at S's
@@ -222,23 +228,64 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     m = fac.A.shape[0]
     y0 = jnp.zeros((m,), dt) if y0 is None else lax.stop_gradient(jnp.asarray(y0, dt))
     tiers = k_wide is not None and _capacity(k_wide, m) > _capacity(k_max, m)
-    # with a second tier, a warm set larger than k_max goes to it whole, from y0
-    x, y, ok, it, over = _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=tiers)
-    if not tiers:
-        return x, y, ok, it
-    wide_iter = 2 * int(k_wide) + 8 if wide_iter is None else int(wide_iter)
-    y = jnp.where(over, y0, y)
+    if tiers:
+        wide_iter = 2 * int(k_wide) + 8 if wide_iter is None else int(wide_iter)
+    xu = -(fac.Hinv @ f)
+    v = xu if fac.box else fac.A @ xu
 
-    def wider(carry):
-        # the carried y passes a barrier: a body whose inputs are all loop-invariant is
-        # hoisted out of the loop by XLA's invariant code motion and runs for every lane
-        _, yw, _, itw, _ = carry
-        x2, y2, ok2, it2, _ = _solve(fac, f, lo, hi, lax.optimization_barrier(yw), k_wide,
-                                     wide_iter)
-        return x2, y2, ok2, itw + it2, jnp.asarray(False)
+    def general(carry):
+        # the carried warm start passes a barrier: a body whose inputs are all loop-invariant
+        # is hoisted out of the loop by XLA's invariant code motion and runs for every lane
+        *_, yb = carry
+        yb = lax.optimization_barrier(yb)
+        # with a second tier, a warm set larger than k_max goes to it whole, from y0
+        x, y, ok, it, over = _solve(fac, f, lo, hi, yb, xu, v, k_max, max_iter,
+                                    skip_over=tiers)
+        if tiers:
+            y = jnp.where(over, yb, y)
 
-    x, y, ok, it, _ = lax.while_loop(lambda c: c[4], wider, (x, y, ok, it, ~ok))
+            def wider(c):
+                _, yw, _, itw, _ = c
+                x2, y2, ok2, it2, _ = _solve(fac, f, lo, hi, lax.optimization_barrier(yw),
+                                             xu, v, k_wide, wide_iter)
+                return x2, y2, ok2, itw + it2, jnp.asarray(False)
+
+            x, y, ok, it, _ = lax.while_loop(lambda c: c[4], wider, (x, y, ok, it, ~ok))
+        return x, y, ok, it, jnp.asarray(False), yb
+
+    # the unconstrained minimiser x_u with y = 0 where the warm set is empty and x_u
+    # violates no row (decide's test on the empty set) and passes the KKT test: the answer
+    # the working-set solve would give, without it. The solve runs inside a while loop whose
+    # predicate is that a lane is not so answered (under vmap, only at the steps where one
+    # is not: in an unconstrained stretch of a closed loop no lane pays for it)
+    viol, tr = _violations(v, lo, hi, jnp.zeros((m,), bool))
+    ok = _empty_warm(fac, lo, hi, y0) & ~(jnp.max(viol) > tr)
+    ok = ok & kkt.kkt_ok(kkt.residuals(fac.H, f, fac.A, lo, hi, fac.soft, xu, None, Ax=v),
+                         _TIGHT, _TIGHT)
+    carry = (xu, jnp.zeros((m,), dt), ok, jnp.asarray(1, jnp.int32), ~ok, y0)
+    x, y, ok, it, _, _ = lax.while_loop(lambda c: c[4], general, carry)
     return x, y, ok, it
+
+
+def _empty_warm(fac, lo, hi, y0):
+    """The working set a warm start y0 gives (:func:`_solve`) is empty."""
+    wact = _warm_rows(fac, lo, hi, y0)[1]
+    return ~jnp.any(wact)
+
+
+def _warm_rows(fac, lo, hi, y0):
+    """(wup, wact): rows the warm start puts at their upper bound (with the equality rows),
+    and all its rows (a finite bound on the side of y0's sign)."""
+    eq = (fac.e == 0) & (lo == hi) & jnp.isfinite(lo)
+    wup = ((y0 > 0) & jnp.isfinite(hi)) | eq
+    return wup, wup | ((y0 < 0) & jnp.isfinite(lo))
+
+
+def _violations(rt, lo, hi, ins):
+    """(viol, margin): each row's bound violation off the set (``ins``: rows in it; 0
+    there) and the set margin below which a row does not count (1e-14 of the row values)."""
+    tr = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(rt), initial=0.0))
+    return jnp.where(ins, 0.0, jnp.maximum(rt - hi, lo - rt)), tr
 
 
 def _capacity(k_max, m):
@@ -246,16 +293,17 @@ def _capacity(k_max, m):
     return max(1, min(int(k_max), m))
 
 
-def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
+def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     """One solve at capacity k_max (:func:`solve_dual` without the second tier), on the
-    gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares.
-    Returns (x, y, ok, iterations, over): over, the warm set has more than k_max rows
+    gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares, with
+    x_u = −H⁻¹f and its row values v = A x_u. Returns (x, y, ok, iterations, over): over, the warm set has more than k_max rows
     (with ``skip_over`` such a solve stops at once, not accepted; else the set is cut)."""
     H, Hinv, G, B, dM, e, A = fac.H, fac.Hinv, fac.G, fac.B, fac.d, fac.e, fac.A
     dt = Hinv.dtype
     m, n = A.shape
     k = _capacity(k_max, m)
     hard = e == 0
+    wup, wact = _warm_rows(fac, lo, hi, y0)
     eq = hard & (lo == hi) & jnp.isfinite(lo)
     fin_hi, fin_lo = jnp.isfinite(hi), jnp.isfinite(lo)
     bhi, blo = jnp.where(fin_hi, hi, 0.0), jnp.where(fin_lo, lo, 0.0)
@@ -266,10 +314,6 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
     def cols(y):
         return y if fac.box else y @ A
 
-    xu = -(Hinv @ f)
-    v = rows(xu)
-    wup = ((y0 > 0) & fin_hi) | eq
-    wact = wup | ((y0 < 0) & fin_lo)
     n_all = jnp.sum(wact, dtype=jnp.int32)
     over = n_all > k
     n_warm = jnp.where(over & skip_over, 0, jnp.minimum(n_all, k))
@@ -318,7 +362,6 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         ri = jnp.maximum(rows_k, 0)
         sup, seq = up[ri], eq[ri]
         ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(yt), initial=0.0))
-        tr = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(rt), initial=0.0))
         # pending row p: the first multiplier of S that reaches zero blocks (its row leaves)
         blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
         ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
@@ -329,7 +372,7 @@ def _solve(fac, f, lo, hi, y0, k_max, max_iter, skip_over=False):
         any_wrong = jnp.any(wrong)
         jw = jnp.argmax(jnp.where(wrong, jnp.abs(yt), -1.0))
         ins = jnp.zeros((m,), bool).at[ri].max(valid)
-        viol = jnp.where(ins, 0.0, jnp.maximum(rt - hi, lo - rt))
+        viol, tr = _violations(rt, lo, hi, ins)
         q = jnp.argmax(viol).astype(jnp.int32)
         violated = viol[q] > tr
         optimal = ~partial & ~any_wrong & ~violated

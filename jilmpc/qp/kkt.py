@@ -53,8 +53,11 @@ def data_status(P, A, soft):
     return jnp.where(finite, jnp.where(convex, SOLVED, NON_CONVEX), NONFINITE).astype(jnp.int32)
 
 
-def residuals(H, f, A, lo, hi, soft, x, y):
+def residuals(H, f, A, lo, hi, soft, x, y, *, Ax=None):
     """Unscaled KKT residuals (primal, dual, complementarity) and their scales.
+
+    ``y=None`` stands for zero multipliers (no products with A then), ``Ax`` for the row
+    values A x when they are at hand.
 
     Returns (prim, dual, comp, prim_scale, dual_scale): ‖·‖∞ norms, where
     prim is the hard-row bound violation, dual = ‖Hx + f + Aᵀy‖∞, comp the larger of
@@ -81,13 +84,14 @@ def residuals(H, f, A, lo, hi, soft, x, y):
         >>> [round(float(r), 6) for r in residuals(H, f, A, lo, hi, soft, sol.x, sol.y)]
         [0.0, 0.0, 0.0, 0.0, 1.0]
     """
-    Ax = A @ x
+    Ax = A @ x if Ax is None else Ax
     hard = ~jnp.isfinite(soft)
     viol = jnp.maximum(jnp.maximum(Ax - hi, lo - Ax), 0.0)
     prim = jnp.max(jnp.where(hard, viol, 0.0), initial=0.0)
     Hx = H @ x
-    Aty = A.T @ y
-    dual = jnp.max(jnp.abs(Hx + f + Aty), initial=0.0)
+    zero = y is None
+    y = jnp.zeros_like(Ax) if zero else y
+    dual = jnp.max(jnp.abs(Hx + f if zero else Hx + f + A.T @ y), initial=0.0)
     yp = jnp.maximum(y, 0.0)
     yn = jnp.minimum(y, 0.0)
     gap_hi = jnp.where(jnp.isfinite(hi), jnp.abs(hi - Ax), _BIG)
@@ -97,8 +101,8 @@ def residuals(H, f, A, lo, hi, soft, x, y):
     w = _finite_or(soft, 0.0)
     prim_scale = jnp.maximum(jnp.max(jnp.abs(Ax), initial=0.0),
                              jnp.max(jnp.where(hard, jnp.abs(proj), 0.0), initial=0.0))
-    dual_scale = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(Hx), initial=0.0),
-                                         jnp.max(jnp.abs(y) @ jnp.abs(A), initial=0.0)),
+    ay = 0.0 if zero else jnp.max(jnp.abs(y) @ jnp.abs(A), initial=0.0)
+    dual_scale = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(Hx), initial=0.0), ay),
                              jnp.max(jnp.abs(f), initial=0.0))
     c_soft = jnp.abs(y - w * (Ax - proj)) / jnp.maximum(1.0, w / jnp.maximum(1.0, dual_scale))
     comp = jnp.max(jnp.where(hard, c_hard, c_soft), initial=0.0)
