@@ -437,8 +437,9 @@ def _adjoint_reference(H, A, soft, y, xbar, ybar):
 
 def test_adjoint_on_gathered_active_rows_and_on_all_rows():
     """The implicit VJP's KKT solve gathers the active rows into n slots (m = 12 rows, n = 4
-    here); a lane with more active rows (soft ones: 7 > n) is solved on all m rows. Both,
-    alone and as lanes of one vmap, against NumPy's dense solve of K (1e-10 relative: K's
+    here); a lane with more active rows (soft ones: 7 > n) is solved on all m rows, and one
+    with none by H alone. Each, alone and as lanes of one vmap (also one where no lane has
+    an active row), against NumPy's dense solve of K (1e-10 relative: K's
     condition number here is about 1e3, and the 1e-13 regularisation is refined away)."""
     from jilmpc.qp.implicit import _kkt_adjoint
     rng = np.random.default_rng(3)
@@ -454,10 +455,17 @@ def test_adjoint_on_gathered_active_rows_and_on_all_rows():
     xbar, ybar = rng.standard_normal(n), rng.standard_normal(m)
     adj = jax.jit(lambda y: _kkt_adjoint(H, A, soft, jnp.zeros(n), y, xbar, ybar)[:2])
     lanes = jax.jit(jax.vmap(lambda y: _kkt_adjoint(H, A, soft, jnp.zeros(n), y, xbar, ybar)[:2]))
-    uv = lanes(jnp.stack([y_few, y_many, y_few]))
-    for i, y in enumerate((y_few, y_many, y_few)):
+    y_none = np.zeros(m)                                 # no active row: K = H
+    ys = (y_few, y_many, y_none, y_few)
+    uv = lanes(jnp.stack(ys))
+    u_free = lanes(jnp.stack([y_none, y_none]))          # no lane runs the row solves
+    for i, y in enumerate(ys):
         u_ref, v_ref = _adjoint_reference(H, A, soft, y, xbar, ybar)
-        for u, v in (adj(jnp.asarray(y)), (uv[0][i], uv[1][i])):
+        got = [adj(jnp.asarray(y)), (uv[0][i], uv[1][i])]
+        if not y.any():
+            np.testing.assert_allclose(u_ref, np.linalg.solve(H, xbar), rtol=1e-14)
+            got.append((u_free[0][0], u_free[1][0]))
+        for u, v in got:
             np.testing.assert_allclose(np.asarray(u), u_ref, rtol=0, atol=1e-10 * np.abs(u_ref).max())
             np.testing.assert_allclose(np.asarray(v), v_ref, rtol=0, atol=1e-10 * np.abs(v_ref).max())
 

@@ -41,29 +41,57 @@ def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
     The active rows are gathered into min(m, n) slots (independent hard rows number at most
     n; only soft or dependent rows make more), so the cost follows n, not m; a larger set is
     solved on all m rows masked, inside a ``lax.while_loop`` that runs only while some lane
-    needs it.
+    needs it. Without active rows K is H (v = 0): u is the same regularised, refined solve
+    with H alone, and the row solves run inside a ``lax.while_loop`` whose predicate is
+    that some lane has an active row.
     """
     H, A, soft, xbar, ybar = (jnp.asarray(a) for a in (H, A, soft, xbar, ybar))
     n, m = H.shape[0], A.shape[0]
     act = y != 0
     k = min(m, n)
-    if k == m:
-        u, v = _adjoint_rows(H, A, soft, act, jnp.arange(m), xbar, ybar, n_refine)
-        return u, v, act
-    pos = jnp.cumsum(act, dtype=jnp.int32) - 1
-    idx = jnp.full((k,), m, jnp.int32).at[jnp.where(act, pos, k)].set(
-        jnp.arange(m, dtype=jnp.int32), mode="drop")
-    u, v = _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine)
 
-    def all_rows(carry):
+    def with_rows(carry):
         # the carried u passes a barrier with the data: a body whose inputs are all
         # loop-invariant is hoisted out of the loop by XLA and runs for every lane
         (h, a, w, ac, xb, yb), _ = lax.optimization_barrier(((H, A, soft, act, xbar, ybar), carry[0]))
-        u2, v2 = _adjoint_rows(h, a, w, ac, jnp.arange(m), xb, yb, n_refine)
-        return u2, v2, jnp.asarray(False)
+        if k == m:
+            u, v = _adjoint_rows(h, a, w, ac, jnp.arange(m), xb, yb, n_refine)
+            return u, v, jnp.asarray(False)
+        pos = jnp.cumsum(ac, dtype=jnp.int32) - 1
+        idx = jnp.full((k,), m, jnp.int32).at[jnp.where(ac, pos, k)].set(
+            jnp.arange(m, dtype=jnp.int32), mode="drop")
+        u, v = _adjoint_rows(h, a, w, ac, idx, xb, yb, n_refine)
 
-    u, v, _ = lax.while_loop(lambda c: c[2], all_rows, (u, v, jnp.sum(act) > k))
+        def all_rows(c):
+            (h2, a2, w2, ac2, xb2, yb2), _ = lax.optimization_barrier(((h, a, w, ac, xb, yb), c[0]))
+            u2, v2 = _adjoint_rows(h2, a2, w2, ac2, jnp.arange(m), xb2, yb2, n_refine)
+            return u2, v2, jnp.asarray(False)
+
+        u, v, _ = lax.while_loop(lambda c: c[2], all_rows, (u, v, jnp.sum(ac) > k))
+        return u, v, jnp.asarray(False)
+
+    u0 = _adjoint_free(H, xbar, n_refine)
+    u, v, _ = lax.while_loop(lambda c: c[2], with_rows,
+                             (u0, jnp.zeros((m,), u0.dtype), jnp.any(act)))
     return u, v, act
+
+
+def _regularisation(H, A):
+    """(σ, δ): the shifts H + σI and E_S + δI that make K quasi-definite (1e-13 relative)."""
+    hs = jnp.maximum(jnp.max(jnp.abs(H)), 1e-300)
+    as2 = jnp.maximum(jnp.max(jnp.abs(A), initial=0.0) ** 2, 1e-300)
+    return 1e-13 * hs, 1e-13 * as2 / hs
+
+
+def _adjoint_free(H, xbar, n_refine):
+    """:func:`_adjoint_rows` without active rows: H u = x̄ by the Cholesky factor of H + σI,
+    refined against H."""
+    sig = _regularisation(H, jnp.zeros((0, H.shape[0]), H.dtype))[0]
+    Lh = jnp.linalg.cholesky(H + sig * jnp.eye(H.shape[0], dtype=H.dtype))
+    u = jax.scipy.linalg.cho_solve((Lh, True), xbar)
+    for _ in range(n_refine):
+        u = u + jax.scipy.linalg.cho_solve((Lh, True), xbar - H @ u)
+    return jnp.where(jnp.isfinite(u), u, 0.0)
 
 
 def _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine):
@@ -74,10 +102,7 @@ def _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine):
     ii = jnp.minimum(idx, m - 1)
     on = valid & act[ii]
     e = jnp.where(jnp.isfinite(soft), 1.0 / jnp.where(jnp.isfinite(soft), soft, 1.0), 0.0)
-    hs = jnp.maximum(jnp.max(jnp.abs(H)), 1e-300)
-    as2 = jnp.maximum(jnp.max(jnp.abs(A), initial=0.0) ** 2, 1e-300)
-    sig = 1e-13 * hs
-    dlt = 1e-13 * as2 / hs
+    sig, dlt = _regularisation(H, A)
     Am = A[ii] * on[:, None]
     es = e[ii]
     d_exact = jnp.where(on, es, 1.0)
