@@ -531,7 +531,10 @@ def sweep(
             per device (arguments, outputs and temporaries, all counted per item),
             at most 256 items per device and 512 MiB on CPU (larger vmaps run slower
             there; the byte cap shrinks chunks whose items carry large data of their own,
-            such as a weight grid's per-setting factors).
+            such as a weight grid's per-setting factors). A closed loop with a QP runs, at
+            each step, as many solver iterations as the chunk's slowest item, so a weight
+            grid whose settings differ in difficulty can run faster in small chunks (16–32
+            items for ch4-example1's 64 × 4 grid, 0.7× the time; benchmarks/results_sweep.txt).
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all processes' devices after ``jax.distributed.initialize``).
         checkpoint_dir: if given, finished chunks are saved there and a re-run
