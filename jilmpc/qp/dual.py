@@ -259,7 +259,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     # predicate is that a lane is not so answered (under vmap, only at the steps where one
     # is not: in an unconstrained stretch of a closed loop no lane pays for it)
     viol, tr = _violations(v, lo, hi, jnp.zeros((m,), bool))
-    ok = _empty_warm(fac, lo, hi, y0) & ~(jnp.max(viol) > tr)
+    ok = ~jnp.any(_warm_rows(fac, lo, hi, y0)[2]) & ~(jnp.max(viol) > tr)
     ok = ok & kkt.kkt_ok(kkt.residuals(fac.H, f, fac.A, lo, hi, fac.soft, xu, None, Ax=v),
                          _TIGHT, _TIGHT)
     carry = (xu, jnp.zeros((m,), dt), ok, jnp.asarray(1, jnp.int32), ~ok, y0)
@@ -267,18 +267,13 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     return x, y, ok, it
 
 
-def _empty_warm(fac, lo, hi, y0):
-    """The working set a warm start y0 gives (:func:`_solve`) is empty."""
-    wact = _warm_rows(fac, lo, hi, y0)[1]
-    return ~jnp.any(wact)
-
-
 def _warm_rows(fac, lo, hi, y0):
-    """(wup, wact): rows the warm start puts at their upper bound (with the equality rows),
-    and all its rows (a finite bound on the side of y0's sign)."""
+    """(eq, wup, wact): the hard equality rows, the rows the warm start y0 puts at their
+    upper bound (with the equality rows), and all its rows (a finite bound on the side of
+    y0's sign): the working set :func:`_solve` starts from."""
     eq = (fac.e == 0) & (lo == hi) & jnp.isfinite(lo)
     wup = ((y0 > 0) & jnp.isfinite(hi)) | eq
-    return wup, wup | ((y0 < 0) & jnp.isfinite(lo))
+    return eq, wup, wup | ((y0 < 0) & jnp.isfinite(lo))
 
 
 def _violations(rt, lo, hi, ins):
@@ -296,15 +291,15 @@ def _capacity(k_max, m):
 def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     """One solve at capacity k_max (:func:`solve_dual` without the second tier), on the
     gradient-stopped factors and right-hand side (float arrays, y0 (m,)) it prepares, with
-    x_u = −H⁻¹f and its row values v = A x_u. Returns (x, y, ok, iterations, over): over, the warm set has more than k_max rows
-    (with ``skip_over`` such a solve stops at once, not accepted; else the set is cut)."""
+    x_u = −H⁻¹f and its row values v = A x_u. Returns (x, y, ok, iterations, over): over,
+    the warm set has more than k_max rows (with ``skip_over`` such a solve stops at once,
+    not accepted; else the set is cut)."""
     H, Hinv, G, B, dM, e, A = fac.H, fac.Hinv, fac.G, fac.B, fac.d, fac.e, fac.A
     dt = Hinv.dtype
     m, n = A.shape
     k = _capacity(k_max, m)
     hard = e == 0
-    wup, wact = _warm_rows(fac, lo, hi, y0)
-    eq = hard & (lo == hi) & jnp.isfinite(lo)
+    eq, wup, wact = _warm_rows(fac, lo, hi, y0)
     fin_hi, fin_lo = jnp.isfinite(hi), jnp.isfinite(lo)
     bhi, blo = jnp.where(fin_hi, hi, 0.0), jnp.where(fin_lo, lo, 0.0)
 

@@ -76,9 +76,12 @@ def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
     return u, v, act
 
 
-def _regularisation(H, A):
-    """(σ, δ): the shifts H + σI and E_S + δI that make K quasi-definite (1e-13 relative)."""
+def _regularisation(H, A=None):
+    """(σ, δ): the shifts H + σI and E_S + δI that make K quasi-definite (1e-13 relative);
+    without A, σ alone (δ None)."""
     hs = jnp.maximum(jnp.max(jnp.abs(H)), 1e-300)
+    if A is None:
+        return 1e-13 * hs, None
     as2 = jnp.maximum(jnp.max(jnp.abs(A), initial=0.0) ** 2, 1e-300)
     return 1e-13 * hs, 1e-13 * as2 / hs
 
@@ -86,7 +89,7 @@ def _regularisation(H, A):
 def _adjoint_free(H, xbar, n_refine):
     """:func:`_adjoint_rows` without active rows: H u = x̄ by the Cholesky factor of H + σI,
     refined against H."""
-    sig = _regularisation(H, jnp.zeros((0, H.shape[0]), H.dtype))[0]
+    sig = _regularisation(H)[0]
     Lh = jnp.linalg.cholesky(H + sig * jnp.eye(H.shape[0], dtype=H.dtype))
     u = jax.scipy.linalg.cho_solve((Lh, True), xbar)
     for _ in range(n_refine):
