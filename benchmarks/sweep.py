@@ -26,6 +26,10 @@ For two configurations — ``ch2-case2`` (constrained MIMO, (2.68)-(2.71)) and
   1, 64 and 256 realisations;
 * the maximum trajectory difference between jl.simulate and each reference.
 
+jl.sweep runs on ``--cpu-devices`` CPU devices (default one per core, set by
+``jax_num_cpu_devices`` before the first array; jl.sweep gives each device its own slice of
+a chunk), and each case's table and the goals also give the lane-step time on one device.
+
 Usage: ``python benchmarks/sweep.py [--quick]``; the full output is also written to
 ``benchmarks/results_sweep.txt`` (``--quick``: tiny sizes, a smoke run of every part,
 only printed unless ``--out`` is given). An existing results file is replaced only after a
@@ -152,20 +156,28 @@ def floor_flops(ctrl) -> dict:
             "total": 2 * nz * n_in + 2 * nz * nz + 2 * m * nz}
 
 
-def _sweep_rates(fn, sizes, repeats, steps, key=2, repeat_up_to=256):
-    """[(n, batch sims/s, per CPU-s, compile s, lane-step s)] of jl.sweep(fn) at each n, and
-    the output of the first call; ``steps``: (batches, N) of one realisation; one warm call
-    (not the median of ``repeats``) above ``repeat_up_to`` realisations."""
+def _sweep_rates(fn, sizes, repeats, steps, key=2, repeat_up_to=256, one_device=False):
+    """[(n, batch sims/s, per CPU-s, compile s, lane-step s, lane-step s on one device)] of
+    jl.sweep(fn) at each n (all devices; with ``one_device`` and more than one device, also
+    on ``jax.devices()[:1]``, else None), and the output of the first call; ``steps``:
+    (batches, N) of one realisation; one warm call (not the median of ``repeats``) above
+    ``repeat_up_to`` realisations."""
     K, N = steps
     rows, out0 = [], None
     for n in sizes:
-        call = lambda n=n: jl.sweep(fn, jax.random.key(key), n, progress=False)
+        reps = repeats if n <= repeat_up_to else 1
+        call = lambda n=n, d=None: jl.sweep(fn, jax.random.key(key), n, devices=d, progress=False)
         t0 = time.perf_counter()
         out = call()
         first = time.perf_counter() - t0
         out0 = out if out0 is None else out0
-        warm, cpu = _median_time(call, repeats if n <= repeat_up_to else 1, cpu=True)
-        rows.append((n, n * K / warm, n * K / cpu, first - warm, warm / (n * K * N)))
+        warm, cpu = _median_time(call, reps, cpu=True)
+        one = None
+        if one_device and len(jax.devices()) > 1 and n <= repeat_up_to:
+            d1 = jax.devices()[:1]
+            call(n, d1)
+            one = _median_time(lambda n=n, d1=d1, call=call: call(n, d1), reps) / (n * K * N)
+        rows.append((n, n * K / warm, n * K / cpu, first - warm, warm / (n * K * N), one))
     return rows, out0
 
 
@@ -204,7 +216,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         rec = jl.simulate(plant, ctrl, K, k)
         return rec.y, rec.u
 
-    rows, (ys, us) = _sweep_rates(fn, sizes, repeats, (K, N))
+    rows, (ys, us) = _sweep_rates(fn, sizes, repeats, (K, N), one_device=True)
 
     # agreement of the sweep's realisation 0 with both references, same key
     k0 = jax.random.split(jax.random.key(2), sizes[0])[0]
@@ -285,12 +297,15 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                  f"({it_qp:.1f} iterations, warm from the previous active set at that t); the same QPs "
                  f"from scratch (daqp.solve, set-up + solve): {t_cold * 1e6:.2f} µs")
     lines.append(f"NumPy + OSQP loop:      {osqp_rate:10.1f} batch sims/s (eps 1e-10, polished)")
-    lines.append("| realisations | jl.sweep batch sims/s | × daqp loop | × OSQP loop | "
-                 "sims per CPU-s | lane-step (µs) | compile (s) |")
-    lines.append("|---:|---:|---:|---:|---:|---:|---:|")
-    for n, r, cr, comp, ls in rows:
+    n_dev = len(jax.devices())
+    lines.append(f"| realisations | jl.sweep batch sims/s | × daqp loop | × OSQP loop | "
+                 f"sims per CPU-s | lane-step (µs), {n_dev} devices | lane-step (µs), 1 device "
+                 f"| compile (s) |")
+    lines.append("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for n, r, cr, comp, ls, one in rows:
         lines.append(f"| {n} | {r:,.1f} | {r / daqp_rate:,.1f} | {r / osqp_rate:,.1f} | "
-                     f"{cr:,.1f} | {ls * 1e6:.2f} | {comp:.1f} |")
+                     f"{cr:,.1f} | {ls * 1e6:.2f} | {'—' if one is None else f'{one * 1e6:.2f}'} "
+                     f"| {comp:.1f} |")
     lines.append(f"lane-step at {at[0]} realisations / daqp's solve of the same QP: "
                  f"{lane / t_qp:.3g} warm, {lane / t_cold:.3g} from scratch "
                  f"(goal ≤ {0.25 if 'ch2' in name else 0.02})")
@@ -313,7 +328,14 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                      f"vs forward {tf * 1e3:.1f} ms → ratio {tg / tf:.2f} (goal ≤ 3); compile "
                      f"{cg:.1f} s vs {cf:.1f} s")
         lines.append(remat_line)
+    lane1 = at[5]
+    if lane1 is not None:
+        lines.append(f"on one device ({at[0]} realisations): lane-step {lane1 * 1e6:.2f} µs, "
+                     f"{at[0] * K / (lane1 * at[0] * K * N) / daqp_rate:,.1f}× the daqp loop, "
+                     f"{lane1 / t_cold:.3g} of daqp's solve from scratch, {lane1 / floor_s:.0f}× "
+                     f"the floor; {n_dev} devices / 1 device = {lane / lane1:.2f}")
     return {"daqp_rate": daqp_rate, "osqp_rate": osqp_rate, "rows": rows, "lane": lane,
+            "lane1": lane1, "t_cold": t_cold, "floor_s": floor_s,
             "lane_over_qp": lane / t_qp, "lane_over_cold": lane / t_cold, "floor_ratio": lane / floor_s,
             "grad_ratio": tg / tf if full_grad else None,
             "at": at[0], "rate": g_rate}
@@ -330,13 +352,19 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
         out = jl.simulate(plant, jl.with_weights(ctrl, R=p["R"], P=p["P"]), K, k)
         return out.y, out.iterations
 
-    sweep_of = lambda params: jl.sweep(fn, jax.random.key(3), n_real, params=params, progress=False)
+    sweep_of = lambda params, d=None: jl.sweep(fn, jax.random.key(3), n_real, params=params,
+                                               devices=d, progress=False)
     call = lambda: sweep_of(grid)
     t0 = time.perf_counter()
     y, iters = call()
     first = time.perf_counter() - t0
     warm = _median_time(call, repeats)
     rate = side * side * n_real * K / warm
+    warm1 = None
+    if len(jax.devices()) > 1:
+        d1 = jax.devices()[:1]
+        sweep_of(grid, d1)
+        warm1 = _median_time(lambda: sweep_of(grid, d1), repeats)
     # where the time goes: the settings' design alone (vmapped as jl.sweep runs it), and the
     # same sweep with every setting at the controller's own weights (each lane its own
     # factors, the QPs of the shared-H case); under vmap a step costs its slowest lane's
@@ -376,13 +404,18 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"settings (design and set-up included, after one warm-up setting): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
+    if warm1 is not None:
+        lines.append(f"on one device: {warm1:.2f} s against {warm:.2f} s on "
+                     f"{len(jax.devices())} → {side * side * n_real * K / warm1 / ref_rate:,.1f}× "
+                     f"the daqp loop")
     lines.append(f"where jl.sweep's {warm:.2f} s go: the {side * side} settings' design "
                  f"(ILMPC.prepare's gains, H⁻¹, G and B, vmapped) {t_design:.2f} s; the same "
                  f"sweep with every setting at R = {own['R'][0]:g}, P = {own['P'][0]:g} "
                  f"{t_own:.2f} s; the slowest lane's "
                  f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "
                  f"grid, {slowest(iters_own):,} at those weights")
-    return {"ratio": rate / ref_rate}
+    return {"ratio": rate / ref_rate,
+            "ratio1": None if warm1 is None else side * side * n_real * K / warm1 / ref_rate}
 
 
 def example4_lane_steps(sizes, K, repeats, lines):
@@ -397,7 +430,7 @@ def example4_lane_steps(sizes, K, repeats, lines):
     lines.append("one warm call above 1 realisation")
     lines.append("| realisations | batch sims/s | lane-step (µs) | compile (s) |")
     lines.append("|---:|---:|---:|---:|")
-    for n, r, _, comp, ls in rows:
+    for n, r, _, comp, ls, _ in rows:
         lines.append(f"| {n} | {r:,.2f} | {ls * 1e6:,.1f} | {comp:.1f} |")
     return rows
 
@@ -424,12 +457,19 @@ def main(argv=None):
     ap.add_argument("--sizes", nargs="+", type=int, help="realisation counts (default 1 64 256 1024)")
     ap.add_argument("--append", action="store_true", help="append to --out instead of replacing it")
     ap.add_argument("--force", action="store_true", help="replace an existing --out without asking")
+    ap.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1,
+                    help="CPU devices jl.sweep shards over (default: one per core; the tables "
+                         "also give one device's lane-step)")
     args = ap.parse_args(argv)
     q = args.quick
     if args.out is None and not q:
         args.out = str(Path(__file__).with_name("results_sweep.txt"))
     if args.out and Path(args.out).exists() and not (args.append or args.force):
         _confirm_replace(Path(args.out))
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, args.cpu_devices))  # before any array
+    except RuntimeError:  # jax already started (called from a program): its devices stay
+        print(f"--cpu-devices ignored: jax has started with {len(jax.devices())} device(s)")
     sizes = tuple(args.sizes) if args.sizes else ((2,) if q else (1, 64, 256, 1024))
     K = 1 if q else 3
     repeats = 1 if q else 3
@@ -464,28 +504,38 @@ def main(argv=None):
     if (not q or args.only) and want("ch4-example4"):
         example4_lane_steps((1,) if q else (1, 64, 256), 1, repeats, lines)
         flush()
+    n_dev = len(dev)
     lines.append("\n## goals (issue #15), this run")
-    lines.append("| measure | measured | goal |")
-    lines.append("|---|---:|---|")
+    lines.append(f"| measure | {n_dev} devices (--cpu-devices) | 1 device | goal |")
+    lines.append("|---|---:|---:|---|")
+    one = lambda v, fmt: "—" if v is None else format(v, fmt)
     for name, goal in (("ch2-case2", "≥ 40"), ("ch4-example1", "≥ 100")):
         if name in res:
             r = res[name]
             at = [x for x in r["rows"] if x[0] == r["at"]][0]
+            x1 = None if r["lane1"] is None else at[1] * r["lane"] / r["lane1"] / r["daqp_rate"]
             lines.append(f"| {name}, {r['at']} realisations, × NumPy + daqp loop | "
-                         f"{at[1] / r['daqp_rate']:.1f} | {goal} |")
+                         f"{at[1] / r['daqp_rate']:.1f} | {one(x1, '.1f')} | {goal} |")
     for name, goal in (("ch2-case2", "≤ 0.25"), ("ch4-example1", "≤ 0.02")):
         if name in res:
+            r = res[name]
+            c1 = None if r["lane1"] is None else r["lane1"] / r["t_cold"]
             lines.append(f"| {name}: lane-step / daqp's QP solve (warm; from scratch) | "
-                         f"{res[name]['lane_over_qp']:.3g}; {res[name]['lane_over_cold']:.3g} "
-                         f"| {goal} |")
+                         f"{r['lane_over_qp']:.3g}; {r['lane_over_cold']:.3g} | "
+                         f"{one(c1, '.3g')} (from scratch) | {goal} |")
     for name in ("ch2-case2", "ch4-example1"):
         if name in res:
-            lines.append(f"| {name}: lane-step / floor | {res[name]['floor_ratio']:.0f} | ≤ 10 |")
+            r = res[name]
+            f1 = None if r["lane1"] is None else r["lane1"] / r["floor_s"]
+            lines.append(f"| {name}: lane-step / floor | {r['floor_ratio']:.0f} | {one(f1, '.0f')} "
+                         f"| ≤ 10 |")
     if "weights" in res:
-        lines.append(f"| weight sweep, × NumPy + daqp loop | {res['weights']['ratio']:.1f} | ≥ 30 |")
+        lines.append(f"| weight sweep, × NumPy + daqp loop | {res['weights']['ratio']:.1f} | "
+                     f"{one(res['weights']['ratio1'], '.1f')} | ≥ 30 |")
     for name in ("ch2-case2", "ch4-example1"):
         if res.get(name, {}).get("grad_ratio"):
-            lines.append(f"| {name}: tuning gradient / forward | {res[name]['grad_ratio']:.2f} | ≤ 3 |")
+            lines.append(f"| {name}: tuning gradient / forward | {res[name]['grad_ratio']:.2f} | "
+                         f"(no sweep) | ≤ 3 |")
     flush()
     print("\n".join(lines))
 

@@ -4,9 +4,15 @@
 realisations (keys ``jax.random.split(key, n)``) and, optionally, for every
 parameter setting ``p`` of a grid, as one ``jax.vmap`` per chunk of work items.
 Each chunk is laid out along a 1-D ``jax.sharding.Mesh`` over ``devices`` (axis
-``"d"``) with ``NamedSharding`` and run by one ``jax.jit`` with
-``in_shardings``/``out_shardings``: XLA partitions the batch, there is no
-scheduler of ours.
+``"d"``) with ``NamedSharding`` and run by one ``jax.jit`` of a ``jax.shard_map``:
+every device runs the vmapped ``fn`` on its own slice of the chunk, and the devices
+never communicate, because the items are independent. (Left to XLA's automatic
+partitioning, a ``lax.while_loop`` whose predicate reduces over the batch, such as a QP
+solver's iteration loop, becomes a cross-device collective at every iteration, and every
+device runs as many iterations as the slowest item of the whole chunk.) There is no
+scheduler of ours. On a CPU, ``jax.config.update("jax_num_cpu_devices", os.cpu_count())``
+before the first array makes one device per core, and a sweep then runs one slice per
+core (README, "Performance").
 
 Several processes (hosts): call ``jax.distributed.initialize()`` in every process
 first and run the same ``sweep`` call in each; ``jax.devices()`` then lists the
@@ -536,7 +542,9 @@ def sweep(
             grid whose settings differ in difficulty can run faster in small chunks (16–32
             items for ch4-example1's 64 × 4 grid, 0.7× the time; benchmarks/results_sweep.txt).
         devices: devices to shard each chunk over (default ``jax.devices()``,
-            all processes' devices after ``jax.distributed.initialize``).
+            all processes' devices after ``jax.distributed.initialize``); each runs
+            its own slice, with no communication between them. On a CPU,
+            ``jax_num_cpu_devices`` (module docstring) makes one device per core.
         checkpoint_dir: if given, finished chunks are saved there and a re-run
             with the same configuration computes only the items not yet saved
             (module docstring: checksums, repair of corrupt files, several
@@ -612,8 +620,11 @@ def sweep(
             batched = jax.vmap(one, in_axes=(0, None))
         else:
             batched = _nested(one, block)
-        in_sh = (shard, None if params is None else shard)
-        per_fn[cache_key] = jax.jit(batched, in_shardings=in_sh, out_shardings=shard)
+        # each device its own slice, no collectives (module docstring); check_vma=False:
+        # fn's loops need not mark their carries as varying over the mesh axis
+        specs = (PS("d"), PS() if params is None else PS("d"))
+        per_fn[cache_key] = jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=specs,
+                                                  out_specs=PS("d"), check_vma=False))
     run_chunk = per_fn[cache_key]
 
     if chunk_size is None:

@@ -519,7 +519,31 @@ SHARD_SCRIPT = TOY + textwrap.dedent(
     single = sweep(toy, key, 10, params=params, chunk_size=8, devices=jax.devices()[:1],
                    progress=False)
     auto = sweep(toy, key, 10, params=params, progress=False)
-    np.savez(sys.argv[1], multi=multi["norm"], single=single["norm"], auto=auto["norm"])
+
+    # a per-item iteration count in a while loop, as a QP solver's: under vmap its predicate
+    # reduces over the batch, which must stay on each device (no collective per iteration)
+    def newton(key, params):
+        a = 1.0 + 99.0 * jax.random.uniform(key)
+        def body(c):
+            x, k = c
+            return 0.5 * (x + a / x), k + 1
+        x, k = jax.lax.while_loop(lambda c: jnp.abs(c[0] ** 2 - a) > 1e-12 * a, body, (a, 0))
+        return {"x": x, "k": k}
+
+    loops = sweep(newton, key, 16, chunk_size=16, progress=False)
+    loops1 = sweep(newton, key, 16, chunk_size=16, devices=jax.devices()[:1], progress=False)
+    from jilmpc.sweep import _RUNNERS
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    (run4,) = [r for k, r in _RUNNERS[newton].items() if len(k[2]) == 4]
+    kd = jax.random.key_data(jax.random.split(key, 16))
+    kd = jax.device_put(kd, NamedSharding(Mesh(np.array(jax.devices()), ("d",)), PartitionSpec("d")))
+    hlo = run4.lower(kd, None).compile().as_text()
+    collectives = sum(hlo.count(op) for op in ("all-reduce", "all-gather", "collective-permute",
+                                               "all-to-all"))
+    np.savez(sys.argv[1], multi=multi["norm"], single=single["norm"], auto=auto["norm"],
+             x=loops["x"], k=loops["k"], x1=loops1["x"], k1=loops1["k"],
+             collectives=collectives, a=np.asarray([1.0 + 99.0 * jax.random.uniform(k)
+                                                    for k in jax.random.split(key, 16)]))
     """
 )
 
@@ -537,3 +561,10 @@ def test_sharded_over_four_devices_equals_single_device(tmp_path):
     # and equal to this process's (1-device) run
     here = sweep(toy, jax.random.key(2), 10, params={"gain": [0.3, 0.6, 0.9]}, progress=False)
     np.testing.assert_allclose(z["multi"], here["norm"], rtol=0, atol=1e-12)
+    # per-item while loops: the same iterates on 4 devices as on one, each item's own count,
+    # and the compiled chunk holds no cross-device collective
+    np.testing.assert_array_equal(z["x"], z["x1"])
+    np.testing.assert_array_equal(z["k"], z["k1"])
+    np.testing.assert_allclose(z["x"], np.sqrt(z["a"]), rtol=1e-12)
+    assert len(set(z["k"].tolist())) > 1
+    assert int(z["collectives"]) == 0
