@@ -165,8 +165,7 @@ def run_batch(plant, runner, mem, key, k, bad=False):
 
 
 @eqx.filter_jit
-def _simulate(plant, controller, n_batches, key, remat):
-    runner = controller.prepare()
+def _simulate(plant, runner, n_batches, key, remat):
     keys = jax.random.split(key, n_batches + 1)
     y0, _, d0 = open_loop(plant, jnp.zeros((plant.N, plant.n_u)), keys[0], jnp.int32(0))
     mem = runner.init(y0, d0)
@@ -197,7 +196,11 @@ def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> 
     Batch 0 is the zero-input batch (u_0 ≡ 0) whose measured outputs seed the
     controller's memory (batch 1 has no previous batch); batches 1..K are recorded.
     One jit compilation per (plant, controller structure, n_batches, remat); ``vmap``
-    over ``key`` for Monte-Carlo runs.
+    over ``key`` for Monte-Carlo runs. A controller whose arrays are concrete is designed
+    (``controller.prepare()``) once when ``simulate`` is called, also inside ``jit``/``vmap``
+    (``jax.ensure_compile_time_eval``): the design then enters the traced program as
+    constants, and a sweep's calls (and devices) do not recompute it. With traced weights
+    (tuning, a grid) the design is part of the trace and differentiable.
 
     Args:
         plant: an :class:`~jilmpc.plants.AbstractPlant`.
@@ -231,4 +234,12 @@ def simulate(plant, controller, n_batches: int, key, *, remat: bool = False) -> 
     key = as_key(key)
     if not isinstance(remat, bool):
         raise TypeError(f"remat must be True or False, got {remat!r}")
-    return _simulate(plant, controller, n_batches, key, remat)
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(controller)):
+        runner = controller.prepare()  # traced weights (tuning, a grid): in the caller's trace
+    else:
+        # a fixed controller: its offline design runs now, once, also when simulate is being
+        # traced (jl.sweep, vmap over keys), and enters the trace as constants instead of
+        # being recomputed by every call (and by every device) of the compiled program
+        with jax.ensure_compile_time_eval():
+            runner = controller.prepare()
+    return _simulate(plant, runner, n_batches, key, remat)

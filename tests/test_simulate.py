@@ -94,6 +94,31 @@ def test_vmap_over_keys_with_noise():
     assert np.all(norms[:, -1] < 0.5 * norms[:, 0])
 
 
+def test_fixed_controller_designed_once_when_traced():
+    """A controller with concrete arrays is designed when simulate is traced, and the design
+    enters the program as constants (not recomputed per call); with traced weights the
+    design is part of the trace. Both give the eager run's inputs (explicit per-key loop)."""
+    noise = jl.Noise(Qx=1e-4, Rn=1e-4)
+    plant = jl.LinearPlant(jl.StateSpace(A * 1.05, B * 1.2, C), N=N, noise=noise)
+    ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=R_REF, p=8, m=3, W=0.1,
+                    noise=jl.Noise(Qx=0.1, Qu=1e-4, Rn=1e-4), u_bounds=(-0.15, 0.15))
+    gain = np.asarray(ctrl.prepare().mats["e"])   # (N, n_z, p n_y), stacked along t
+    keys = jax.random.split(jax.random.key(5), 3)
+    run = lambda k: jl.simulate(plant, ctrl, 3, k).u
+    fixed = jax.make_jaxpr(jax.vmap(run))(keys)
+    is_gain = lambda c: np.shape(c) == gain.shape and np.array_equal(np.asarray(c), gain)
+    assert any(is_gain(c) for c in fixed.consts)
+    tuned = lambda w, k: jl.simulate(plant, jl.with_weights(ctrl, W=w), 3, k).u
+    assert not any(is_gain(c) for c in jax.make_jaxpr(tuned)(0.1, keys[0]).consts)
+    u_vmap = jax.jit(jax.vmap(run))(keys)
+    u_traced = jax.jit(jax.vmap(tuned, in_axes=(None, 0)))(0.1, keys)
+    for i, k in enumerate(keys):
+        u_eager = np.asarray(run(k))
+        assert np.max(np.abs(u_eager)) > 0.15 - 1e-9    # the bound is reached
+        np.testing.assert_allclose(u_vmap[i], u_eager, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(u_traced[i], u_eager, rtol=0, atol=1e-12)
+
+
 def test_ilo_ptp_converges_to_points():
     """The ILO (4.31)-(4.33) (jl.LearningObserver, alias "ilo") with PTP points: error at the
     points → 0 (Theorem 4.2)."""
