@@ -352,14 +352,19 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
         out = jl.simulate(plant, jl.with_weights(ctrl, R=p["R"], P=p["P"]), K, k)
         return out.y, out.iterations
 
-    sweep_of = lambda params, d=None: jl.sweep(fn, jax.random.key(3), n_real, params=params,
-                                               devices=d, progress=False)
+    sweep_of = lambda params, d=None, c=None: jl.sweep(fn, jax.random.key(3), n_real,
+                                                       params=params, devices=d, chunk_size=c,
+                                                       progress=False)
     call = lambda: sweep_of(grid)
     t0 = time.perf_counter()
     y, iters = call()
     first = time.perf_counter() - t0
     warm = _median_time(call, repeats)
     rate = side * side * n_real * K / warm
+    # small chunks: a step runs its chunk's slowest lane's iterations (jl.sweep's chunk_size)
+    small = 16 * len(jax.devices())
+    sweep_of(grid, None, small)
+    warm_small = _median_time(lambda: sweep_of(grid, None, small), repeats)
     warm1 = None
     if len(jax.devices()) > 1:
         d1 = jax.devices()[:1]
@@ -404,6 +409,9 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"settings (design and set-up included, after one warm-up setting): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
+    lines.append(f"with chunk_size={small} (16 items per device) instead of the automatic "
+                 f"chunks: {warm_small:.2f} s → "
+                 f"{side * side * n_real * K / warm_small / ref_rate:,.1f}× the daqp loop")
     if warm1 is not None:
         lines.append(f"on one device: {warm1:.2f} s against {warm:.2f} s on "
                      f"{len(jax.devices())} → {side * side * n_real * K / warm1 / ref_rate:,.1f}× "
@@ -414,7 +422,8 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"{t_own:.2f} s; the slowest lane's "
                  f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "
                  f"grid, {slowest(iters_own):,} at those weights")
-    return {"ratio": rate / ref_rate,
+    return {"ratio": rate / ref_rate, "small": small,
+            "ratio_small": side * side * n_real * K / warm_small / ref_rate,
             "ratio1": None if warm1 is None else side * side * n_real * K / warm1 / ref_rate}
 
 
@@ -530,8 +539,10 @@ def main(argv=None):
             lines.append(f"| {name}: lane-step / floor | {r['floor_ratio']:.0f} | {one(f1, '.0f')} "
                          f"| ≤ 10 |")
     if "weights" in res:
-        lines.append(f"| weight sweep, × NumPy + daqp loop | {res['weights']['ratio']:.1f} | "
-                     f"{one(res['weights']['ratio1'], '.1f')} | ≥ 30 |")
+        w = res["weights"]
+        lines.append(f"| weight sweep, × NumPy + daqp loop (automatic chunks; chunk_size="
+                     f"{w['small']}) | {w['ratio']:.1f}; {w['ratio_small']:.1f} | "
+                     f"{one(w['ratio1'], '.1f')} (automatic) | ≥ 30 |")
     for name in ("ch2-case2", "ch4-example1"):
         if res.get(name, {}).get("grad_ratio"):
             lines.append(f"| {name}: tuning gradient / forward | {res[name]['grad_ratio']:.2f} | "
