@@ -329,13 +329,14 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                      f"{cg:.1f} s vs {cf:.1f} s")
         lines.append(remat_line)
     lane1 = at[5]
+    x_daqp1 = None if lane1 is None else 1.0 / (lane1 * N) / daqp_rate  # batch sims/s ratio
     if lane1 is not None:
         lines.append(f"on one device ({at[0]} realisations): lane-step {lane1 * 1e6:.2f} µs, "
-                     f"{at[0] * K / (lane1 * at[0] * K * N) / daqp_rate:,.1f}× the daqp loop, "
+                     f"{x_daqp1:,.1f}× the daqp loop, "
                      f"{lane1 / t_cold:.3g} of daqp's solve from scratch, {lane1 / floor_s:.0f}× "
                      f"the floor; {n_dev} devices / 1 device = {lane / lane1:.2f}")
     return {"daqp_rate": daqp_rate, "osqp_rate": osqp_rate, "rows": rows, "lane": lane,
-            "lane1": lane1, "t_cold": t_cold, "floor_s": floor_s,
+            "lane1": lane1, "x_daqp1": x_daqp1, "t_cold": t_cold, "floor_s": floor_s,
             "lane_over_qp": lane / t_qp, "lane_over_cold": lane / t_cold, "floor_ratio": lane / floor_s,
             "grad_ratio": tg / tf if full_grad else None,
             "at": at[0], "rate": g_rate}
@@ -360,7 +361,8 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     y, iters = call()
     first = time.perf_counter() - t0
     warm = _median_time(call, repeats)
-    rate = side * side * n_real * K / warm
+    per_s = lambda t: side * side * n_real * K / t   # batch sims/s of a sweep taking t
+    rate = per_s(warm)
     # small chunks: a step runs its chunk's slowest lane's iterations (jl.sweep's chunk_size)
     small = 16 * len(jax.devices())
     sweep_of(grid, None, small)
@@ -410,12 +412,10 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
     lines.append(f"with chunk_size={small} (16 items per device) instead of the automatic "
-                 f"chunks: {warm_small:.2f} s → "
-                 f"{side * side * n_real * K / warm_small / ref_rate:,.1f}× the daqp loop")
+                 f"chunks: {warm_small:.2f} s → {per_s(warm_small) / ref_rate:,.1f}× the daqp loop")
     if warm1 is not None:
         lines.append(f"on one device: {warm1:.2f} s against {warm:.2f} s on "
-                     f"{len(jax.devices())} → {side * side * n_real * K / warm1 / ref_rate:,.1f}× "
-                     f"the daqp loop")
+                     f"{len(jax.devices())} → {per_s(warm1) / ref_rate:,.1f}× the daqp loop")
     lines.append(f"where jl.sweep's {warm:.2f} s go: the {side * side} settings' design "
                  f"(ILMPC.prepare's gains, H⁻¹, G and B, vmapped) {t_design:.2f} s; the same "
                  f"sweep with every setting at R = {own['R'][0]:g}, P = {own['P'][0]:g} "
@@ -423,8 +423,8 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "
                  f"grid, {slowest(iters_own):,} at those weights")
     return {"ratio": rate / ref_rate, "small": small,
-            "ratio_small": side * side * n_real * K / warm_small / ref_rate,
-            "ratio1": None if warm1 is None else side * side * n_real * K / warm1 / ref_rate}
+            "ratio_small": per_s(warm_small) / ref_rate,
+            "ratio1": None if warm1 is None else per_s(warm1) / ref_rate}
 
 
 def example4_lane_steps(sizes, K, repeats, lines):
@@ -522,9 +522,8 @@ def main(argv=None):
         if name in res:
             r = res[name]
             at = [x for x in r["rows"] if x[0] == r["at"]][0]
-            x1 = None if r["lane1"] is None else at[1] * r["lane"] / r["lane1"] / r["daqp_rate"]
             lines.append(f"| {name}, {r['at']} realisations, × NumPy + daqp loop | "
-                         f"{at[1] / r['daqp_rate']:.1f} | {one(x1, '.1f')} | {goal} |")
+                         f"{at[1] / r['daqp_rate']:.1f} | {one(r['x_daqp1'], '.1f')} | {goal} |")
     for name, goal in (("ch2-case2", "≤ 0.25"), ("ch4-example1", "≤ 0.02")):
         if name in res:
             r = res[name]
