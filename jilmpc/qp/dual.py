@@ -230,8 +230,10 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     tiers = k_wide is not None and _capacity(k_wide, m) > _capacity(k_max, m)
     if tiers:
         wide_iter = 2 * int(k_wide) + 8 if wide_iter is None else int(wide_iter)
-    xu = -(fac.Hinv @ f)
-    v = xu if fac.box else fac.A @ xu
+    # products as row vector × matrixᵀ: under vmap the lanes stay the leading axis of the
+    # result (M @ x gives an (m, lanes) product that every later pass reads transposed)
+    xu = -(f @ fac.Hinv.T)
+    v = xu if fac.box else xu @ fac.A.T
 
     def general(carry):
         # the carried warm start passes a barrier: a body whose inputs are all loop-invariant
@@ -304,7 +306,7 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     bhi, blo = jnp.where(fin_hi, hi, 0.0), jnp.where(fin_lo, lo, 0.0)
 
     def rows(x):
-        return x if fac.box else A @ x
+        return x if fac.box else x @ A.T
 
     def cols(y):
         return y if fac.box else y @ A
@@ -487,10 +489,10 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
 
     def refine(c):
         x, yk, _, _, _ = c
-        r1 = -(H @ x + f + cols(scatter(rows_k, yk)))
+        r1 = -(x @ H.T + f + cols(scatter(rows_k, yk)))
         r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yk - r[ri], 0.0)
-        dy = Ninv @ jnp.where(valid, (G @ r1)[ri] - r2, 0.0)   # zero on empty slots (Ninv's rows)
-        x = x + Hinv @ r1 - scatter(rows_k, dy) @ G
+        dy = Ninv @ jnp.where(valid, (r1 @ G.T)[ri] - r2, 0.0)   # zero on empty slots (Ninv's rows)
+        x = x + r1 @ Hinv.T - scatter(rows_k, dy) @ G
         y, ok = accept(x, yk + dy)
         return x, yk + dy, y, ok, jnp.asarray(False)
 

@@ -84,14 +84,14 @@ def residuals(H, f, A, lo, hi, soft, x, y, *, Ax=None):
         >>> [round(float(r), 6) for r in residuals(H, f, A, lo, hi, soft, sol.x, sol.y)]
         [0.0, 0.0, 0.0, 0.0, 1.0]
     """
-    Ax = A @ x if Ax is None else Ax
+    Ax = x @ A.T if Ax is None else Ax   # row form: lanes-major under vmap (qp.dual)
     hard = ~jnp.isfinite(soft)
     viol = jnp.maximum(jnp.maximum(Ax - hi, lo - Ax), 0.0)
     prim = jnp.max(jnp.where(hard, viol, 0.0), initial=0.0)
-    Hx = H @ x
+    Hx = x @ H.T
     zero = y is None
     y = jnp.zeros_like(Ax) if zero else y
-    dual = jnp.max(jnp.abs(Hx + f if zero else Hx + f + A.T @ y), initial=0.0)
+    dual = jnp.max(jnp.abs(Hx + f if zero else Hx + f + y @ A), initial=0.0)
     yp = jnp.maximum(y, 0.0)
     yn = jnp.minimum(y, 0.0)
     gap_hi = jnp.where(jnp.isfinite(hi), jnp.abs(hi - Ax), _BIG)
