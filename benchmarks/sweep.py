@@ -363,8 +363,9 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     warm = _median_time(call, repeats)
     per_s = lambda t: side * side * n_real * K / t   # batch sims/s of a sweep taking t
     rate = per_s(warm)
-    # small chunks: a step runs its chunk's slowest lane's iterations (jl.sweep's chunk_size)
-    small = 16 * len(jax.devices())
+    # smaller chunks than jl.sweep's automatic ones for a grid (32 items per device): a step
+    # runs its chunk's slowest lane's iterations (jl.sweep's chunk_size)
+    small = 8 * len(jax.devices())
     sweep_of(grid, None, small)
     warm_small = _median_time(lambda: sweep_of(grid, None, small), repeats)
     warm1 = None
@@ -411,7 +412,7 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"settings (design and set-up included, after one warm-up setting): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
-    lines.append(f"with chunk_size={small} (16 items per device) instead of the automatic "
+    lines.append(f"with chunk_size={small} (8 items per device) instead of the automatic "
                  f"chunks: {warm_small:.2f} s → {per_s(warm_small) / ref_rate:,.1f}× the daqp loop")
     if warm1 is not None:
         lines.append(f"on one device: {warm1:.2f} s against {warm:.2f} s on "

@@ -86,6 +86,13 @@ _MAX_AUTO_CHUNK = 4096
 # is fastest at 64-256 lanes and slower beyond, where the lanes' working set leaves the
 # cache (benchmarks/results_sweep.txt).
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
+# Most lanes per device in a parameter grid's automatic chunk, by platform, unless one block
+# (one setting's realisations) is larger. A closed loop with a QP runs, at each step, as many
+# solver iterations as the chunk's slowest lane, and a grid's settings differ in how many
+# they need, so fewer settings per chunk run faster; below about 32 lanes a step's fixed
+# per-pass cost dominates instead (benchmarks/results_sweep.txt: ch4-example1's 64 × 4 weight
+# grid and a 64 × 4 grid of ch2-case2)
+_MAX_AUTO_GRID_PER_DEVICE = {"cpu": 32}
 # Largest compiled chunk in an automatic chunk (bytes, XLA's memory analysis), by platform: on
 # CPU a chunk whose lanes carry large data of their own runs faster in fewer lanes (a weight
 # grid of ch4-example1, each lane its own factors: 1.15 GiB at 256 lanes, 1.3-1.6x faster in
@@ -194,11 +201,12 @@ def config_hash(fn: Callable, keys, params, n: int, extra: Any = None) -> str:
 
 
 def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, budget: int,
-                cache: dict, block: int = 1) -> int:
+                cache: dict, block: int = 1, cap: int | None = None) -> int:
     """Chunk size from XLA's memory analysis (arguments + outputs + temporaries) of the
     compiled chunk function itself.
 
-    First the largest chunk wanted (all items, capped per device on CPU) is compiled; if it
+    First the largest chunk wanted (all items, at most ``cap``, default :func:`_auto_cap`) is
+    compiled; if it
     fits ``budget`` (on CPU at most ``_MAX_AUTO_BYTES``) it is used, and its executable is the
     one the sweep then runs (no extra compile). Otherwise a second compile on one unit
     (block × devices) of items gives a linear model (fixed + per-item bytes) and the model's
@@ -229,7 +237,7 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     def round_unit(c):
         return max(unit, -(-int(c) // unit) * unit)
 
-    target = round_unit(min(total, max(_auto_cap(devices), unit)))
+    target = round_unit(min(total, max(_auto_cap(devices) if cap is None else cap, unit)))
     big = used(target)
     if big <= budget or target == unit:
         return target
@@ -245,9 +253,13 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     return chunk
 
 
-def _auto_cap(devices) -> int:
-    """Most items in an automatic chunk: the platform's cap per device, at most 4096."""
-    per = _MAX_AUTO_PER_DEVICE.get(devices[0].platform, _MAX_AUTO_CHUNK)
+def _auto_cap(devices, block: int | None = None) -> int:
+    """Most items in an automatic chunk: the platform's cap per device, at most 4096; with a
+    grid's ``block`` (realisations per setting), also the grid cap per device or one block."""
+    platform = devices[0].platform
+    per = _MAX_AUTO_PER_DEVICE.get(platform, _MAX_AUTO_CHUNK)
+    if block is not None and platform in _MAX_AUTO_GRID_PER_DEVICE:
+        per = min(per, max(_MAX_AUTO_GRID_PER_DEVICE[platform], block))
     return min(per * len(devices), _MAX_AUTO_CHUNK)
 
 
@@ -537,10 +549,12 @@ def sweep(
             per device (arguments, outputs and temporaries, all counted per item),
             at most 256 items per device and 512 MiB on CPU (larger vmaps run slower
             there; the byte cap shrinks chunks whose items carry large data of their own,
-            such as a weight grid's per-setting factors). A closed loop with a QP runs, at
-            each step, as many solver iterations as the chunk's slowest item, so a weight
-            grid whose settings differ in difficulty can run faster in small chunks (16–32
-            items for ch4-example1's 64 × 4 grid, 0.7× the time; benchmarks/results_sweep.txt).
+            such as a weight grid's per-setting factors). With a grid, on CPU also at most
+            32 items per device or one block: a closed loop with a QP runs, at each step,
+            as many solver iterations as the chunk's slowest item, and settings differ in
+            difficulty (ch4-example1's 64 × 4 weight grid ran in about 0.6–0.8× the time of
+            128 items per device, a ch2-case2 grid in 0.8×; benchmarks/results_sweep.txt).
+            Pass ``chunk_size`` to choose otherwise (8 items per device for that ch4-example1 grid).
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all processes' devices after ``jax.distributed.initialize``); each runs
             its own slice, with no communication between them. On a CPU,
@@ -633,7 +647,8 @@ def sweep(
         except TypeError:
             mem_cache = {}
         chunk = _auto_chunk(run_chunk, key_data, params, n, devices, shard, total,
-                            memory_budget, mem_cache, block)
+                            memory_budget, mem_cache, block,
+                            None if params is None else _auto_cap(devices, block))
     else:
         unit = block * n_dev
         chunk = -(-min(chunk_size, -(-total // unit) * unit) // unit) * unit

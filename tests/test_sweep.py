@@ -230,6 +230,23 @@ def test_auto_chunk_fits_memory_budget_and_cpu_cap(tmp_path, monkeypatch):
     np.testing.assert_allclose(capped["norm"], whole["norm"], rtol=0, atol=1e-12)
 
 
+def test_auto_chunk_of_a_grid_holds_few_settings(tmp_path):
+    """chunk_size=None with a grid: on CPU at most 32 items per device, or one block where a
+    setting's realisations are more (module constant), and the values those of a loop."""
+    key = jax.random.key(5)
+    n_dev = len(jax.devices())
+    params = {"gain": np.linspace(0.2, 0.7, 20)}
+    out = sweep(toy, key, 4, params=params, checkpoint_dir=tmp_path / "a", progress=False)
+    cap = sweep_module._MAX_AUTO_GRID_PER_DEVICE["cpu"]
+    assert _manifest(tmp_path / "a")["chunk_size"] == min(cap * n_dev, -(-80 // (4 * n_dev)) * 4 * n_dev)
+    ref = loop_reference(toy, key, 4, params)
+    np.testing.assert_allclose(out["norm"], ref["norm"], rtol=0, atol=1e-12)
+    # 100 realisations per setting: one block (100 items) per device, more than the cap
+    two = {"gain": np.array([0.3, 0.6])}
+    sweep(toy, key, 100, params=two, checkpoint_dir=tmp_path / "b", progress=False)
+    assert _manifest(tmp_path / "b")["chunk_size"] == 100 * n_dev
+
+
 def test_stats_and_plot(tmp_path):
     v = np.random.default_rng(0).lognormal(size=(50, 6))
     s = sweep_stats(v, q=(0.1, 0.5, 0.9))
