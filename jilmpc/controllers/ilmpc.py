@@ -634,12 +634,15 @@ class ILMPCRunner(AbstractRunner):
         )
         if not c.constrained:
             g = jax.tree.map(lambda a: a[t], self.gains)
-            du = sum(g[k] @ vec[k] for k in vec)
+            du = sum(vec[k] @ g[k].T for k in vec)
             info = no_info()
             qx, qy = bs.qx, bs.qy
         else:
             M = jax.tree.map(lambda a: a[t], self.mats)
-            f = sum(M[k] @ vec[k] for k in ("e", "x", "du", "um", "ul", "d"))
+            # products as vector @ mapᵀ here and in _bounds: under vmap the lanes stay the
+            # leading axis (map @ vector gives (n_z, lanes), which every pass after it reads
+            # transposed: the bounds' assembly, their finiteness test, the QP)
+            f = sum(vec[k] @ M[k].T for k in ("e", "x", "du", "um", "ul", "d"))
             lo, hi, ysl = self._bounds(M, vec, _window(mem.y[1:], t, p0))
             if c.box:  # intersect the u and Δu boxes (both on Δu^m)
                 nb = len(c.blocks)
@@ -653,7 +656,7 @@ class ILMPCRunner(AbstractRunner):
             y0 = jnp.where(t == 0, mem.qy[0], self._shift(bs.qy[tp], rows=True))
             qx_t, qy_t, status, iters = self._solve(t, prep, f, lo, hi, x0, y0)
             du = qx_t[:nu]
-            Ax = qx_t if c.box else self.Acon[t] @ qx_t
+            Ax = qx_t if c.box else qx_t @ self.Acon[t].T
             dist = jnp.maximum(lo - Ax, 0.0) + jnp.maximum(Ax - hi, 0.0)
             slack = jnp.max(jnp.where(ysl, dist, 0.0)) if c.n_rows else jnp.zeros(())
             info = StepInfo(slack, status, iters)
@@ -758,15 +761,15 @@ class ILMPCRunner(AbstractRunner):
                 lo, hi = jnp.tile(c.u_lo, m0) - um, jnp.tile(c.u_hi, m0) - um
                 mk = cu
             elif b == "du":
-                base = M["IL"] @ um - jnp.asarray(np.eye(m0 * nu, nu)) @ vec["ul"]
+                base = um @ M["IL"].T - vec["ul"] @ jnp.asarray(np.eye(m0 * nu, nu)).T
                 lo, hi = jnp.tile(c.du_lo, m0) - base, jnp.tile(c.du_hi, m0) - base
                 mk = cu
             elif b == "Du":
                 lo, hi = jnp.tile(c.Du_lo, m0), jnp.tile(c.Du_hi, m0)
                 mk = cu
             else:
-                base = (yprev - M["G"][:, :nu] @ vec["du"] + M["F"] @ vec["x"]
-                        + M["Gd"] @ vec["d"])
+                base = (yprev - vec["du"] @ M["G"][:, :nu].T + vec["x"] @ M["F"].T
+                        + vec["d"] @ M["Gd"].T)
                 lo, hi = jnp.tile(c.y_lo, p0) - base, jnp.tile(c.y_hi, p0) - base
                 mk = ry
             los.append(jnp.where(mk, lo, -inf))
