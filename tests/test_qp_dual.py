@@ -283,3 +283,21 @@ def test_wide_solve_under_vmap_changes_only_the_lanes_that_need_it():
     # (a batched and a single product) differently, and the set's M_SS carries that
     # rounding into x at ~1e-12 relative (each answer passes the 1e-12 KKT test)
     np.testing.assert_allclose(np.asarray(x2)[0], np.asarray(alone[0]), rtol=0, atol=10 * tol)
+
+
+def test_arg_matches_jnp_argmax_and_argmin_with_ties_nans_and_infs():
+    """qp.dual's argmax/argmin as two plain reductions: the first extreme index, a NaN first
+    (jnp.argmax's rule), also under vmap and on booleans as int32 (the free-slot search)."""
+    from jilmpc.qp.dual import _arg
+
+    rng = np.random.default_rng(3)
+    rows = [rng.integers(-2, 3, 9).astype(float) for _ in range(40)]   # many ties
+    rows += [np.full(9, -np.inf), np.full(9, np.inf), np.array([1.0, np.nan, 3.0, np.nan] + [0.0] * 5),
+             np.array([-np.inf, 2.0, np.inf, np.inf, 0.0, 1.0, 2.0, 3.0, 4.0])]
+    X = jnp.asarray(np.stack(rows))
+    for best, ref in ((jnp.max, jnp.argmax), (jnp.min, jnp.argmin)):
+        got = jax.jit(jax.vmap(lambda x, best=best: _arg(x, best)))(X)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(jax.vmap(ref)(X)))
+    B = jnp.asarray(rng.random((30, 7)) < 0.7)
+    got = jax.vmap(lambda b: _arg(b.astype(jnp.int32), jnp.min))(B)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(jax.vmap(jnp.argmin)(B)))

@@ -126,6 +126,16 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, B=B, d=d, e=sg(e), box=box)
 
 
+def _arg(x, best):
+    """jnp.argmax / jnp.argmin of a 1-D x (best: jnp.max / jnp.min) as two plain reductions,
+    the extreme value and the first index holding it (a NaN counts as the extreme, as in
+    jnp.argmax): under vmap XLA's CPU backend runs the (value, index) reduction of argmax as
+    one slow pass."""
+    b = best(x)
+    hit = (x == b) | (x != x)
+    return jnp.min(jnp.where(hit, jnp.arange(x.shape[0], dtype=jnp.int32), x.shape[0] - 1))
+
+
 def _coeffs(B, Ninv, rows_k, p):
     """Row p's column on the set, u = M_Sp = B_S B_pᵀ (zero on empty slots; p is not in
     the set, so E adds nothing), and its coefficients w = Ninv u. Ninv = (M_SS)⁻¹ in slot
@@ -148,7 +158,7 @@ def _border(Ninv, rows_k, p, u, w, mpp, tol):
     (numerically) dependent on the set (γ ≤ tol·|mpp|)."""
     k = rows_k.shape[0]
     valid = rows_k >= 0
-    s = jnp.argmin(valid)
+    s = _arg(valid.astype(jnp.int32), jnp.min)
     gam = mpp - u @ w
     ok = _independent(gam, mpp, jnp.all(valid), tol)
     es = jnp.arange(k) == s
@@ -362,15 +372,15 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         # pending row p: the first multiplier of S that reaches zero blocks (its row leaves)
         blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
         ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
-        jb = jnp.argmin(ratio)
+        jb = _arg(ratio, jnp.min)
         step = jnp.clip(ratio[jb], 0.0, 1.0)
         partial = (p >= 0) & (step < 1.0)
         wrong = valid & ~seq & ((sup & (yt < -ty)) | (~sup & (yt > ty)))
         any_wrong = jnp.any(wrong)
-        jw = jnp.argmax(jnp.where(wrong, jnp.abs(yt), -1.0))
+        jw = _arg(jnp.where(wrong, jnp.abs(yt), -1.0), jnp.max)
         ins = jnp.zeros((m,), bool).at[ri].max(valid)
         viol, tr = _violations(rt, lo, hi, ins)
-        q = jnp.argmax(viol).astype(jnp.int32)
+        q = _arg(viol, jnp.max)
         violated = viol[q] > tr
         optimal = ~partial & ~any_wrong & ~violated
         return _Change(jb, step, partial, any_wrong, jw, q, optimal, violated)
@@ -412,7 +422,7 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         sw = sig * w
         seq = eq[ri]
         tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
-        jd = jnp.argmin(tdep)
+        jd = _arg(tdep, jnp.min)
         tstar = tdep[jd]
         # at most one drop, then at most one add (both for a dependent q), each a rank-one
         # update of (M_SS)⁻¹; q's coefficients come through the drop (no second product)
