@@ -201,14 +201,14 @@ def config_hash(fn: Callable, keys, params, n: int, extra: Any = None) -> str:
 
 
 def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, budget: int,
-                cache: dict, block: int = 1, cap: int | None = None) -> int:
+                cache: dict, block: int = 1) -> int:
     """Chunk size from XLA's memory analysis (arguments + outputs + temporaries) of the
     compiled chunk function itself.
 
-    First the largest chunk wanted (all items, at most ``cap``, default :func:`_auto_cap`) is
-    compiled; if it
-    fits ``budget`` (on CPU at most ``_MAX_AUTO_BYTES``) it is used, and its executable is the
-    one the sweep then runs (no extra compile). Otherwise a second compile on one unit
+    First the largest chunk wanted (all items, at most :func:`_auto_cap`'s cap, with a grid's
+    when ``params`` are given) is compiled; if it fits ``budget`` (on CPU at most
+    ``_MAX_AUTO_BYTES``) it is used, and its executable is the one the sweep then runs (no
+    extra compile). Otherwise a second compile on one unit
     (block × devices) of items gives a linear model (fixed + per-item bytes) and the model's
     chunk is shrunk until its compiled program fits; a shrunk chunk is evened out over the
     chunks it makes (the last chunk is padded to the chunk size, so 256 items in chunks of at
@@ -237,7 +237,8 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     def round_unit(c):
         return max(unit, -(-int(c) // unit) * unit)
 
-    target = round_unit(min(total, max(_auto_cap(devices) if cap is None else cap, unit)))
+    cap = _auto_cap(devices, None if params is None else block)
+    target = round_unit(min(total, max(cap, unit)))
     big = used(target)
     if big <= budget or target == unit:
         return target
@@ -647,8 +648,7 @@ def sweep(
         except TypeError:
             mem_cache = {}
         chunk = _auto_chunk(run_chunk, key_data, params, n, devices, shard, total,
-                            memory_budget, mem_cache, block,
-                            None if params is None else _auto_cap(devices, block))
+                            memory_budget, mem_cache, block)
     else:
         unit = block * n_dev
         chunk = -(-min(chunk_size, -(-total // unit) * unit) // unit) * unit

@@ -761,7 +761,7 @@ class ILMPCRunner(AbstractRunner):
                 lo, hi = jnp.tile(c.u_lo, m0) - um, jnp.tile(c.u_hi, m0) - um
                 mk = cu
             elif b == "du":
-                base = um @ M["IL"].T - vec["ul"] @ jnp.asarray(np.eye(m0 * nu, nu)).T
+                base = um @ M["IL"].T - jnp.pad(vec["ul"], (0, (m0 - 1) * nu))  # u(t−1) on the first move
                 lo, hi = jnp.tile(c.du_lo, m0) - base, jnp.tile(c.du_hi, m0) - base
                 mk = cu
             elif b == "Du":
