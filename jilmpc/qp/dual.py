@@ -357,7 +357,7 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         b = jnp.where(up[ri], bhi[ri], blo[ri])
         yk = Ninv @ jnp.where(valid, v[ri] - b, 0.0)
         yk = jnp.where(valid, yk, 0.0)
-        xk = xu - scatter(rows_k, yk) @ G     # a dense product with the shared G
+        xk = xu - yk @ G[ri]
         return yk, xk, rows(xk)
 
     def decide(rows_k, up, yc, p, yt, rt):
@@ -501,8 +501,9 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         x, yk, _, _, _ = c
         r1 = -(x @ H.T + f + cols(scatter(rows_k, yk)))
         r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yk - r[ri], 0.0)
-        dy = Ninv @ jnp.where(valid, (r1 @ G.T)[ri] - r2, 0.0)   # zero on empty slots (Ninv's rows)
-        x = x + r1 @ Hinv.T - scatter(rows_k, dy) @ G
+        Gs = G[ri]
+        dy = Ninv @ jnp.where(valid, Gs @ r1 - r2, 0.0)   # zero on empty slots (Ninv's rows)
+        x = x + r1 @ Hinv.T - dy @ Gs
         y, ok = accept(x, yk + dy)
         return x, yk + dy, y, ok, jnp.asarray(False)
 
