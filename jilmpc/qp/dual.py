@@ -4,7 +4,7 @@ minimise ½xᵀHx + fᵀx  s.t.  lo ≤ A x ≤ hi  (soft rows: ½·w·dist(a_i�
 for many (f, lo, hi) with the same H ≻ 0, A and soft weights, as in a closed loop where
 every realisation solves the same step's QP. :func:`prepare_dual` factorises once:
 
-    H⁻¹ (from the Cholesky factor L, H = L Lᵀ),   G = A H⁻¹,   B = A L⁻ᵀ,
+    L⁻¹ and H⁻¹ (from the Cholesky factor L, H = L Lᵀ),   B = A L⁻ᵀ,
 
 and the dual matrix M = A H⁻¹ Aᵀ + E = B Bᵀ + E, E = diag(1/w) on soft rows (0 on hard
 rows: the soft penalty regularises the dual by 1/w), is never formed: the solve reads only
@@ -13,7 +13,7 @@ per step; across a weight sweep's settings it would be the largest array by far.
 On a working set S (row i at bound b_i, the upper one when y_i > 0) the KKT system of
 :mod:`jilmpc.qp.kkt` reduces to the dual system
 
-    (M_SS) y_S = A_S x_u − b_S,   x = x_u − G_Sᵀ y_S,   x_u = −H⁻¹ f,
+    (M_SS) y_S = A_S x_u − b_S,   x = x_u − L⁻ᵀ B_Sᵀ y_S,   x_u = −H⁻¹ f,
 
 where a warm start gives no rows and x_u meets every bound, (x_u, 0) itself, accepted at
 the KKT test below without a working set; otherwise :func:`solve_dual` costs, per
@@ -71,7 +71,8 @@ class DualFactors(eqx.Module):
 
     Attributes:
         H, A, soft: (n, n), (m, n), (m,) the problem data (soft: inf on hard rows).
-        Hinv: (n, n) H⁻¹. G: (m, n) A H⁻¹. B: (m, n) A L⁻ᵀ (M = B Bᵀ + diag(e)).
+        Hinv: (n, n) H⁻¹. Linv: (n, n) L⁻¹. B: (m, n) A L⁻ᵀ (M = B Bᵀ + diag(e);
+            A H⁻¹ = B L⁻¹ is not stored: a set's rows of it are B_S L⁻¹).
             d: (m,) diag(M). e: (m,) 1/w on soft rows, 0 on hard rows.
         box: A = I (row values are x itself; no product with A).
     """
@@ -80,7 +81,7 @@ class DualFactors(eqx.Module):
     A: jax.Array
     soft: jax.Array
     Hinv: jax.Array
-    G: jax.Array
+    Linv: jax.Array
     B: jax.Array
     d: jax.Array
     e: jax.Array
@@ -119,11 +120,10 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=H.dtype), lower=True)
     Hinv = Linv.T @ Linv
     B = As @ Linv.T                      # A L⁻ᵀ
-    G = B @ Linv                         # A H⁻¹
     # the Gram form (M_Sp = B_S B_pᵀ, diag B_i B_iᵀ + e_i) keeps the Schur complements γ of
-    # M_SS ≥ 0 to rounding, which the dependence test reads at 1e-12 (G Aᵀ does not)
+    # M_SS ≥ 0 to rounding, which the dependence test reads at 1e-12 (A H⁻¹ Aᵀ does not)
     d = jnp.sum(B * B, axis=1) + sg(e)
-    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, G=G, B=B, d=d, e=sg(e), box=box)
+    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, Linv=Linv, B=B, d=d, e=sg(e), box=box)
 
 
 def _arg(x, best):
@@ -306,7 +306,7 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     x_u = −H⁻¹f and its row values v = A x_u. Returns (x, y, ok, iterations, over): over,
     the warm set has more than k_max rows (with ``skip_over`` such a solve stops at once,
     not accepted; else the set is cut)."""
-    H, Hinv, G, B, dM, e, A = fac.H, fac.Hinv, fac.G, fac.B, fac.d, fac.e, fac.A
+    H, Hinv, Linv, B, dM, e, A = fac.H, fac.Hinv, fac.Linv, fac.B, fac.d, fac.e, fac.A
     dt = Hinv.dtype
     m, n = A.shape
     k = _capacity(k_max, m)
@@ -357,7 +357,7 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         b = jnp.where(up[ri], bhi[ri], blo[ri])
         yk = Ninv @ jnp.where(valid, v[ri] - b, 0.0)
         yk = jnp.where(valid, yk, 0.0)
-        xk = xu - yk @ G[ri]
+        xk = xu - (yk @ B[ri]) @ Linv      # G_Sᵀ y_S = L⁻ᵀ B_Sᵀ y_S
         return yk, xk, rows(xk)
 
     def decide(rows_k, up, yc, p, yt, rt):
@@ -483,10 +483,10 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     # (under vmap no lane pays for it unless one needs it). The step is solved through the
     # same Schur complement: with the stationarity residual r1 = −(Hx + f + A_Sᵀy_S) and the
     # set's r2 = b_S + e_S y_S − A_S x,
-    #     M_SS δy = G_S r1 − r2,   δx = H⁻¹ r1 − G_Sᵀ δy.
+    #     M_SS δy = G_S r1 − r2,   δx = H⁻¹ r1 − G_Sᵀ δy,   G_S = A_S H⁻¹ = B_S L⁻¹.
     # Both residuals are needed: x = x_u − G_Sᵀ y loses digits to cancellation when
     # x_u = −H⁻¹f is far larger than x (strongly active rows), and a correction of y alone
-    # through G would leave H·G_Sᵀ − A_Sᵀ's rounding in the stationarity residual
+    # through G_S would leave H·G_Sᵀ − A_Sᵀ's rounding in the stationarity residual
     ri = jnp.maximum(rows_k, 0)
     reached = done & ~bad
 
@@ -501,9 +501,9 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         x, yk, _, _, _ = c
         r1 = -(x @ H.T + f + cols(scatter(rows_k, yk)))
         r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yk - r[ri], 0.0)
-        Gs = G[ri]
-        dy = Ninv @ jnp.where(valid, Gs @ r1 - r2, 0.0)   # zero on empty slots (Ninv's rows)
-        x = x + r1 @ Hinv.T - dy @ Gs
+        Bs, s = B[ri], r1 @ Linv.T                        # G_S r1 = B_S L⁻¹ r1
+        dy = Ninv @ jnp.where(valid, s @ Bs.T - r2, 0.0)  # zero on empty slots (Ninv's rows)
+        x = x + (s - dy @ Bs) @ Linv                      # H⁻¹ r1 − G_Sᵀ δy
         y, ok = accept(x, yk + dy)
         return x, yk + dy, y, ok, jnp.asarray(False)
 
