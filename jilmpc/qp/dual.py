@@ -306,8 +306,8 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     x_u = −H⁻¹f and its row values v = A x_u. Returns (x, y, ok, iterations, over): over,
     the warm set has more than k_max rows (with ``skip_over`` such a solve stops at once,
     not accepted; else the set is cut)."""
-    H, Hinv, Linv, B, dM, e, A = fac.H, fac.Hinv, fac.Linv, fac.B, fac.d, fac.e, fac.A
-    dt = Hinv.dtype
+    H, Linv, B, dM, e, A = fac.H, fac.Linv, fac.B, fac.d, fac.e, fac.A
+    dt = Linv.dtype
     m, n = A.shape
     k = _capacity(k_max, m)
     hard = e == 0
