@@ -33,7 +33,11 @@ a chunk), and each case's table and the goals also give the lane-step time on on
 Usage: ``python benchmarks/sweep.py [--quick]``; the full output is also written to
 ``benchmarks/results_sweep.txt`` (``--quick``: tiny sizes, a smoke run of every part,
 only printed unless ``--out`` is given). An existing results file is replaced only after a
-yes at the terminal or with ``--force``. Times are medians of repeats in one process.
+yes at the terminal or with ``--force``. Times are medians of repeats in one process, each
+of at least 3 calls and of as many more as sum to 2 s. The goals' ratios against daqp are
+also measured paired: 7 rounds, each timing jl.sweep and the daqp loop one after the other
+(so the machine's speed, which drifts over the minutes of a run, is the same for both), with
+the median and range of the rounds' ratios.
 """
 
 from __future__ import annotations
@@ -112,11 +116,13 @@ class _quiet_stdout:
         os.close(self.saved)
 
 
-def _median_time(fn, repeats: int, cpu: bool = False):
-    """Median wall time of ``repeats`` calls (and, with ``cpu``, the median process CPU
-    time: all threads, less sensitive than wall time to other processes on the cores)."""
+def _median_time(fn, repeats: int, cpu: bool = False, min_time: float = 0.0):
+    """Median wall time of at least ``repeats`` calls, and more until they sum to
+    ``min_time`` seconds (at most 200: a median of 3 short calls moves with every stall of
+    the machine), and, with ``cpu``, the median process CPU time (all threads, less
+    sensitive than wall time to other processes on the cores)."""
     ts, cs = [], []
-    for _ in range(repeats):
+    while len(ts) < repeats or (sum(ts) < min_time and len(ts) < 200):
         c0, t0 = time.process_time(), time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
@@ -156,37 +162,40 @@ def floor_flops(ctrl) -> dict:
             "total": 2 * nz * n_in + 2 * nz * nz + 2 * m * nz}
 
 
-def _sweep_rates(fn, sizes, repeats, steps, key=2, repeat_up_to=256, one_device=False):
+def _sweep_rates(fn, sizes, repeats, steps, key=2, repeat_up_to=256, one_device=False,
+                 min_time=0.0):
     """[(n, batch sims/s, per CPU-s, compile s, lane-step s, lane-step s on one device)] of
     jl.sweep(fn) at each n (all devices; with ``one_device`` and more than one device, also
     on ``jax.devices()[:1]``, else None), and the output of the first call; ``steps``:
     (batches, N) of one realisation; one warm call (not the median of ``repeats``) above
-    ``repeat_up_to`` realisations."""
+    ``repeat_up_to`` realisations (and at most ``min_time`` s of calls, :func:`_median_time`)."""
     K, N = steps
     rows, out0 = [], None
     for n in sizes:
-        reps = repeats if n <= repeat_up_to else 1
+        reps, least = (repeats, min_time) if n <= repeat_up_to else (1, 0.0)
         call = lambda n=n, d=None: jl.sweep(fn, jax.random.key(key), n, devices=d, progress=False)
         t0 = time.perf_counter()
         out = call()
         first = time.perf_counter() - t0
         out0 = out if out0 is None else out0
-        warm, cpu = _median_time(call, reps, cpu=True)
+        warm, cpu = _median_time(call, reps, cpu=True, min_time=least)
         one = None
         if one_device and len(jax.devices()) > 1 and n <= repeat_up_to:
             d1 = jax.devices()[:1]
             call(n, d1)
-            one = _median_time(lambda n=n, d1=d1, call=call: call(n, d1), reps) / (n * K * N)
+            one = _median_time(lambda n=n, d1=d1, call=call: call(n, d1), reps,
+                               min_time=least) / (n * K * N)
         rows.append((n, n * K / warm, n * K / cpu, first - warm, warm / (n * K * N), one))
     return rows, out0
 
 
-def _ref_rate(ref, plant, K, n_real, repeats):
-    """Median batch sims/s of a reference loop over ``n_real`` realisations (and, for daqp,
-    the fraction of its wall time in daqp's own solve and in the solve call)."""
+def _ref_rate(ref, plant, K, n_real, repeats, min_time=0.0):
+    """Median batch sims/s of at least ``repeats`` runs of a reference loop over ``n_real``
+    realisations, and more until they sum to ``min_time`` s (and, for daqp, the fraction of
+    its wall time in daqp's own solve and in the solve call)."""
     keys = jax.random.split(jax.random.key(1), n_real)
     ts, split = [], []
-    for _ in range(repeats):
+    while len(ts) < repeats or (sum(ts) < min_time and len(ts) < 200):
         if isinstance(ref, DaqpReference):
             ref.reset_timers()
         t0 = time.perf_counter()
@@ -207,7 +216,7 @@ def _check(y, u, out):
 
 
 def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, profile_n=256,
-          rate=None):
+          rate=None, min_time=0.0, rounds=0):
     plant, ctrl, wname = build()
     key = jax.random.key(0)
     N = ctrl.N
@@ -216,7 +225,8 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         rec = jl.simulate(plant, ctrl, K, k)
         return rec.y, rec.u
 
-    rows, (ys, us) = _sweep_rates(fn, sizes, repeats, (K, N), one_device=True)
+    rows, (ys, us) = _sweep_rates(fn, sizes, repeats, (K, N), one_device=True,
+                                  min_time=min_time)
 
     # agreement of the sweep's realisation 0 with both references, same key
     k0 = jax.random.split(jax.random.key(2), sizes[0])[0]
@@ -228,8 +238,9 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         o_dy, o_du = _check(ys[0], us[0], osqp_ref.run(plant, K, k0))
     u_scale = float(np.max(np.abs(us[0])))
 
-    daqp_rate, (f_solve, f_call, t_qp, it_qp) = _ref_rate(daqp_ref, plant, K, ref_real, repeats)
-    osqp_rate, _ = _ref_rate(osqp_ref, plant, K, ref_real, repeats)
+    daqp_rate, (f_solve, f_call, t_qp, it_qp) = _ref_rate(daqp_ref, plant, K, ref_real, repeats,
+                                                          min_time)
+    osqp_rate, _ = _ref_rate(osqp_ref, plant, K, ref_real, repeats, min_time)
 
     # floor: minimal per-lane-step FLOPs over the GEMM rate of the lane-batched f product
     fl = floor_flops(ctrl)
@@ -249,7 +260,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
 
         known = {r[0]: r[4] for r in rows}
         prof = [known[profile_n] if f is fn and profile_n in known
-                else _sweep_rates(f, (profile_n,), repeats, (K, N))[0][0][4]
+                else _sweep_rates(f, (profile_n,), repeats, (K, N), min_time=min_time)[0][0][4]
                 for f in (fn, fn_free, fn_plant)]
 
     # tuning gradient vs forward (8 realisations)
@@ -267,14 +278,14 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         t0 = time.perf_counter()
         jax.block_until_ready(g(w0, key))
         cg = time.perf_counter() - t0
-        tf = _median_time(lambda: f(w0, key), repeats)
-        tg = _median_time(lambda: g(w0, key), repeats)
+        tf = _median_time(lambda: f(w0, key), repeats, min_time=min_time)
+        tg = _median_time(lambda: g(w0, key), repeats, min_time=min_time)
         # tune's memory-bounded loss: jax.checkpoint per batch (simulate(remat=True))
         loss_r = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
                                      n_realisations=8, remat="batch")
         cg_r = jax.jit(jax.value_and_grad(loss_r)).lower(w0, key).compile()
         cg_0 = g.lower(w0, key).compile()
-        tr = _median_time(lambda: cg_r(w0, key), repeats)
+        tr = _median_time(lambda: cg_r(w0, key), repeats, min_time=min_time)
         vr, gr = cg_r(w0, key)
         v0, g0 = g(w0, key)
         remat_line = (f"  with remat='batch': value_and_grad {tr * 1e3:.1f} ms → ratio "
@@ -285,13 +296,31 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
 
     at = [r for r in rows if r[0] <= 256][-1]  # the goal's row: 256 realisations (or fewer)
     lane = at[4]
+    # the goals' ratios once more from alternating calls (the machine's speed drifts over the
+    # minutes between the measurements above): per round, jl.sweep at the goal's row, the
+    # daqp loop and one realisation's QPs solved from scratch by daqp
+    paired = None
+    if rounds:
+        cold_ref = DaqpReference(ctrl, cold=True)
+        sweep_at = lambda: jl.sweep(fn, jax.random.key(2), at[0], progress=False)
+        keys = jax.random.split(jax.random.key(1), ref_real)
+        x_daqp, x_cold = [], []
+        ref_loop = lambda: [daqp_ref.run(plant, K, k) for k in keys]
+        for _ in range(rounds):   # each a median of calls summing to a quarter of min_time
+            ts = _median_time(sweep_at, 1, min_time=min_time / 4)
+            tr = _median_time(ref_loop, 1, min_time=min_time / 4)
+            cold_ref.reset_timers()
+            cold_ref.run(plant, K, keys[0])
+            x_daqp.append(at[0] * tr / (ref_real * ts))
+            x_cold.append(ts / (at[0] * K * N) / (cold_ref.cold_time / cold_ref.n_qp))
+        paired = {"x_daqp": _spread(x_daqp), "over_cold": _spread(x_cold), "rounds": rounds}
     lines.append(f"\n## {name}: N = {N}, K = {K} batches per realisation, n_z = {ctrl.n_z}, "
                  f"{ctrl.n_rows} constraint rows, blocks {ctrl.blocks}")
     lines.append(f"trajectories vs jl.sweep's realisation 0 (K = {K}; max |u| = {u_scale:.3g}): "
                  f"NumPy + daqp max |Δy| = {d_dy:.1e}, |Δu| = {d_du:.1e}; "
                  f"NumPy + OSQP |Δy| = {o_dy:.1e}, |Δu| = {o_du:.1e}")
-    lines.append(f"NumPy + daqp reference: {daqp_rate:10.1f} batch sims/s (median of {repeats} runs "
-                 f"of {ref_real} realisations); daqp's own solve {100 * f_solve:.1f} % of its wall "
+    lines.append(f"NumPy + daqp reference: {daqp_rate:10.1f} batch sims/s (median of ≥ {repeats} runs "
+                 f"of {ref_real} realisations, ≥ {min_time:g} s in all); daqp's own solve {100 * f_solve:.1f} % of its wall "
                  f"time, the solve call (update + solve + Python) {100 * f_call:.1f} %, the rest of "
                  f"the loop {100 * (1 - f_call):.1f} %; daqp solve {t_qp * 1e6:.2f} µs per QP "
                  f"({it_qp:.1f} iterations, warm from the previous active set at that t); the same QPs "
@@ -309,6 +338,14 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
     lines.append(f"lane-step at {at[0]} realisations / daqp's solve of the same QP: "
                  f"{lane / t_qp:.3g} warm, {lane / t_cold:.3g} from scratch "
                  f"(goal ≤ {0.25 if 'ch2' in name else 0.02})")
+    if paired:
+        (xm, xa, xb), (cm, ca, cb) = paired["x_daqp"], paired["over_cold"]
+        lines.append(f"paired ({rounds} rounds, each jl.sweep at {at[0]} realisations and the "
+                     f"daqp loop over {ref_real} realisations (medians of calls summing to "
+                     f"{min_time / 4:g} s), then one realisation's QPs solved from scratch by "
+                     f"daqp): × daqp loop {xm:,.1f} (rounds {xa:,.1f}–"
+                     f"{xb:,.1f}); lane-step / daqp's solve from scratch {cm:.3g} ({ca:.3g}–"
+                     f"{cb:.3g})")
     lines.append(f"floor: {fl['total']:,} FLOPs per lane-step (f: {fl['f']:,}, H⁻¹ solve: "
                  f"{fl['solve']:,}, A z: {fl['Az']:,}) / {g_rate / 1e9:.2f} GFLOP/s "
                  f"(float64 GEMM 256 × {fl['n_in']} × {ctrl.n_z}, this run) = "
@@ -339,10 +376,15 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
             "lane1": lane1, "x_daqp1": x_daqp1, "t_cold": t_cold, "floor_s": floor_s,
             "lane_over_qp": lane / t_qp, "lane_over_cold": lane / t_cold, "floor_ratio": lane / floor_s,
             "grad_ratio": tg / tf if full_grad else None,
-            "at": at[0], "rate": g_rate}
+            "at": at[0], "rate": g_rate, "paired": paired}
 
 
-def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
+def _spread(values):
+    """(median, min, max) of a list of per-round ratios."""
+    return statistics.median(values), min(values), max(values)
+
+
+def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines, min_time=0.0, rounds=0):
     """ch4-example1 over an (R, P) grid: jl.sweep over jl.grid against the daqp loop."""
     plant, ctrl, _ = ch4_example1()
     side = int(round(n_w ** 0.5))
@@ -360,19 +402,19 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     t0 = time.perf_counter()
     y, iters = call()
     first = time.perf_counter() - t0
-    warm = _median_time(call, repeats)
+    warm = _median_time(call, repeats, min_time=min_time)
     per_s = lambda t: side * side * n_real * K / t   # batch sims/s of a sweep taking t
     rate = per_s(warm)
     # smaller chunks than jl.sweep's automatic ones for a grid (32 items per device): a step
     # runs its chunk's slowest lane's iterations (jl.sweep's chunk_size)
     small = 8 * len(jax.devices())
     sweep_of(grid, None, small)
-    warm_small = _median_time(lambda: sweep_of(grid, None, small), repeats)
+    warm_small = _median_time(lambda: sweep_of(grid, None, small), repeats, min_time=min_time)
     warm1 = None
     if len(jax.devices()) > 1:
         d1 = jax.devices()[:1]
         sweep_of(grid, d1)
-        warm1 = _median_time(lambda: sweep_of(grid, d1), repeats)
+        warm1 = _median_time(lambda: sweep_of(grid, d1), repeats, min_time=min_time)
     # where the time goes: the settings' design alone (vmapped as jl.sweep runs it), and the
     # same sweep with every setting at the controller's own weights (each lane its own
     # factors, the QPs of the shared-H case); under vmap a step costs its slowest lane's
@@ -384,11 +426,11 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     design = jax.jit(jax.vmap(factors))
     rp = (jnp.asarray(grid["R"]), jnp.asarray(grid["P"]))
     jax.block_until_ready(design(*rp))
-    t_design = _median_time(lambda: design(*rp), repeats)
+    t_design = _median_time(lambda: design(*rp), repeats, min_time=min_time)
     own = {"R": np.full(side * side, float(np.ravel(ctrl.R)[0])),
            "P": np.full(side * side, float(np.ravel(ctrl.P)[0]))}
     _, iters_own = sweep_of(own)
-    t_own = _median_time(lambda: sweep_of(own), repeats)
+    t_own = _median_time(lambda: sweep_of(own), repeats, min_time=min_time)
     slowest = lambda it: int(np.asarray(it).reshape(-1, K, ctrl.N).max(axis=0).sum())
     # the daqp loop over the first settings: design + solver set-up per setting, then the loops.
     # One unmeasured setting (the last) runs first: the design's JAX functions compile once per
@@ -396,15 +438,23 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
     keys = jax.random.split(jax.random.key(3), n_real)
     with _quiet_stdout():
         DaqpReference(jl.with_weights(ctrl, R=grid["R"][-1], P=grid["P"][-1])).run(plant, 1, keys[0])
-    t0 = time.perf_counter()
-    dev = 0.0
-    for i in range(ref_settings):
-        ref = DaqpReference(jl.with_weights(ctrl, R=grid["R"][i], P=grid["P"][i]))
-        for j, k in enumerate(keys):
-            out = ref.run(plant, K, k)
-            dev = max(dev, float(np.max(np.abs(out["y"] - np.asarray(y)[i, j]))))
-    ref_t = time.perf_counter() - t0
+    dev = [0.0]
+
+    def ref_loop():
+        t0 = time.perf_counter()
+        for i in range(ref_settings):
+            ref = DaqpReference(jl.with_weights(ctrl, R=grid["R"][i], P=grid["P"][i]))
+            for j, k in enumerate(keys):
+                out = ref.run(plant, K, k)
+                dev[0] = max(dev[0], float(np.max(np.abs(out["y"] - np.asarray(y)[i, j]))))
+        return time.perf_counter() - t0
+
+    ref_t = ref_loop()
     ref_rate = ref_settings * n_real * K / ref_t
+    # the ratio once more from alternating calls (jl.sweep's automatic chunks, the daqp loop)
+    paired = (_spread([side * side * ref_loop() / (ref_settings * _median_time(call, 1))
+                       for _ in range(rounds)]) if rounds else None)
+    dev = dev[0]
     lines.append(f"\n## weight sweep: ch4-example1, {side} × {side} settings of (R, P) in "
                  f"[1e-5, 1e-3] × {n_real} realisations, K = {K}")
     lines.append(f"jl.sweep over jl.grid (each lane its own H): {rate:,.1f} batch sims/s "
@@ -412,6 +462,10 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"settings (design and set-up included, after one warm-up setting): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
+    if paired:
+        lines.append(f"paired ({rounds} rounds, each one jl.sweep call and one daqp loop over "
+                     f"the {ref_settings} settings): {paired[0]:,.1f}× (rounds {paired[1]:,.1f}–"
+                     f"{paired[2]:,.1f})")
     lines.append(f"with chunk_size={small} (8 items per device) instead of the automatic "
                  f"chunks: {warm_small:.2f} s → {per_s(warm_small) / ref_rate:,.1f}× the daqp loop")
     if warm1 is not None:
@@ -423,7 +477,7 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines):
                  f"{t_own:.2f} s; the slowest lane's "
                  f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "
                  f"grid, {slowest(iters_own):,} at those weights")
-    return {"ratio": rate / ref_rate, "small": small,
+    return {"ratio": rate / ref_rate, "small": small, "paired": paired,
             "ratio_small": per_s(warm_small) / ref_rate,
             "ratio1": None if warm1 is None else per_s(warm1) / ref_rate}
 
@@ -483,15 +537,17 @@ def main(argv=None):
     sizes = tuple(args.sizes) if args.sizes else ((2,) if q else (1, 64, 256, 1024))
     K = 1 if q else 3
     repeats = 1 if q else 3
+    min_time, rounds = (0.0, 1) if q else (2.0, 7)  # each timing's least total; paired rounds
     dev = jax.devices()
     peak = gemm_rate(512, 512, 512)
     lines = [f"# benchmarks/sweep.py{' --quick' if q else ''}  ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",
              f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores "
              f"({platform.platform()}), jax {jax.__version__} on {dev[0].platform} × {len(dev)} "
              f"({dev[0].device_kind}); float64 GEMM 512³ {peak / 1e9:.2f} GFLOP/s",
-             "batch sims/s = realisations × batches / wall time (median of warm calls; one warm "
-             "call at 1024 realisations); lane-step = wall time / (realisations × batches × N); "
-             "per CPU-s: / process CPU time (all threads); jl.sweep's automatic chunks; "
+             f"batch sims/s = realisations × batches / wall time (median of ≥ {repeats} warm calls "
+             f"summing to ≥ {min_time:g} s; one warm call at 1024 realisations); lane-step = "
+             "wall time / (realisations × batches × N); per CPU-s: / process CPU time (all "
+             "threads); jl.sweep's automatic chunks; "
              "compile = first call − warm call; references loop in Python (median of runs)"]
     prev = (Path(args.out).read_text() if args.out and args.append and Path(args.out).exists()
             else "")
@@ -505,11 +561,12 @@ def main(argv=None):
     for name, build in (("ch2-case2", ch2_case2), ("ch4-example1", ch4_example1)):
         if want(name):
             res[name] = bench(name, build, sizes, K, 1 if q else 2, repeats, lines,
-                              full_grad=not q, profile_n=0 if q else 256)
+                              full_grad=not q, profile_n=0 if q else 256, min_time=min_time,
+                              rounds=rounds)
             flush()
     if want("weights"):
         res["weights"] = weight_sweep(4 if q else 64, 1 if q else 4, K, 1 if q else 2, repeats,
-                                      lines)
+                                      lines, min_time, rounds)
         flush()
     if (not q or args.only) and want("ch4-example4"):
         example4_lane_steps((1,) if q else (1, 64, 256), 1, repeats, lines)
@@ -519,18 +576,21 @@ def main(argv=None):
     lines.append(f"| measure | {n_dev} devices (--cpu-devices) | 1 device | goal |")
     lines.append("|---|---:|---:|---|")
     one = lambda v, fmt: "—" if v is None else format(v, fmt)
+    pair = lambda r, k, fmt: "—" if r["paired"] is None else format(r["paired"][k][0], fmt)
     for name, goal in (("ch2-case2", "≥ 40"), ("ch4-example1", "≥ 100")):
         if name in res:
             r = res[name]
             at = [x for x in r["rows"] if x[0] == r["at"]][0]
-            lines.append(f"| {name}, {r['at']} realisations, × NumPy + daqp loop | "
-                         f"{at[1] / r['daqp_rate']:.1f} | {one(r['x_daqp1'], '.1f')} | {goal} |")
+            lines.append(f"| {name}, {r['at']} realisations, × NumPy + daqp loop (paired) | "
+                         f"{at[1] / r['daqp_rate']:.1f} ({pair(r, 'x_daqp', '.1f')}) | "
+                         f"{one(r['x_daqp1'], '.1f')} | {goal} |")
     for name, goal in (("ch2-case2", "≤ 0.25"), ("ch4-example1", "≤ 0.02")):
         if name in res:
             r = res[name]
             c1 = None if r["lane1"] is None else r["lane1"] / r["t_cold"]
-            lines.append(f"| {name}: lane-step / daqp's QP solve (warm; from scratch) | "
-                         f"{r['lane_over_qp']:.3g}; {r['lane_over_cold']:.3g} | "
+            lines.append(f"| {name}: lane-step / daqp's QP solve (warm; from scratch (paired)) | "
+                         f"{r['lane_over_qp']:.3g}; {r['lane_over_cold']:.3g} "
+                         f"({pair(r, 'over_cold', '.3g')}) | "
                          f"{one(c1, '.3g')} (from scratch) | {goal} |")
     for name in ("ch2-case2", "ch4-example1"):
         if name in res:
@@ -540,8 +600,9 @@ def main(argv=None):
                          f"| ≤ 10 |")
     if "weights" in res:
         w = res["weights"]
-        lines.append(f"| weight sweep, × NumPy + daqp loop (automatic chunks; chunk_size="
-                     f"{w['small']}) | {w['ratio']:.1f}; {w['ratio_small']:.1f} | "
+        wp = "—" if w["paired"] is None else f"{w['paired'][0]:.1f}"
+        lines.append(f"| weight sweep, × NumPy + daqp loop (automatic chunks (paired); "
+                     f"chunk_size={w['small']}) | {w['ratio']:.1f} ({wp}); {w['ratio_small']:.1f} | "
                      f"{one(w['ratio1'], '.1f')} (automatic) | ≥ 30 |")
     for name in ("ch2-case2", "ch4-example1"):
         if res.get(name, {}).get("grad_ratio"):
