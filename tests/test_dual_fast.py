@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import quadprog
 
+from jilmpc.qp import dual
 from jilmpc.qp.dual import prepare_dual, solve_dual
 from jilmpc.qp.implicit import implicit_xy
 
@@ -188,3 +189,70 @@ def test_unconstrained_lanes_take_x_u_and_the_rest_are_solved_beside_them():
         assert y[3, 7] < 0 and np.abs(x[3] - xu[3]).max() > 1e-3
         np.testing.assert_allclose(y[3, 7], 50.0 * (A[7] @ x[3] - lo[3, 7]), rtol=1e-10)
         np.testing.assert_allclose(H @ x[3] + f[3] + A.T @ y[3], 0.0, atol=1e-10)
+
+
+def _lanes(rng, fac, f, lo, hi, n_lanes, n_cold, solve):
+    """n_lanes right-hand sides around f: n_cold of them (at random places) from an empty
+    warm start, the rest warm-started at their own answer (the loop makes no change)."""
+    fs = f + 3.0 * rng.standard_normal((n_lanes, f.shape[0]))
+    cold = rng.permutation(n_lanes)[:n_cold]
+    y0 = np.stack([np.zeros(lo.shape[0]) if i in cold else
+                   np.asarray(solve(fac, g, jnp.zeros(lo.shape[0]))[1]) for i, g in enumerate(fs)])
+    return fs, y0, cold
+
+
+def test_compacted_loop_under_vmap_equals_each_lane_solved_alone(monkeypatch):
+    """Under vmap the working-set loop compacts (jilmpc.qp.dual._loop): once at most a
+    quarter of the lanes are unfinished, only those run on, gathered into a smaller batch.
+    64 lanes of one problem, 48 warm-started at their own answer (no change) and 16 cold
+    (several changes each), so the loop runs 64 lanes and then 16: every lane's x, y, ok and
+    iteration count equal the same lane solved alone (jit without vmap: the plain while
+    loop), x and y to the file's 1e-10: a lane's rank-one updates are the same, but XLA
+    orders the sums of a batched product otherwise than an unbatched one (4e-12 relative
+    here). The same under a second vmap over two problems (a weight grid's settings ×
+    realisations), 2 × 40 lanes."""
+    rng = np.random.default_rng(21)
+    kw = dict(k_max=18, max_iter=60)
+    alone = jax.jit(lambda fac, f, y0, lo, hi: solve_dual(fac, f, lo, hi, y0, **kw))
+
+    def check(fac, fs, y0, lo, hi, out, cold):
+        x, y, ok, it = (np.asarray(a) for a in out)
+        assert ok.all()
+        # the loop's premise: a quarter of the lanes make several changes, nearly all others
+        # none (a warm start at an answer with weakly active rows may make a few)
+        assert it[cold].min() > 2 and np.mean(np.delete(it, cold) == 1) >= 0.9
+        for i in range(fs.shape[0]):
+            x1, y1, ok1, it1 = alone(fac, fs[i], y0[i], lo, hi)
+            scale = max(1.0, float(np.abs(x1).max()))
+            np.testing.assert_allclose(x[i], x1, rtol=0, atol=1e-10 * scale)
+            np.testing.assert_allclose(y[i], y1, rtol=0, atol=1e-10 * max(1.0, float(np.abs(y1).max())))
+            assert bool(ok1) and int(it1) == int(it[i])
+
+    H, f, A, lo, hi = problem(rng)
+    fac = prepare_dual(H, A)
+    solve = lambda fac, g, y0: alone(fac, g, y0, lo, hi)
+    fs, y0, cold = _lanes(rng, fac, 3.0 * f, lo, hi, 64, 16, solve)
+    lanes_fn = lambda: jax.vmap(lambda fac, f, y0, lo, hi: solve_dual(fac, f, lo, hi, y0, **kw),
+                                in_axes=(None, 0, 0, None, None))
+    lanes = jax.jit(lanes_fn())
+    check(fac, fs, y0, lo, hi, lanes(fac, fs, y0, lo, hi), cold)
+    # the compaction is in the program (its gather order is a stable sort of the lanes'
+    # unfinished flags), and not below _COMPACT_MIN lanes
+    program = lambda: str(jax.make_jaxpr(lanes_fn())(fac, fs, y0, lo, hi))   # traced anew
+    assert "sort[" in program()
+    monkeypatch.setattr(dual, "_COMPACT_MIN", 10**9)
+    assert "sort[" not in program()
+    monkeypatch.undo()
+
+    probs = [problem(rng) for _ in range(2)]
+    facs = [prepare_dual(H, A) for H, _, A, _, _ in probs]
+    sets = [_lanes(rng, fc, 3.0 * p[1], p[3], p[4], 40, 8,
+                   lambda fac, g, y0, p=p: alone(fac, g, y0, p[3], p[4]))
+            for fc, p in zip(facs, probs, strict=True)]
+    stack = lambda *a: jax.tree.map(lambda *b: jnp.stack(b), *a)
+    grid = jax.jit(jax.vmap(lanes))
+    out = grid(stack(*facs), jnp.stack([s[0] for s in sets]), jnp.stack([s[1] for s in sets]),
+               jnp.stack([p[3] for p in probs]), jnp.stack([p[4] for p in probs]))
+    for j in range(2):
+        check(facs[j], sets[j][0], sets[j][1], probs[j][3], probs[j][4],
+              [a[j] for a in out], sets[j][2])

@@ -30,7 +30,9 @@ singular M_SS) and the caller falls back to :func:`jilmpc.qp.solve_prepared`. So
 let the working set grow past n (only hard rows must be independent); ``k_wide`` solves
 such a right-hand side again at a larger capacity, from the first solve's multipliers
 (from the warm start itself when it has more than ``k_max`` rows), only where a lane
-needs it.
+needs it. Under vmap the working-set changes run in a loop that compacts: once at most a
+quarter of the lanes are unfinished, only those run on, gathered into a smaller batch
+(``_loop``), so a step does not cost every lane its slowest lane's changes.
 """
 
 from __future__ import annotations
@@ -51,6 +53,13 @@ _SET_TOL = 1e-14  # relative margin below which a row neither enters nor leaves
 _GAMMA_TOL = 1e-12  # a row whose Schur complement is below this (relative) is dependent
 _WARM_ADDS = 2      # most rows a warm set not yet dual feasible takes in before it drops
 _WARM_GAMMA = 1e-6  # ... each well independent of the set (relative Schur complement)
+# the working-set loop's compaction under vmap (_loop): each level gathers the unfinished
+# lanes into a batch of 1/_COMPACT_DIV the size, down to _COMPACT_LOW lanes, from batches of
+# _COMPACT_MIN lanes or more (solve_dual alone on ch4-example1's captured QPs, 256 lanes:
+# 0.89x of the plain loop; 128 lanes: within the spread; benchmarks/results_sweep.txt)
+_COMPACT_DIV = 4
+_COMPACT_LOW = 8
+_COMPACT_MIN = 32
 
 
 class _Change(NamedTuple):
@@ -351,120 +360,134 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         valid = rows_k >= 0
         return jnp.zeros((m,), dt).at[jnp.where(valid, rows_k, m)].add(yk, mode="drop")
 
-    def solve_set(Ninv, rows_k, up):
-        valid = rows_k >= 0
-        ri = jnp.maximum(rows_k, 0)
-        b = jnp.where(up[ri], bhi[ri], blo[ri])
-        yk = Ninv @ jnp.where(valid, v[ri] - b, 0.0)
-        yk = jnp.where(valid, yk, 0.0)
-        xk = xu - (yk @ B[ri]) @ Linv      # G_Sᵀ y_S = L⁻ᵀ B_Sᵀ y_S
-        return yk, xk, rows(xk)
+    consts = (A, B, Linv, dM, hard, eq, lo, hi, bhi, blo, xu, v)
 
-    def decide(rows_k, up, yc, p, yt, rt):
-        """The next change from the set's own solution (yt, rt) and the iterate yc: with a
-        pending row p, the step towards (yt, rt) and its first blocking row; at the set's
-        solution (no pending row, or a full step to it) its worst wrong-sign row, else the
-        most violated row q, else optimal."""
-        valid = rows_k >= 0
-        ri = jnp.maximum(rows_k, 0)
-        sup, seq = up[ri], eq[ri]
-        ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(yt), initial=0.0))
-        # pending row p: the first multiplier of S that reaches zero blocks (its row leaves)
-        blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
-        ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
-        jb = _arg(ratio, jnp.min)
-        step = jnp.clip(ratio[jb], 0.0, 1.0)
-        partial = (p >= 0) & (step < 1.0)
-        wrong = valid & ~seq & ((sup & (yt < -ty)) | (~sup & (yt > ty)))
-        any_wrong = jnp.any(wrong)
-        jw = _arg(jnp.where(wrong, jnp.abs(yt), -1.0), jnp.max)
-        ins = jnp.zeros((m,), bool).at[ri].max(valid)
-        viol, tr = _violations(rt, lo, hi, ins)
-        q = _arg(viol, jnp.max)
-        violated = viol[q] > tr
-        optimal = ~partial & ~any_wrong & ~violated
-        return _Change(jb, step, partial, any_wrong, jw, q, optimal, violated)
+    def kernels(K):
+        """solve_set, decide and the loop's body over the arrays K (consts): explicit, so
+        that the loop's batching rule (_loop) can gather them with the lanes' carries."""
+        A, B, Linv, dM, hard, eq, lo, hi, bhi, blo, xu, v = K
 
-    def body(c):
-        Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it, wphase = c
-        jb, step, partial, any_wrong, jw, q, _, violated = dec
-        valid = rows_k >= 0
-        ri = jnp.maximum(rows_k, 0)
-        has_p = p >= 0
-        # q's coefficients on the current set: independent (enters), dependent on hard rows
-        # of S (a pure dual step first frees one of them), or no free slot
-        u, w = _coeffs(B, Ninv, rows_k, q)
-        mqq = dM[q]
-        gam = mqq - u @ w
-        full = jnp.all(valid)
-        ok_add = _independent(gam, mqq, full, _GAMMA_TOL)
-        free = ~partial
-        # warm phase (the set not yet dual feasible, at most _WARM_ADDS times): a violated
-        # row enters before any wrong-sign row leaves, as a change of the set (the iterate
-        # jumps to the new set's solution; no pending row). A shifted closed-loop warm set
-        # one row off has wrong-sign multipliers because that row is missing: one add and
-        # one drop instead of dropping most of the set one by one and adding it back. Only
-        # a row well independent of the set, and only while the set's hard rows (q counted)
-        # leave a direction of x free: a set pushed to a vertex by guesses is where
-        # near-dependent rows spoil (M_SS)⁻¹
-        n_hard = jnp.sum(valid & hard[ri]) + hard[q]
-        wadd = ((wphase > 0) & free & any_wrong & violated & ~full & (n_hard < n)
-                & (gam > _WARM_GAMMA * jnp.abs(mqq)))
-        # the one change of this iteration: at the set's solution drop a wrong-sign row or
-        # add q; on the way to it (partial step) drop the blocking row
-        adding = free & (~any_wrong | wadd)
-        drop_slot = jnp.where(partial, jb, jw)
-        dropping = partial | (free & any_wrong & ~wadd)
-        dependent = adding & ~ok_add & ~full
-        # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
-        # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
-        sig = jnp.where(rt[q] > hi[q], 1.0, -1.0)
-        sw = sig * w
-        seq = eq[ri]
-        tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
-        jd = _arg(tdep, jnp.min)
-        tstar = tdep[jd]
-        # at most one drop, then at most one add (both for a dependent q), each a rank-one
-        # update of (M_SS)⁻¹; q's coefficients come through the drop (no second product)
-        slot = jnp.where(dependent, jd, drop_slot)
-        do_drop = dropping | dependent
-        Nd, rd, wd = _drop(Ninv, rows_k, slot, w)
-        es = jnp.arange(k) == slot
-        Nb = jnp.where(do_drop, Nd, Ninv)
-        rb = jnp.where(do_drop, rd, rows_k)
-        ub = jnp.where(do_drop & es, 0.0, u)
-        wb = jnp.where(do_drop, wd, w)
-        Na, ra, ok2, _ = _border(Nb, rb, q, ub, wb, mqq, _GAMMA_TOL)
-        ydep = jnp.where(jnp.arange(k) == jd, 0.0, yt - tstar * sw)
-        ydep = jnp.where(ra == q, sig * tstar, ydep)
-        dep_fail = dependent & (~jnp.isfinite(tstar) | ~ok2)
-        Ninv = jnp.where(adding, Na, Nb)
-        rows_n = jnp.where(adding, ra, rb)
-        up = jnp.where(adding, up.at[q].set(rt[q] > hi[q]), up)
-        # the iterate: the set's solution, or the partial step towards it
-        yp = yc + step * (yt - yc)
-        yp = jnp.where(jnp.arange(k) == jb, 0.0, yp)
-        new_y = jnp.where(partial, yp, yt)
-        new_x = jnp.where(partial, x + step * (xt - x), xt)
-        new_r = jnp.where(partial, r + step * (rt - r), rt)
-        # a new row keeps its slot's multiplier at 0 until the next step moves it
-        new_y = jnp.where(adding, jnp.where(rows_n == q, 0.0, new_y), new_y)
-        new_y = jnp.where(dependent, ydep, new_y)
-        new_p = jnp.where(adding & ~wadd, q, jnp.where(has_p & ~partial, -1, p))
-        # the new set's own solution and the next change
-        yt, xt, rt = solve_set(Ninv, rows_n, up)
-        # a warm-phase add: the iterate is the new set's solution
-        new_y, new_x, new_r = (jnp.where(wadd, a, b)
-                               for a, b in ((yt, new_y), (xt, new_x), (rt, new_r)))
-        dec = decide(rows_n, up, new_y, new_p, yt, rt)
-        # the warm phase ends at the first dual-feasible set (then Goldfarb–Idnani steps)
-        wphase = jnp.where(dec.any_wrong, wphase - wadd, 0)
-        return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, yt, xt, rt, dec,
-                bad | (adding & full) | dep_fail, it + 1, wphase)
+        def rows(x):
+            return x if fac.box else x @ A.T
+
+        def solve_set(Ninv, rows_k, up):
+            valid = rows_k >= 0
+            ri = jnp.maximum(rows_k, 0)
+            b = jnp.where(up[ri], bhi[ri], blo[ri])
+            yk = Ninv @ jnp.where(valid, v[ri] - b, 0.0)
+            yk = jnp.where(valid, yk, 0.0)
+            xk = xu - (yk @ B[ri]) @ Linv      # G_Sᵀ y_S = L⁻ᵀ B_Sᵀ y_S
+            return yk, xk, rows(xk)
+
+        def decide(rows_k, up, yc, p, yt, rt):
+            """The next change from the set's own solution (yt, rt) and the iterate yc: with a
+            pending row p, the step towards (yt, rt) and its first blocking row; at the set's
+            solution (no pending row, or a full step to it) its worst wrong-sign row, else the
+            most violated row q, else optimal."""
+            valid = rows_k >= 0
+            ri = jnp.maximum(rows_k, 0)
+            sup, seq = up[ri], eq[ri]
+            ty = _SET_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(yt), initial=0.0))
+            # pending row p: the first multiplier of S that reaches zero blocks (its row leaves)
+            blocking = valid & ~seq & (rows_k != p) & ((sup & (yt < 0)) | (~sup & (yt > 0)))
+            ratio = jnp.where(blocking, yc / jnp.where(blocking, yc - yt, 1.0), jnp.inf)
+            jb = _arg(ratio, jnp.min)
+            step = jnp.clip(ratio[jb], 0.0, 1.0)
+            partial = (p >= 0) & (step < 1.0)
+            wrong = valid & ~seq & ((sup & (yt < -ty)) | (~sup & (yt > ty)))
+            any_wrong = jnp.any(wrong)
+            jw = _arg(jnp.where(wrong, jnp.abs(yt), -1.0), jnp.max)
+            ins = jnp.zeros((m,), bool).at[ri].max(valid)
+            viol, tr = _violations(rt, lo, hi, ins)
+            q = _arg(viol, jnp.max)
+            violated = viol[q] > tr
+            optimal = ~partial & ~any_wrong & ~violated
+            return _Change(jb, step, partial, any_wrong, jw, q, optimal, violated)
+
+        def body(c):
+            Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it, wphase = c
+            jb, step, partial, any_wrong, jw, q, _, violated = dec
+            valid = rows_k >= 0
+            ri = jnp.maximum(rows_k, 0)
+            has_p = p >= 0
+            # q's coefficients on the current set: independent (enters), dependent on hard rows
+            # of S (a pure dual step first frees one of them), or no free slot
+            u, w = _coeffs(B, Ninv, rows_k, q)
+            mqq = dM[q]
+            gam = mqq - u @ w
+            full = jnp.all(valid)
+            ok_add = _independent(gam, mqq, full, _GAMMA_TOL)
+            free = ~partial
+            # warm phase (the set not yet dual feasible, at most _WARM_ADDS times): a violated
+            # row enters before any wrong-sign row leaves, as a change of the set (the iterate
+            # jumps to the new set's solution; no pending row). A shifted closed-loop warm set
+            # one row off has wrong-sign multipliers because that row is missing: one add and
+            # one drop instead of dropping most of the set one by one and adding it back. Only
+            # a row well independent of the set, and only while the set's hard rows (q counted)
+            # leave a direction of x free: a set pushed to a vertex by guesses is where
+            # near-dependent rows spoil (M_SS)⁻¹
+            n_hard = jnp.sum(valid & hard[ri]) + hard[q]
+            wadd = ((wphase > 0) & free & any_wrong & violated & ~full & (n_hard < n)
+                    & (gam > _WARM_GAMMA * jnp.abs(mqq)))
+            # the one change of this iteration: at the set's solution drop a wrong-sign row or
+            # add q; on the way to it (partial step) drop the blocking row
+            adding = free & (~any_wrong | wadd)
+            drop_slot = jnp.where(partial, jb, jw)
+            dropping = partial | (free & any_wrong & ~wadd)
+            dependent = adding & ~ok_add & ~full
+            # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
+            # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
+            sig = jnp.where(rt[q] > hi[q], 1.0, -1.0)
+            sw = sig * w
+            seq = eq[ri]
+            tdep = jnp.where(valid & ~seq & (yt * sw > 0), yt / jnp.where(sw != 0, sw, 1.0), jnp.inf)
+            jd = _arg(tdep, jnp.min)
+            tstar = tdep[jd]
+            # at most one drop, then at most one add (both for a dependent q), each a rank-one
+            # update of (M_SS)⁻¹; q's coefficients come through the drop (no second product)
+            slot = jnp.where(dependent, jd, drop_slot)
+            do_drop = dropping | dependent
+            Nd, rd, wd = _drop(Ninv, rows_k, slot, w)
+            es = jnp.arange(k) == slot
+            Nb = jnp.where(do_drop, Nd, Ninv)
+            rb = jnp.where(do_drop, rd, rows_k)
+            ub = jnp.where(do_drop & es, 0.0, u)
+            wb = jnp.where(do_drop, wd, w)
+            Na, ra, ok2, _ = _border(Nb, rb, q, ub, wb, mqq, _GAMMA_TOL)
+            ydep = jnp.where(jnp.arange(k) == jd, 0.0, yt - tstar * sw)
+            ydep = jnp.where(ra == q, sig * tstar, ydep)
+            dep_fail = dependent & (~jnp.isfinite(tstar) | ~ok2)
+            Ninv = jnp.where(adding, Na, Nb)
+            rows_n = jnp.where(adding, ra, rb)
+            up = jnp.where(adding, up.at[q].set(rt[q] > hi[q]), up)
+            # the iterate: the set's solution, or the partial step towards it
+            yp = yc + step * (yt - yc)
+            yp = jnp.where(jnp.arange(k) == jb, 0.0, yp)
+            new_y = jnp.where(partial, yp, yt)
+            new_x = jnp.where(partial, x + step * (xt - x), xt)
+            new_r = jnp.where(partial, r + step * (rt - r), rt)
+            # a new row keeps its slot's multiplier at 0 until the next step moves it
+            new_y = jnp.where(adding, jnp.where(rows_n == q, 0.0, new_y), new_y)
+            new_y = jnp.where(dependent, ydep, new_y)
+            new_p = jnp.where(adding & ~wadd, q, jnp.where(has_p & ~partial, -1, p))
+            # the new set's own solution and the next change
+            yt, xt, rt = solve_set(Ninv, rows_n, up)
+            # a warm-phase add: the iterate is the new set's solution
+            new_y, new_x, new_r = (jnp.where(wadd, a, b)
+                                   for a, b in ((yt, new_y), (xt, new_x), (rt, new_r)))
+            dec = decide(rows_n, up, new_y, new_p, yt, rt)
+            # the warm phase ends at the first dual-feasible set (then Goldfarb–Idnani steps)
+            wphase = jnp.where(dec.any_wrong, wphase - wadd, 0)
+            return (Ninv, rows_n, up, new_y, new_x, new_r, new_p, yt, xt, rt, dec,
+                    bad | (adding & full) | dep_fail, it + 1, wphase)
+
+        return solve_set, decide, body
 
     def cond(c):
         dec, bad, it = c[10:13]
         return ~dec.optimal & ~bad & (it < max_iter)
+
+    solve_set, decide, _ = kernels(consts)
 
     # the warm set's own solution: when it is optimal (the common case in a closed loop)
     # no lane enters the loop
@@ -473,7 +496,8 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     d0 = decide(rows0, up0, y1, p0, y1, r1)
     c0 = (N0, rows0, up0, y1, x1, r1, p0, y1, x1, r1, d0,
           over & skip_over, jnp.asarray(0, jnp.int32), jnp.where(d0.any_wrong, _WARM_ADDS, 0))
-    Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it, _ = lax.while_loop(cond, body, c0)
+    Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it, _ = _loop(
+        lambda c, K: kernels(K)[2](c), lambda c, K: cond(c), c0, consts)
     done = dec.optimal
     it = it + jnp.where(over & skip_over, 0, 1)   # the warm set's solution counts as one
     valid = rows_k >= 0
@@ -510,3 +534,68 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     y, ok = accept(x, yc)
     x, _, y, ok, _ = lax.while_loop(lambda c: c[4], refine, (x, yc, y, ok, reached & ~ok))
     return x, y, ok, it, over
+
+
+def _loop(body_fn, cond_fn, c0, consts):
+    """``lax.while_loop`` of one lane's working-set changes (body_fn(c, consts) while
+    cond_fn(c, consts)) from its carry c0, with a batching rule that compacts.
+
+    Under vmap a plain while loop runs every lane at every iteration until the slowest is
+    done, and in a closed loop most lanes make no change or one (ch4-example1: the mean lane
+    2.0 iterations, 0.62 of the slowest of 128). Here the batch of ``sizes[0]`` lanes runs
+    until at most a quarter of them are unfinished; those are gathered (carries and their
+    own consts) into a batch of a quarter the size, which runs the same way, down to
+    ``_COMPACT_LOW`` lanes, and each level's results are scattered back. The lanes' answers
+    are those of the plain loop (each lane's iterations are the same; its arithmetic may
+    differ in the last bits where XLA tiles a product of another batch size differently).
+    A batch below ``_COMPACT_MIN`` lanes (a grid's inner vmap over one setting's
+    realisations) runs as one; an outer vmap batches this rule as it would any loop."""
+
+    @jax.custom_batching.custom_vmap
+    def run(c0, consts):
+        return lax.while_loop(lambda c: cond_fn(c, consts), lambda c: body_fn(c, consts), c0)
+
+    @run.def_vmap
+    def rule(axis_size, in_batched, c0, consts):
+        cb, kb = in_batched
+        c0 = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a))),
+                          c0, cb)
+        kax = jax.tree.map(lambda b: 0 if b else None, kb)
+        vbody = jax.vmap(body_fn, in_axes=(0, kax))
+        vcond = jax.vmap(cond_fn, in_axes=(0, kax))
+
+        def masked(K):
+            def step(c):
+                act = vcond(c, K)
+                new = vbody(c, K)
+                return jax.tree.map(
+                    lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - 1)), a, b),
+                    new, c)
+            return step
+
+        sizes = [axis_size]   # the batch of each level: a quarter of the one before
+        while axis_size >= _COMPACT_MIN and sizes[-1] // _COMPACT_DIV >= _COMPACT_LOW:
+            sizes.append(sizes[-1] // _COMPACT_DIV)
+
+        def level(j, c, K):
+            """Run the lanes of c (sizes[j] of them) until at most sizes[j + 1] are
+            unfinished, then those gathered (level j + 1), scattered back."""
+            if j == len(sizes) - 1:
+                return lax.while_loop(lambda c: jnp.any(vcond(c, K)), masked(K), c)
+            nxt = sizes[j + 1]
+            c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, masked(K), c)
+            act = vcond(c, K)
+
+            def compact(c):
+                idx = jnp.argsort(~act, stable=True)[:nxt]   # the unfinished lanes first
+                sub = jax.tree.map(lambda a: a[idx], c)
+                Ks = tuple(a[idx] if b else a for a, b in zip(K, kb, strict=True))
+                sub = level(j + 1, sub, Ks)
+                return jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub)
+
+            return lax.cond(jnp.any(act), compact, lambda c: c, c)
+
+        c = level(0, c0, consts)
+        return c, jax.tree.map(lambda _: True, c)
+
+    return run(c0, consts)
