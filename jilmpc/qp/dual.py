@@ -542,7 +542,7 @@ def _loop(body_fn, cond_fn, c0, consts):
 
     Under vmap a plain while loop runs every lane at every iteration until the slowest is
     done, and in a closed loop most lanes make no change or one (ch4-example1: the mean lane
-    2.0 iterations, 0.62 of the slowest of 128). Here the batch of ``sizes[0]`` lanes runs
+    2.0 iterations, 0.62 of the slowest of 128). Here the batch of all the lanes runs
     until at most a quarter of them are unfinished; those are gathered (carries and their
     own consts) into a batch of a quarter the size, which runs the same way, down to
     ``_COMPACT_LOW`` lanes, and each level's results are scattered back. The lanes' answers
