@@ -116,13 +116,19 @@ class _quiet_stdout:
         os.close(self.saved)
 
 
+def _more(ts, repeats: int, min_time: float) -> bool:
+    """Another timed call: fewer than ``repeats`` so far, or their sum below ``min_time``
+    seconds (at most 200 calls)."""
+    return len(ts) < repeats or (sum(ts) < min_time and len(ts) < 200)
+
+
 def _median_time(fn, repeats: int, cpu: bool = False, min_time: float = 0.0):
     """Median wall time of at least ``repeats`` calls, and more until they sum to
     ``min_time`` seconds (at most 200: a median of 3 short calls moves with every stall of
     the machine), and, with ``cpu``, the median process CPU time (all threads, less
     sensitive than wall time to other processes on the cores)."""
     ts, cs = [], []
-    while len(ts) < repeats or (sum(ts) < min_time and len(ts) < 200):
+    while _more(ts, repeats, min_time):
         c0, t0 = time.process_time(), time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
@@ -195,7 +201,7 @@ def _ref_rate(ref, plant, K, n_real, repeats, min_time=0.0):
     its wall time in daqp's own solve and in the solve call)."""
     keys = jax.random.split(jax.random.key(1), n_real)
     ts, split = [], []
-    while len(ts) < repeats or (sum(ts) < min_time and len(ts) < 200):
+    while _more(ts, repeats, min_time):
         if isinstance(ref, DaqpReference):
             ref.reset_timers()
         t0 = time.perf_counter()
