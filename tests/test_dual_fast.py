@@ -256,3 +256,76 @@ def test_compacted_loop_under_vmap_equals_each_lane_solved_alone(monkeypatch):
     for j in range(2):
         check(facs[j], sets[j][0], sets[j][1], probs[j][3], probs[j][4],
               [a[j] for a in out], sets[j][2])
+
+
+def test_grid_of_small_batches_compacts_across_settings(monkeypatch):
+    """A weight grid's lanes are a vmap over settings of a vmap over each setting's few
+    realisations, too few to compact alone (below _COMPACT_MIN); the loop compacts across
+    all the settings' lanes instead (jilmpc.qp.dual._grid_levels), each gathered lane with
+    its own setting's consts. 8 settings × 4 lanes, one or two cold lanes per setting: (a)
+    every setting its own problem, bounds per setting; (b) one problem for all, bounds per
+    lane shared by the settings, f per setting and lane. Each lane's x, y, ok and iteration
+    count equal the lane solved alone (tolerances: the previous test's)."""
+    rng = np.random.default_rng(23)
+    kw = dict(k_max=18, max_iter=60)
+    alone = jax.jit(lambda fac, f, y0, lo, hi: solve_dual(fac, f, lo, hi, y0, **kw))
+    stack = lambda *a: jax.tree.map(lambda *b: jnp.stack(b), *a)
+    sets, block = 8, 4
+
+    def run(fac_ax, bound_in, bound_out):
+        inner = jax.vmap(lambda fac, f, y0, lo, hi: solve_dual(fac, f, lo, hi, y0, **kw),
+                         in_axes=(None, 0, 0, bound_in, bound_in))
+        return jax.vmap(inner, in_axes=(fac_ax, 0, 0, bound_out, bound_out))
+
+    def lanes_of(fac, f, lo, hi):
+        """block lanes around f, one or two of them cold."""
+        fs = f + 3.0 * rng.standard_normal((block, f.shape[0]))
+        cold = rng.permutation(block)[:rng.integers(1, 3)]
+        lo_i = lambda i: lo[i] if lo.ndim == 2 else lo
+        hi_i = lambda i: hi[i] if hi.ndim == 2 else hi
+        m = lo.shape[-1]
+        y0 = np.stack([np.zeros(m) if i in cold else
+                       np.asarray(alone(fac, fs[i], jnp.zeros(m), lo_i(i), hi_i(i))[1])
+                       for i in range(block)])
+        return fs, y0
+
+    probs = [problem(rng) for _ in range(sets)]
+    facs = [prepare_dual(H, A) for H, _, A, _, _ in probs]
+    H0, f0, A0, lo0, hi0 = probs[0]
+    lo_b = lo0 - rng.uniform(0.0, 0.2, (block, lo0.shape[0]))
+    hi_b = hi0 + rng.uniform(0.0, 0.2, (block, hi0.shape[0]))
+    lo_b[:, 0] = hi_b[:, 0] = 0.1
+    cases = {
+        "own problems": (run(0, None, 0), stack(*facs), [p[3] for p in probs],
+                         [p[4] for p in probs], facs, [p[1] for p in probs]),
+        "one problem": (run(None, 0, None), facs[0], lo_b, hi_b, [facs[0]] * sets,
+                        [3.0 * f0 + rng.standard_normal(f0.shape) for _ in range(sets)]),
+    }
+    for name, (fn, fac_in, lo_in, hi_in, fac_list, f_list) in cases.items():
+        per_set = lo_in if isinstance(lo_in, list) else None
+        lanes = [lanes_of(fac_list[j], 3.0 * f_list[j],
+                          per_set[j] if per_set else lo_b, hi_in[j] if per_set else hi_b)
+                 for j in range(sets)]
+        fs, y0 = jnp.stack([a for a, _ in lanes]), jnp.stack([b for _, b in lanes])
+        lo_a = jnp.stack(lo_in) if per_set else lo_in
+        hi_a = jnp.stack(hi_in) if per_set else hi_in
+        x, y, ok, it = (np.asarray(a) for a in jax.jit(fn)(fac_in, fs, y0, lo_a, hi_a))
+        assert ok.all(), name
+        assert (it > 2).sum() >= sets and (it == 1).sum() >= sets, (name, it)
+        for j in range(sets):
+            for i in range(block):
+                lo_ji = lo_a[j] if per_set else lo_a[i]
+                hi_ji = hi_a[j] if per_set else hi_a[i]
+                x1, y1, ok1, it1 = alone(fac_list[j], fs[j, i], y0[j, i], lo_ji, hi_ji)
+                np.testing.assert_allclose(x[j, i], x1, rtol=0,
+                                           atol=1e-10 * max(1.0, float(np.abs(x1).max())))
+                np.testing.assert_allclose(y[j, i], y1, rtol=0,
+                                           atol=1e-10 * max(1.0, float(np.abs(y1).max())))
+                assert bool(ok1) and int(it1) == int(it[j, i]), (name, j, i)
+        # the compaction is the grid's (each setting's 4 lanes alone do not compact)
+        program = lambda fn=fn, a=(fac_in, fs, y0, lo_a, hi_a): str(jax.make_jaxpr(
+            lambda *args: fn(*args))(*a))
+        assert "sort[" in program(), name
+        monkeypatch.setattr(dual, "_COMPACT_MIN", 10**9)
+        assert "sort[" not in program(), name
+        monkeypatch.undo()

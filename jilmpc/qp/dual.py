@@ -55,8 +55,9 @@ _WARM_ADDS = 2      # most rows a warm set not yet dual feasible takes in before
 _WARM_GAMMA = 1e-6  # ... each well independent of the set (relative Schur complement)
 # the working-set loop's compaction under vmap (_loop): each level gathers the unfinished
 # lanes into a batch of 1/_COMPACT_DIV the size, down to _COMPACT_LOW lanes, from batches of
-# _COMPACT_MIN lanes or more (solve_dual alone on ch4-example1's captured QPs, 256 lanes:
-# 0.89x of the plain loop; 128 lanes: within the spread; benchmarks/results_sweep.txt)
+# _COMPACT_MIN lanes or more, counted over a grid's settings × realisations (solve_dual alone
+# on ch4-example1's captured QPs, 256 lanes: 0.89x of the plain loop; 128 lanes: within the
+# spread; the 64 x 4 weight grid 0.90x; benchmarks/results_sweep.txt)
 _COMPACT_DIV = 4
 _COMPACT_LOW = 8
 _COMPACT_MIN = 32
@@ -536,6 +537,92 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     return x, y, ok, it, over
 
 
+def _broadcast(tree, batched, size):
+    """The leaves of ``tree`` not batched (``batched`` False) broadcast to a leading ``size``."""
+    return jax.tree.map(
+        lambda a, b: a if b else jnp.broadcast_to(a, (size, *jnp.shape(a))), tree, batched)
+
+
+def _sizes(lanes):
+    """The batch of each compaction level: a quarter of the one before (static)."""
+    sizes = [lanes]
+    while lanes >= _COMPACT_MIN and sizes[-1] // _COMPACT_DIV >= _COMPACT_LOW:
+        sizes.append(sizes[-1] // _COMPACT_DIV)
+    return sizes
+
+
+def _masked(vbody, vcond, K):
+    """One masked step of a batch: the unfinished lanes take their change, the rest stay."""
+    def step(c):
+        act = vcond(c, K)
+        return jax.tree.map(
+            lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - act.ndim)), a, b),
+            vbody(c, K), c)
+    return step
+
+
+def _levels(body_fn, cond_fn, c, K, kb, sizes, j=0):
+    """Run a flat batch of sizes[j] lanes (carries c, consts K batched where kb) until at
+    most sizes[j + 1] are unfinished, then those gathered (level j + 1), scattered back."""
+    kax = tuple(0 if b else None for b in kb)
+    vbody = jax.vmap(body_fn, in_axes=(0, kax))
+    vcond = jax.vmap(cond_fn, in_axes=(0, kax))
+    step = _masked(vbody, vcond, K)
+    if j == len(sizes) - 1:
+        return lax.while_loop(lambda c: jnp.any(vcond(c, K)), step, c)
+    nxt = sizes[j + 1]
+    c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, step, c)
+    act = vcond(c, K)
+
+    def compact(c):
+        idx = jnp.argsort(~act, stable=True)[:nxt]   # the unfinished lanes first
+        sub = jax.tree.map(lambda a: a[idx], c)
+        Ks = tuple(a[idx] if b else a for a, b in zip(K, kb, strict=True))
+        sub = _levels(body_fn, cond_fn, sub, Ks, kb, sizes, j + 1)
+        return jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub)
+
+    return lax.cond(jnp.any(act), compact, lambda c: c, c)
+
+
+def _grid_levels(body_fn, cond_fn, c, K, kb, ko, sets, block):
+    """A batch of ``sets`` × ``block`` lanes (a vmap over settings of a vmap over each
+    setting's lanes: carries c (sets, block, ...), consts K batched over the lanes where kb
+    and over the settings where ko) run as that nested batch, so a setting's consts stay
+    shared by its lanes, until at most a quarter of all the lanes are unfinished; those are
+    gathered, each with its own consts, into a flat batch (:func:`_levels`), scattered back."""
+    iax = tuple(0 if b else None for b in kb)
+    oax = tuple(0 if b else None for b in ko)
+    vbody = jax.vmap(jax.vmap(body_fn, in_axes=(0, iax)), in_axes=(0, oax))
+    vcond = jax.vmap(jax.vmap(cond_fn, in_axes=(0, iax)), in_axes=(0, oax))
+    step = _masked(vbody, vcond, K)
+    lanes = sets * block
+    sizes = _sizes(lanes)
+    if len(sizes) == 1:
+        return lax.while_loop(lambda c: jnp.any(vcond(c, K)), step, c)
+    nxt = sizes[1]
+    c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, step, c)
+    act = vcond(c, K).reshape(lanes)
+
+    def lane_consts(a, i, o, idx):
+        if i and o:
+            return a.reshape(lanes, *a.shape[2:])[idx]
+        if o:
+            return a[idx // block]
+        return a[idx % block] if i else a
+
+    def compact(c):
+        flat = jax.tree.map(lambda a: a.reshape(lanes, *a.shape[2:]), c)
+        idx = jnp.argsort(~act, stable=True)[:nxt]
+        sub = jax.tree.map(lambda a: a[idx], flat)
+        Ks = tuple(lane_consts(a, i, o, idx) for a, i, o in zip(K, kb, ko, strict=True))
+        kf = tuple(i or o for i, o in zip(kb, ko, strict=True))
+        sub = _levels(body_fn, cond_fn, sub, Ks, kf, sizes, 1)
+        flat = jax.tree.map(lambda a, b: a.at[idx].set(b), flat, sub)
+        return jax.tree.map(lambda a: a.reshape(sets, block, *a.shape[1:]), flat)
+
+    return lax.cond(jnp.any(act), compact, lambda c: c, c)
+
+
 def _loop(body_fn, cond_fn, c0, consts):
     """``lax.while_loop`` of one lane's working-set changes (body_fn(c, consts) while
     cond_fn(c, consts)) from its carry c0, with a batching rule that compacts.
@@ -545,11 +632,12 @@ def _loop(body_fn, cond_fn, c0, consts):
     2.0 iterations, 0.62 of the slowest of 128). Here the batch of all the lanes runs
     until at most a quarter of them are unfinished; those are gathered (carries and their
     own consts) into a batch of a quarter the size, which runs the same way, down to
-    ``_COMPACT_LOW`` lanes, and each level's results are scattered back. The lanes' answers
-    are those of the plain loop (each lane's iterations are the same; its arithmetic may
-    differ in the last bits where XLA tiles a product of another batch size differently).
-    A batch below ``_COMPACT_MIN`` lanes (a grid's inner vmap over one setting's
-    realisations) runs as one; an outer vmap batches this rule as it would any loop."""
+    ``_COMPACT_LOW`` lanes, and each level's results are scattered back (:func:`_levels`).
+    The lanes' answers are those of the plain loop (each lane's iterations are the same; its
+    arithmetic may differ in the last bits where XLA tiles a product of another batch size
+    differently). A batch below ``_COMPACT_MIN`` lanes (a grid's inner vmap over one
+    setting's realisations) compacts only under a vmap around it (the grid's settings),
+    across all the settings' lanes (:func:`_grid_levels`)."""
 
     @jax.custom_batching.custom_vmap
     def run(c0, consts):
@@ -558,44 +646,29 @@ def _loop(body_fn, cond_fn, c0, consts):
     @run.def_vmap
     def rule(axis_size, in_batched, c0, consts):
         cb, kb = in_batched
-        c0 = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a))),
-                          c0, cb)
-        kax = jax.tree.map(lambda b: 0 if b else None, kb)
-        vbody = jax.vmap(body_fn, in_axes=(0, kax))
-        vcond = jax.vmap(cond_fn, in_axes=(0, kax))
-
-        def masked(K):
-            def step(c):
-                act = vcond(c, K)
-                new = vbody(c, K)
-                return jax.tree.map(
-                    lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - 1)), a, b),
-                    new, c)
-            return step
-
-        sizes = [axis_size]   # the batch of each level: a quarter of the one before
-        while axis_size >= _COMPACT_MIN and sizes[-1] // _COMPACT_DIV >= _COMPACT_LOW:
-            sizes.append(sizes[-1] // _COMPACT_DIV)
-
-        def level(j, c, K):
-            """Run the lanes of c (sizes[j] of them) until at most sizes[j + 1] are
-            unfinished, then those gathered (level j + 1), scattered back."""
-            if j == len(sizes) - 1:
-                return lax.while_loop(lambda c: jnp.any(vcond(c, K)), masked(K), c)
-            nxt = sizes[j + 1]
-            c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, masked(K), c)
-            act = vcond(c, K)
-
-            def compact(c):
-                idx = jnp.argsort(~act, stable=True)[:nxt]   # the unfinished lanes first
-                sub = jax.tree.map(lambda a: a[idx], c)
-                Ks = tuple(a[idx] if b else a for a, b in zip(K, kb, strict=True))
-                sub = level(j + 1, sub, Ks)
-                return jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub)
-
-            return lax.cond(jnp.any(act), compact, lambda c: c, c)
-
-        c = level(0, c0, consts)
+        c0, kb = _broadcast(c0, cb, axis_size), tuple(kb)
+        if axis_size >= _COMPACT_MIN:
+            c = _levels(body_fn, cond_fn, c0, consts, kb, _sizes(axis_size))
+        else:
+            c = _block(body_fn, cond_fn, kb, axis_size)(c0, consts)
         return c, jax.tree.map(lambda _: True, c)
 
     return run(c0, consts)
+
+
+def _block(body_fn, cond_fn, kb, block):
+    """The loop of one small batch of ``block`` lanes (consts batched where kb): a masked
+    while loop; under a vmap over such batches (settings), :func:`_grid_levels`."""
+
+    @jax.custom_batching.custom_vmap
+    def run(c, K):
+        return _levels(body_fn, cond_fn, c, K, kb, [block])
+
+    @run.def_vmap
+    def rule(sets, in_batched, c, K):
+        cb, ko = in_batched
+        c = _grid_levels(body_fn, cond_fn, _broadcast(c, cb, sets), K, kb, tuple(ko), sets,
+                         block)
+        return c, jax.tree.map(lambda _: True, c)
+
+    return run
