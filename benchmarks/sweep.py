@@ -286,6 +286,13 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         cg = time.perf_counter() - t0
         tf = _median_time(lambda: f(w0, key), repeats, min_time=min_time)
         tg = _median_time(lambda: g(w0, key), repeats, min_time=min_time)
+        # the ratio once more in rounds, each the forward's median then the gradient's over a
+        # quarter of min_time (the machine's speed drifts between the two medians above)
+        grad_rounds = []
+        for _ in range(rounds):
+            tfr = _median_time(lambda: f(w0, key), 1, min_time=min_time / 4)
+            grad_rounds.append(_median_time(lambda: g(w0, key), 1, min_time=min_time / 4) / tfr)
+        grad_paired = _spread(grad_rounds) if grad_rounds else None
         # tune's memory-bounded loss: jax.checkpoint per batch (simulate(remat=True))
         loss_r = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
                                      n_realisations=8, remat="batch")
@@ -370,6 +377,11 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         lines.append(f"tuning gradient ({wname}, 8 realisations): value_and_grad {tg * 1e3:.1f} ms "
                      f"vs forward {tf * 1e3:.1f} ms → ratio {tg / tf:.2f} (goal ≤ 3); compile "
                      f"{cg:.1f} s vs {cf:.1f} s")
+        if grad_paired:
+            gm, ga, gb = grad_paired
+            lines.append(f"  paired ({rounds} rounds, each the forward's and then the gradient's "
+                         f"median of calls summing to {min_time / 4:g} s): ratio {gm:.2f} "
+                         f"(rounds {ga:.2f}–{gb:.2f})")
         lines.append(remat_line)
     lane1 = at[5]
     x_daqp1 = None if lane1 is None else 1.0 / (lane1 * N) / daqp_rate  # batch sims/s ratio
@@ -382,6 +394,7 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
             "lane1": lane1, "x_daqp1": x_daqp1, "t_cold": t_cold, "floor_s": floor_s,
             "lane_over_qp": lane / t_qp, "lane_over_cold": lane / t_cold, "floor_ratio": lane / floor_s,
             "grad_ratio": tg / tf if full_grad else None,
+            "grad_paired": grad_paired if full_grad else None,
             "at": at[0], "rate": g_rate, "paired": paired}
 
 
@@ -612,7 +625,9 @@ def main(argv=None):
                      f"{one(w['ratio1'], '.1f')} (automatic) | ≥ 30 |")
     for name in ("ch2-case2", "ch4-example1"):
         if res.get(name, {}).get("grad_ratio"):
-            lines.append(f"| {name}: tuning gradient / forward | {res[name]['grad_ratio']:.2f} | "
+            gp = res[name]["grad_paired"]
+            lines.append(f"| {name}: tuning gradient / forward (paired) | "
+                         f"{res[name]['grad_ratio']:.2f} ({'—' if gp is None else f'{gp[0]:.2f}'}) | "
                          f"(no sweep) | ≤ 3 |")
     flush()
     print("\n".join(lines))

@@ -87,11 +87,12 @@ _MAX_AUTO_CHUNK = 4096
 # cache (benchmarks/results_sweep.txt).
 _MAX_AUTO_PER_DEVICE = {"cpu": 256}
 # Most lanes per device in a parameter grid's automatic chunk, by platform, unless one block
-# (one setting's realisations) is larger. A closed loop with a QP runs, at each step, as many
-# solver iterations as the chunk's slowest lane, and a grid's settings differ in how many
-# they need, so fewer settings per chunk run faster; below about 32 lanes a step's fixed
-# per-pass cost dominates instead (benchmarks/results_sweep.txt: ch4-example1's 64 × 4 weight
-# grid and a 64 × 4 grid of ch2-case2)
+# (one setting's realisations) is larger. A grid's lanes carry their settings' own factors,
+# and a grid's settings differ in how many solver iterations they need (the loop compacts
+# the unfinished lanes, but a chunk's steps still wait for its hardest settings), so larger
+# chunks run slower; below about 32 lanes a step's fixed per-pass cost dominates instead
+# (benchmarks/results_sweep.txt: ch4-example1's 64 × 4 weight grid and a 64 × 4 grid of
+# ch2-case2)
 _MAX_AUTO_GRID_PER_DEVICE = {"cpu": 32}
 # Largest compiled chunk in an automatic chunk (bytes, XLA's memory analysis), by platform: on
 # CPU a chunk whose lanes carry large data of their own runs faster in fewer lanes (a weight
@@ -551,10 +552,11 @@ def sweep(
             at most 256 items per device and 512 MiB on CPU (larger vmaps run slower
             there; the byte cap shrinks chunks whose items carry large data of their own,
             such as a weight grid's per-setting factors). With a grid, on CPU also at most
-            32 items per device or one block: a closed loop with a QP runs, at each step,
-            as many solver iterations as the chunk's slowest item, and settings differ in
-            difficulty (ch4-example1's 64 × 4 weight grid ran in about 0.6–0.8× the time of
-            128 items per device, a ch2-case2 grid in 0.8×; benchmarks/results_sweep.txt).
+            32 items per device or one block: a closed loop's steps wait for the chunk's
+            hardest settings (the solver compacts its unfinished lanes, but not to none),
+            and settings differ in difficulty (ch4-example1's 64 × 4 weight grid ran in
+            about 0.6–0.8× the time of 128 items per device before the compaction and
+            0.91× after it, a ch2-case2 grid in 0.8×; benchmarks/results_sweep.txt).
             Pass ``chunk_size`` to choose otherwise (8 items per device for that ch4-example1 grid).
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all processes' devices after ``jax.distributed.initialize``); each runs
