@@ -329,3 +329,44 @@ def test_grid_of_small_batches_compacts_across_settings(monkeypatch):
         monkeypatch.setattr(dual, "_COMPACT_MIN", 10**9)
         assert "sort[" not in program(), name
         monkeypatch.undo()
+
+
+def test_gradient_over_a_grid_of_small_batches_equals_each_setting_alone():
+    """jax.vmap over 8 settings of jax.grad of a loss over a setting's 4 lanes (the shape of
+    a weight grid's tuning gradients, where the loop compacts across the settings) through
+    solve_dual + implicit_xy: each setting's value and gradient equal the same setting
+    differentiated alone (no vmap over settings: a plain batch of 4, no compaction), to
+    1e-10 relative (the lanes' iterations are the same; only the sums of batched products
+    round otherwise)."""
+    rng = np.random.default_rng(29)
+    sets, block = 8, 4
+    probs = [problem(rng) for _ in range(sets)]
+    facs = [prepare_dual(H, A) for H, _, A, _, _ in probs]
+    stack = lambda *a: jax.tree.map(lambda *b: jnp.stack(b), *a)
+    fac_s = stack(*facs)
+    lo_s, hi_s = jnp.stack([p[3] for p in probs]), jnp.stack([p[4] for p in probs])
+    f_s = jnp.stack([3.0 * p[1] + 3.0 * rng.standard_normal((block, p[1].shape[0])) for p in probs])
+    c = jnp.asarray(rng.standard_normal(probs[0][0].shape[0]))
+
+    def loss(s, fac, fl, lo, hi):
+        def x_of(g):
+            x, y, _, _ = solve_dual(fac, g, lo, hi, k_max=18, max_iter=60)
+            return implicit_xy(fac.H, fac.A, fac.soft, g, lo, hi, x, y)[0]
+        return jnp.sum(jax.vmap(lambda g: c @ x_of(s * g))(fl))
+
+    s0 = jnp.asarray(rng.uniform(0.8, 1.2, sets))
+    vg = jax.value_and_grad(loss)
+    grid_fn = lambda: jax.vmap(vg)
+    v, g = jax.jit(grid_fn())(s0, fac_s, f_s, lo_s, hi_s)
+    assert "sort[" in str(jax.make_jaxpr(grid_fn())(s0, fac_s, f_s, lo_s, hi_s))
+    # the lanes' changes differ (so the compacted level runs: some lanes go on after three
+    # quarters of them are done)
+    its = jax.jit(jax.vmap(jax.vmap(lambda fac, g, lo, hi: solve_dual(
+        fac, g, lo, hi, k_max=18, max_iter=60)[3], in_axes=(None, 0, None, None))))(
+            fac_s, s0[:, None, None] * f_s, lo_s, hi_s)
+    assert int(jnp.sum(its > jnp.sort(its.ravel())[3 * sets * block // 4])) >= 1
+    alone = jax.jit(vg)
+    for j in range(sets):
+        v1, g1 = alone(s0[j], facs[j], f_s[j], lo_s[j], hi_s[j])
+        np.testing.assert_allclose(float(v[j]), float(v1), rtol=1e-10)
+        np.testing.assert_allclose(float(g[j]), float(g1), rtol=1e-10)
