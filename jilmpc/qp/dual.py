@@ -37,6 +37,7 @@ quarter of the lanes are unfinished, only those run on, gathered into a smaller 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
@@ -407,7 +408,10 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
 
         def body(c):
             Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it, wphase = c
-            jb, step, partial, any_wrong, jw, q, _, violated = dec
+            jb, step, partial, any_wrong, jw, q, optimal, violated = dec
+            # a finished lane (cond false: under vmap it runs on masked) keeps its set, so
+            # that (M_SS)⁻¹, its rows and sides need no select (_loop's kept)
+            go = ~optimal & ~bad & (it < max_iter)
             valid = rows_k >= 0
             ri = jnp.maximum(rows_k, 0)
             has_p = p >= 0
@@ -432,9 +436,9 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
                     & (gam > _WARM_GAMMA * jnp.abs(mqq)))
             # the one change of this iteration: at the set's solution drop a wrong-sign row or
             # add q; on the way to it (partial step) drop the blocking row
-            adding = free & (~any_wrong | wadd)
+            adding = free & (~any_wrong | wadd) & go
             drop_slot = jnp.where(partial, jb, jw)
-            dropping = partial | (free & any_wrong & ~wadd)
+            dropping = (partial | (free & any_wrong & ~wadd)) & go
             dependent = adding & ~ok_add & ~full
             # q dependent on hard rows of S (a_q = A_Sᵀw): a pure dual step moves y_S by −σ t w
             # and y_q by σ t (x unchanged) until a row of S leaves; then q enters (pending)
@@ -498,7 +502,7 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     c0 = (N0, rows0, up0, y1, x1, r1, p0, y1, x1, r1, d0,
           over & skip_over, jnp.asarray(0, jnp.int32), jnp.where(d0.any_wrong, _WARM_ADDS, 0))
     Ninv, rows_k, up, _, _, _, _, yc, x, r, dec, bad, it, _ = _loop(
-        lambda c, K: kernels(K)[2](c), lambda c, K: cond(c), c0, consts)
+        lambda c, K: kernels(K)[2](c), lambda c, K: cond(c), c0, consts, kept=3)
     done = dec.optimal
     it = it + jnp.where(over & skip_over, 0, 1)   # the warm set's solution counts as one
     valid = rows_k >= 0
@@ -551,23 +555,36 @@ def _sizes(lanes):
     return sizes
 
 
-def _masked(vbody, vcond, K):
-    """One masked step of a batch: the unfinished lanes take their change, the rest stay."""
+class _Fns(NamedTuple):
+    """A lane's loop (:func:`_loop`): body(c, consts) while cond(c, consts); the first
+    ``kept`` leaves of the carry tuple are those body returns unchanged where cond is false."""
+
+    body: Callable
+    cond: Callable
+    kept: int
+
+
+def _masked(fns, vbody, vcond, K):
+    """One masked step of a batch: the unfinished lanes take their change, the rest stay
+    (a select of the carry's leaves after the body's first ``fns.kept``, which the body
+    keeps itself: a select of (M_SS)⁻¹ is a pass of its own over the batch's largest leaf)."""
     def step(c):
         act = vcond(c, K)
-        return jax.tree.map(
+        new = vbody(c, K)
+        rest = jax.tree.map(
             lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - act.ndim)), a, b),
-            vbody(c, K), c)
+            new[fns.kept:], c[fns.kept:])
+        return (*new[:fns.kept], *rest)
     return step
 
 
-def _levels(body_fn, cond_fn, c, K, kb, sizes, j=0):
+def _levels(fns, c, K, kb, sizes, j=0):
     """Run a flat batch of sizes[j] lanes (carries c, consts K batched where kb) until at
     most sizes[j + 1] are unfinished, then those gathered (level j + 1), scattered back."""
     kax = tuple(0 if b else None for b in kb)
-    vbody = jax.vmap(body_fn, in_axes=(0, kax))
-    vcond = jax.vmap(cond_fn, in_axes=(0, kax))
-    step = _masked(vbody, vcond, K)
+    vbody = jax.vmap(fns.body, in_axes=(0, kax))
+    vcond = jax.vmap(fns.cond, in_axes=(0, kax))
+    step = _masked(fns, vbody, vcond, K)
     if j == len(sizes) - 1:
         return lax.while_loop(lambda c: jnp.any(vcond(c, K)), step, c)
     nxt = sizes[j + 1]
@@ -578,13 +595,13 @@ def _levels(body_fn, cond_fn, c, K, kb, sizes, j=0):
         idx = jnp.argsort(~act, stable=True)[:nxt]   # the unfinished lanes first
         sub = jax.tree.map(lambda a: a[idx], c)
         Ks = tuple(a[idx] if b else a for a, b in zip(K, kb, strict=True))
-        sub = _levels(body_fn, cond_fn, sub, Ks, kb, sizes, j + 1)
+        sub = _levels(fns, sub, Ks, kb, sizes, j + 1)
         return jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub)
 
     return lax.cond(jnp.any(act), compact, lambda c: c, c)
 
 
-def _grid_levels(body_fn, cond_fn, c, K, kb, ko, sets, block):
+def _grid_levels(fns, c, K, kb, ko, sets, block):
     """A batch of ``sets`` × ``block`` lanes (a vmap over settings of a vmap over each
     setting's lanes: carries c (sets, block, ...), consts K batched over the lanes where kb
     and over the settings where ko) run as that nested batch, so a setting's consts stay
@@ -592,9 +609,9 @@ def _grid_levels(body_fn, cond_fn, c, K, kb, ko, sets, block):
     gathered, each with its own consts, into a flat batch (:func:`_levels`), scattered back."""
     iax = tuple(0 if b else None for b in kb)
     oax = tuple(0 if b else None for b in ko)
-    vbody = jax.vmap(jax.vmap(body_fn, in_axes=(0, iax)), in_axes=(0, oax))
-    vcond = jax.vmap(jax.vmap(cond_fn, in_axes=(0, iax)), in_axes=(0, oax))
-    step = _masked(vbody, vcond, K)
+    vbody = jax.vmap(jax.vmap(fns.body, in_axes=(0, iax)), in_axes=(0, oax))
+    vcond = jax.vmap(jax.vmap(fns.cond, in_axes=(0, iax)), in_axes=(0, oax))
+    step = _masked(fns, vbody, vcond, K)
     lanes = sets * block
     sizes = _sizes(lanes)
     if len(sizes) == 1:
@@ -616,16 +633,18 @@ def _grid_levels(body_fn, cond_fn, c, K, kb, ko, sets, block):
         sub = jax.tree.map(lambda a: a[idx], flat)
         Ks = tuple(lane_consts(a, i, o, idx) for a, i, o in zip(K, kb, ko, strict=True))
         kf = tuple(i or o for i, o in zip(kb, ko, strict=True))
-        sub = _levels(body_fn, cond_fn, sub, Ks, kf, sizes, 1)
+        sub = _levels(fns, sub, Ks, kf, sizes, 1)
         flat = jax.tree.map(lambda a, b: a.at[idx].set(b), flat, sub)
         return jax.tree.map(lambda a: a.reshape(sets, block, *a.shape[1:]), flat)
 
     return lax.cond(jnp.any(act), compact, lambda c: c, c)
 
 
-def _loop(body_fn, cond_fn, c0, consts):
+def _loop(body_fn, cond_fn, c0, consts, kept=0):
     """``lax.while_loop`` of one lane's working-set changes (body_fn(c, consts) while
-    cond_fn(c, consts)) from its carry c0, with a batching rule that compacts.
+    cond_fn(c, consts)) from its carry c0 (a tuple), with a batching rule that compacts;
+    body_fn returns the first ``kept`` leaves of the carry unchanged where cond_fn is false
+    (under vmap they are not selected back).
 
     Under vmap a plain while loop runs every lane at every iteration until the slowest is
     done, and in a closed loop most lanes make no change or one (ch4-example1: the mean lane
@@ -639,6 +658,8 @@ def _loop(body_fn, cond_fn, c0, consts):
     setting's realisations) compacts only under a vmap around it (the grid's settings),
     across all the settings' lanes (:func:`_grid_levels`)."""
 
+    fns = _Fns(body_fn, cond_fn, kept)
+
     @jax.custom_batching.custom_vmap
     def run(c0, consts):
         return lax.while_loop(lambda c: cond_fn(c, consts), lambda c: body_fn(c, consts), c0)
@@ -648,27 +669,26 @@ def _loop(body_fn, cond_fn, c0, consts):
         cb, kb = in_batched
         c0, kb = _broadcast(c0, cb, axis_size), tuple(kb)
         if axis_size >= _COMPACT_MIN:
-            c = _levels(body_fn, cond_fn, c0, consts, kb, _sizes(axis_size))
+            c = _levels(fns, c0, consts, kb, _sizes(axis_size))
         else:
-            c = _block(body_fn, cond_fn, kb, axis_size)(c0, consts)
+            c = _block(fns, kb, axis_size)(c0, consts)
         return c, jax.tree.map(lambda _: True, c)
 
     return run(c0, consts)
 
 
-def _block(body_fn, cond_fn, kb, block):
+def _block(fns, kb, block):
     """The loop of one small batch of ``block`` lanes (consts batched where kb): a masked
     while loop; under a vmap over such batches (settings), :func:`_grid_levels`."""
 
     @jax.custom_batching.custom_vmap
     def run(c, K):
-        return _levels(body_fn, cond_fn, c, K, kb, [block])
+        return _levels(fns, c, K, kb, [block])
 
     @run.def_vmap
     def rule(sets, in_batched, c, K):
         cb, ko = in_batched
-        c = _grid_levels(body_fn, cond_fn, _broadcast(c, cb, sets), K, kb, tuple(ko), sets,
-                         block)
+        c = _grid_levels(fns, _broadcast(c, cb, sets), K, kb, tuple(ko), sets, block)
         return c, jax.tree.map(lambda _: True, c)
 
     return run
