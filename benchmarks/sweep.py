@@ -424,8 +424,8 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines, min_time=0.0, rou
     warm = _median_time(call, repeats, min_time=min_time)
     per_s = lambda t: side * side * n_real * K / t   # batch sims/s of a sweep taking t
     rate = per_s(warm)
-    # smaller chunks than jl.sweep's automatic ones for a grid (32 items per device): a step
-    # runs its chunk's slowest lane's iterations (jl.sweep's chunk_size)
+    # smaller chunks than jl.sweep's automatic ones for a grid (32 items per device), for
+    # comparison: a chunk's steps wait for its hardest settings (jl.sweep's chunk_size)
     small = 8 * len(jax.devices())
     sweep_of(grid, None, small)
     warm_small = _median_time(lambda: sweep_of(grid, None, small), repeats, min_time=min_time)

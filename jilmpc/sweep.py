@@ -557,7 +557,7 @@ def sweep(
             and settings differ in difficulty (ch4-example1's 64 × 4 weight grid ran in
             about 0.6–0.8× the time of 128 items per device before the compaction and
             0.91× after it, a ch2-case2 grid in 0.8×; benchmarks/results_sweep.txt).
-            Pass ``chunk_size`` to choose otherwise (8 items per device for that ch4-example1 grid).
+            Pass ``chunk_size`` to choose otherwise.
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all processes' devices after ``jax.distributed.initialize``); each runs
             its own slice, with no communication between them. On a CPU,

@@ -364,6 +364,10 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
 
     consts = (A, B, Linv, dM, hard, eq, lo, hi, bhi, blo, xu, v)
 
+    def cond(c):
+        dec, bad, it = c[10:13]
+        return ~dec.optimal & ~bad & (it < max_iter)
+
     def kernels(K):
         """solve_set, decide and the loop's body over the arrays K (consts): explicit, so
         that the loop's batching rule (_loop) can gather them with the lanes' carries."""
@@ -408,10 +412,10 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
 
         def body(c):
             Ninv, rows_k, up, yc, x, r, p, yt, xt, rt, dec, bad, it, wphase = c
-            jb, step, partial, any_wrong, jw, q, optimal, violated = dec
-            # a finished lane (cond false: under vmap it runs on masked) keeps its set, so
-            # that (M_SS)⁻¹, its rows and sides need no select (_loop's kept)
-            go = ~optimal & ~bad & (it < max_iter)
+            jb, step, partial, any_wrong, jw, q, _, violated = dec
+            # a finished lane (under vmap it runs on masked) keeps its set, so that (M_SS)⁻¹,
+            # its rows and sides need no select (_loop's kept)
+            go = cond(c)
             valid = rows_k >= 0
             ri = jnp.maximum(rows_k, 0)
             has_p = p >= 0
@@ -487,10 +491,6 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
                     bad | (adding & full) | dep_fail, it + 1, wphase)
 
         return solve_set, decide, body
-
-    def cond(c):
-        dec, bad, it = c[10:13]
-        return ~dec.optimal & ~bad & (it < max_iter)
 
     solve_set, decide, _ = kernels(consts)
 
@@ -578,27 +578,34 @@ def _masked(fns, vbody, vcond, K):
     return step
 
 
+def _level(fns, vbody, vcond, c, K, nxt, compact):
+    """One level: the batch's masked steps until at most ``nxt`` lanes are unfinished (all
+    of them finished when ``nxt`` is None), then ``compact(c, idx)`` with ``idx`` the first
+    ``nxt`` lanes of the flattened batch, the unfinished ones first (skipped when none is)."""
+    step = _masked(fns, vbody, vcond, K)
+    if nxt is None:
+        return lax.while_loop(lambda c: jnp.any(vcond(c, K)), step, c)
+    c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, step, c)
+    act = vcond(c, K).reshape(-1)
+    return lax.cond(jnp.any(act), lambda c: compact(c, jnp.argsort(~act, stable=True)[:nxt]),
+                    lambda c: c, c)
+
+
 def _levels(fns, c, K, kb, sizes, j=0):
     """Run a flat batch of sizes[j] lanes (carries c, consts K batched where kb) until at
     most sizes[j + 1] are unfinished, then those gathered (level j + 1), scattered back."""
     kax = tuple(0 if b else None for b in kb)
     vbody = jax.vmap(fns.body, in_axes=(0, kax))
     vcond = jax.vmap(fns.cond, in_axes=(0, kax))
-    step = _masked(fns, vbody, vcond, K)
-    if j == len(sizes) - 1:
-        return lax.while_loop(lambda c: jnp.any(vcond(c, K)), step, c)
-    nxt = sizes[j + 1]
-    c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, step, c)
-    act = vcond(c, K)
 
-    def compact(c):
-        idx = jnp.argsort(~act, stable=True)[:nxt]   # the unfinished lanes first
+    def compact(c, idx):
         sub = jax.tree.map(lambda a: a[idx], c)
         Ks = tuple(a[idx] if b else a for a, b in zip(K, kb, strict=True))
         sub = _levels(fns, sub, Ks, kb, sizes, j + 1)
         return jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub)
 
-    return lax.cond(jnp.any(act), compact, lambda c: c, c)
+    nxt = sizes[j + 1] if j + 1 < len(sizes) else None
+    return _level(fns, vbody, vcond, c, K, nxt, compact)
 
 
 def _grid_levels(fns, c, K, kb, ko, sets, block):
@@ -611,14 +618,8 @@ def _grid_levels(fns, c, K, kb, ko, sets, block):
     oax = tuple(0 if b else None for b in ko)
     vbody = jax.vmap(jax.vmap(fns.body, in_axes=(0, iax)), in_axes=(0, oax))
     vcond = jax.vmap(jax.vmap(fns.cond, in_axes=(0, iax)), in_axes=(0, oax))
-    step = _masked(fns, vbody, vcond, K)
     lanes = sets * block
     sizes = _sizes(lanes)
-    if len(sizes) == 1:
-        return lax.while_loop(lambda c: jnp.any(vcond(c, K)), step, c)
-    nxt = sizes[1]
-    c = lax.while_loop(lambda c: jnp.sum(vcond(c, K)) > nxt, step, c)
-    act = vcond(c, K).reshape(lanes)
 
     def lane_consts(a, i, o, idx):
         if i and o:
@@ -627,9 +628,8 @@ def _grid_levels(fns, c, K, kb, ko, sets, block):
             return a[idx // block]
         return a[idx % block] if i else a
 
-    def compact(c):
+    def compact(c, idx):
         flat = jax.tree.map(lambda a: a.reshape(lanes, *a.shape[2:]), c)
-        idx = jnp.argsort(~act, stable=True)[:nxt]
         sub = jax.tree.map(lambda a: a[idx], flat)
         Ks = tuple(lane_consts(a, i, o, idx) for a, i, o in zip(K, kb, ko, strict=True))
         kf = tuple(i or o for i, o in zip(kb, ko, strict=True))
@@ -637,7 +637,7 @@ def _grid_levels(fns, c, K, kb, ko, sets, block):
         flat = jax.tree.map(lambda a, b: a.at[idx].set(b), flat, sub)
         return jax.tree.map(lambda a: a.reshape(sets, block, *a.shape[1:]), flat)
 
-    return lax.cond(jnp.any(act), compact, lambda c: c, c)
+    return _level(fns, vbody, vcond, c, K, sizes[1] if len(sizes) > 1 else None, compact)
 
 
 def _loop(body_fn, cond_fn, c0, consts, kept=0):
