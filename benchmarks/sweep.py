@@ -440,7 +440,7 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines, min_time=0.0, rou
     # iterations, so their sum over the steps is printed for both
     def factors(r, p):   # what depends on the weights (the rest is shared by the settings)
         run = jl.with_weights(ctrl, R=r, P=p).prepare()
-        return run.gains, run.dual.Hinv, run.dual.Linv, run.dual.B
+        return run.gains, run.dual.Hinv, run.dual.Linv   # a grid's steps form their own B
 
     design = jax.jit(jax.vmap(factors))
     rp = (jnp.asarray(grid["R"]), jnp.asarray(grid["P"]))
@@ -491,7 +491,7 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines, min_time=0.0, rou
         lines.append(f"on one device: {warm1:.2f} s against {warm:.2f} s on "
                      f"{len(jax.devices())} → {per_s(warm1) / ref_rate:,.1f}× the daqp loop")
     lines.append(f"where jl.sweep's {warm:.2f} s go: the {side * side} settings' design "
-                 f"(ILMPC.prepare's gains, H⁻¹, L⁻¹ and B, vmapped) {t_design:.2f} s; the same "
+                 f"(ILMPC.prepare's gains, H⁻¹ and L⁻¹, vmapped) {t_design:.2f} s; the same "
                  f"sweep with every setting at R = {own['R'][0]:g}, P = {own['P'][0]:g} "
                  f"{t_own:.2f} s; the slowest lane's "
                  f"iterations summed over the {K} × {ctrl.N} steps: {slowest(iters):,} on the "

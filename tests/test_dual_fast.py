@@ -370,3 +370,61 @@ def test_gradient_over_a_grid_of_small_batches_equals_each_setting_alone():
         v1, g1 = alone(s0[j], facs[j], f_s[j], lo_s[j], hi_s[j])
         np.testing.assert_allclose(float(v[j]), float(v1), rtol=1e-10)
         np.testing.assert_allclose(float(g[j]), float(g1), rtol=1e-10)
+
+
+def test_step_factors_form_a_batched_stacks_rows_at_the_step():
+    """jilmpc.qp.dual.step_factors on factors stacked over 5 steps: shared, it returns the
+    stored step; under a vmap over 4 settings of H (a weight grid) it forms B_t and d_t at
+    the step, and a loop over the steps compiles with no stacked (4, 5, m, n) B; under a vmap over
+    the soft weights only, B stays the stored one. Against numpy: B Bᵀ + E = A H⁻¹ Aᵀ + E
+    to 1e-12 relative (float64 Cholesky and inverse of H with cond ≲ 1e2)."""
+    rng = np.random.default_rng(31)
+    S, T, n, m = 4, 5, 6, 11
+
+    def spd():
+        X = rng.standard_normal((n, n))
+        return X @ X.T + np.eye(n)
+
+    Hs = np.stack([np.stack([spd() for _ in range(T)]) for _ in range(S)])
+    A = rng.standard_normal((T, m, n))
+    soft = np.where(np.arange(m) < 4, np.inf, 1e3)
+    prep = jax.vmap(lambda h, a, w: prepare_dual(h, a, w), in_axes=(0, 0, None))
+
+    def at(H, w, t):
+        fac = dual.step_factors(prep(H, jnp.asarray(A), w), t)
+        return fac.B, fac.d
+
+    def reference(H, t, w):
+        e = np.where(np.isfinite(w), 1.0 / np.where(np.isfinite(w), w, 1.0), 0.0)
+        return A[t] @ np.linalg.inv(H) @ A[t].T + np.diag(e)
+
+    t = 3
+    stack = prep(jnp.asarray(Hs[0]), jnp.asarray(A), jnp.asarray(soft))
+    B0, d0 = at(jnp.asarray(Hs[0]), jnp.asarray(soft), t)
+    assert np.array_equal(np.asarray(B0), np.asarray(stack.B[t]))
+    grid = jax.jit(jax.vmap(at, in_axes=(0, None, None)))
+    Bg, dg = (np.asarray(a) for a in grid(jnp.asarray(Hs), jnp.asarray(soft), t))
+    for s in range(S):
+        M = reference(Hs[s, t], t, soft)
+        scale = np.abs(M).max()
+        np.testing.assert_allclose(Bg[s] @ Bg[s].T + np.diag(dg[s] - np.sum(Bg[s] ** 2, 1)), M,
+                                   rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(dg[s], np.diag(M), rtol=0, atol=1e-12 * scale)
+    # in a loop over the steps (as in a closed loop) a plain index of the stack would read
+    # the stacked table (f64[S,T,m,n] in the program, checked on that form)
+    def program(get):
+        def sums(H):
+            st = prep(H, jnp.asarray(A), jnp.asarray(soft))
+            return jax.lax.map(lambda t: jnp.sum(get(st, t).B), jnp.arange(T))
+        return jax.jit(jax.vmap(sums)).lower(jnp.asarray(Hs)).compile().as_text()
+
+    table = f"f64[{S},{T},{m},{n}]"
+    assert table in program(lambda st, t: jax.tree.map(lambda a: a[t], st))
+    assert table not in program(dual.step_factors)
+    # soft weights per setting, H shared: the stored B, d with each setting's e
+    ws = np.stack([np.where(np.isfinite(soft), soft * (s + 1), np.inf) for s in range(S)])
+    Bw, dw = jax.jit(jax.vmap(at, in_axes=(None, 0, None)))(jnp.asarray(Hs[0]), jnp.asarray(ws), t)
+    for s in range(S):
+        assert np.array_equal(np.asarray(Bw[s]), np.asarray(stack.B[t]))
+        np.testing.assert_allclose(np.asarray(dw[s]), np.diag(reference(Hs[0, t], t, ws[s])),
+                                   rtol=1e-12)

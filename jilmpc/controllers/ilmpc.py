@@ -25,9 +25,10 @@ horizon-clipped matrices of the shrinking horizons (2.25), p_t = min(p0, N−t),
 m_t = min(m0, N−t), kept at the fixed sizes p0, m0 by masking (masked variables get
 an identity Hessian block and no coupling, masked rows get ±inf bounds and no
 weight), the Hessian and the unconstrained gain, stacked along t, and the QP's
-factors: for ``qp_method="dual"`` those of :mod:`jilmpc.qp.dual` (H_t⁻¹, A_t H_t⁻¹,
-A_t H_t⁻¹ A_tᵀ + E), which every realisation shares, for ``"general"`` the preparation
-``jax.vmap(qp.prepare)``. Online (``step``): the linear term, the QP (dual active-set
+factors: for ``qp_method="dual"`` those of :mod:`jilmpc.qp.dual` (H_t⁻¹, L_t⁻¹ and
+B_t = A_t L_t⁻ᵀ; under a weight grid's vmap each step forms its own B_t,
+:func:`jilmpc.qp.dual.step_factors`), which every realisation shares, for ``"general"``
+the preparation ``jax.vmap(qp.prepare)``. Online (``step``): the linear term, the QP (dual active-set
 solve warm-started from the shifted previous multipliers, falling back to
 ``jl.qp.prepare`` + ``jl.qp.solve_prepared`` on the lanes where it is not accepted;
 or the precomputed gain when there are no constraints), the
@@ -73,7 +74,7 @@ from .. import qp
 from .._misc import after, as_bounds, as_matrix, as_positive_int, positive_vector, weight
 from ..estimation import ILO, KalmanFilter, incremental_kalman_gain
 from ..lifted import disturbance_matrix, horizon_matrices, parse_points
-from ..qp.dual import prepare_dual, solve_dual
+from ..qp.dual import prepare_dual, solve_dual, step_factors
 from ..qp.implicit import implicit_xy
 from ..systems import StateSpace, incremental, incremental_observable
 from .base import AbstractController, AbstractRunner, StepInfo, no_info
@@ -681,7 +682,7 @@ class ILMPCRunner(AbstractRunner):
             sol = qp.solve_prepared(prep, f, lo, hi, x0=x0, y0=y0)
             return sol.x, sol.y, jnp.asarray(sol.status, jnp.int32), jnp.asarray(sol.iterations, jnp.int32)
         sg = lax.stop_gradient
-        fac = jax.tree.map(lambda a: a[t], self.dual)
+        fac = step_factors(self.dual, t)
         settings = c.qp_settings
         x, y, ok, it = solve_dual(fac, f, lo, hi, y0, **self.dual_sizes())
         sf, slo, shi = sg(f), sg(lo), sg(hi)

@@ -47,7 +47,7 @@ from jax import lax
 
 from . import kkt
 
-__all__ = ["DualFactors", "prepare_dual", "solve_dual"]
+__all__ = ["DualFactors", "prepare_dual", "solve_dual", "step_factors"]
 
 _TIGHT = 1e-12   # the polish's acceptance test (kkt.polish)
 _SET_TOL = 1e-14  # relative margin below which a row neither enters nor leaves
@@ -126,15 +126,56 @@ def prepare_dual(H, A=None, soft=None) -> DualFactors:
     fin = jnp.isfinite(soft)
     e = jnp.where(fin, 1.0 / jnp.where(fin, soft, 1.0), 0.0)
     sg = lax.stop_gradient
-    Hs, As = sg(H), sg(A)
-    L = jnp.linalg.cholesky(Hs)
+    L = jnp.linalg.cholesky(sg(H))
     Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=H.dtype), lower=True)
     Hinv = Linv.T @ Linv
-    B = As @ Linv.T                      # A L⁻ᵀ
+    B, d = _rows(Linv, sg(A), sg(e), box)
+    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, Linv=Linv, B=B, d=d, e=sg(e), box=box)
+
+
+def _rows(Linv, A, e, box):
+    """B = A L⁻ᵀ and d = diag(M) = diag(B Bᵀ) + e."""
+    B = Linv.T if box else A @ Linv.T
     # the Gram form (M_Sp = B_S B_pᵀ, diag B_i B_iᵀ + e_i) keeps the Schur complements γ of
     # M_SS ≥ 0 to rounding, which the dependence test reads at 1e-12 (A H⁻¹ Aᵀ does not)
-    d = jnp.sum(B * B, axis=1) + sg(e)
-    return DualFactors(H=H, A=A, soft=soft, Hinv=Hinv, Linv=Linv, B=B, d=d, e=sg(e), box=box)
+    return B, jnp.sum(B * B, axis=1) + e
+
+
+def step_factors(stack: DualFactors, t) -> DualFactors:
+    """Step t of factors stacked over time steps (a vmap of :func:`prepare_dual`): the
+    stored (B_t, d_t) where L_t⁻¹ and A_t are shared by the batch, formed from them where
+    they are batched (under a vmap over a weight grid's settings, each lane its own H): the
+    grid then reads no stacked (N, m, n) B per setting, and that table is dead code. Writing
+    and reading it back costs a grid more than each step's own product (the table's batched
+    layout is a transpose of the product's); a shared stack is read as it is, since forming
+    B_t at each step would cost a closed loop of few lanes most of a step
+    (benchmarks/results_sweep.txt).
+
+    Args:
+        stack: :class:`DualFactors` with a leading step axis. t: the step (int or scalar).
+
+    Returns:
+        :class:`DualFactors` of step t.
+    """
+    fac = jax.tree.map(lambda a: a[t], stack)
+    sg = lax.stop_gradient
+    box = fac.box
+
+    @jax.custom_batching.custom_vmap
+    def rows(Linv, A, e, B, d):
+        return B, d
+
+    @rows.def_vmap
+    def rule(axis_size, in_batched, Linv, A, e, B, d):
+        lb, ab, eb, bb, db = in_batched
+        if not (lb or ab):
+            return (B, d), (bb, db)
+        Linv, A, e = _broadcast((Linv, A, e), (lb, ab, eb), axis_size)
+        out = jax.vmap(lambda li, a, ee: _rows(li, a, ee, box))(Linv, A, e)
+        return out, (True, True)
+
+    B, d = rows(*sg((fac.Linv, fac.A, fac.e, fac.B, fac.d)))
+    return eqx.tree_at(lambda f: (f.B, f.d), fac, (B, d))
 
 
 def _arg(x, best):
