@@ -502,14 +502,17 @@ def _design(c: ILMPC):
         Ft = c.F0 * ry[:, None]
         Gdt = c.Gd0 * ry[:, None]
         ILt = IL * cu[:, None] * cu[None, :]
-        Qt = jnp.kron(jnp.eye(p0), c.Q) * z[:, None] * z[None, :]
+        # Q_t = kron(I_p0, Q) ⊙ z zᵀ is block diagonal: GLᵀ Q_t by its p0 (n_y × n_y) blocks
+        # (a dense (p0 n_y)² product per step otherwise, in every sweep's design)
+        zb = z.reshape(p0, ny)
+        Qb = c.Q[None] * zb[:, :, None] * zb[:, None, :]
 
         def blk(Wn):
             return jnp.kron(jnp.eye(m0), Wn) * cu[:, None] * cu[None, :]
 
         S_, R_, P_, W_ = blk(c.S), blk(c.R), blk(c.P), blk(c.W)
         GL = Gt @ ILt
-        GQ = GL.T @ Qt
+        GQ = jnp.einsum("ipb,pba->ipa", GL.T.reshape(nz, p0, ny), Qb).reshape(nz, p0 * ny)
         H = GQ @ GL + S_ + ILt.T @ R_ @ ILt + P_ + ILt.T @ W_ @ ILt + jnp.diag(1.0 - cu)
         H = 0.5 * (H + H.T)
         mats = dict(
