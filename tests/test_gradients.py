@@ -45,14 +45,20 @@ def _check(plant, ctrl, n_batches):
     np.testing.assert_allclose(g, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
 
 
-def test_every_weight_full_reference_kalman():
-    rng = np.random.default_rng(21)
+def _full_reference_case(rng):
+    """(plant, ctrl): the full-reference ILMPC with soft output and hard Δu bounds, N = 10."""
     N = 10
     A, B, C = random_model(rng, 2, 1, 1)
     plant = LinearTestPlant(A * 1.05, B * 1.15, C, N)
     r = np.sin(np.linspace(0.3, 2.6, N))[:, None]
     ctrl = jl.ILMPC(jl.StateSpace(A, B, C), reference=r, p=6, m=3, Q=1.0, S=0.02, R=0.05, P=0.03,
                     W=0.1, E=30.0, y_bounds=(-0.7, 0.75), du_bounds=(-1.0, 1.0), K=kalman(A, B, C))
+    return plant, ctrl
+
+
+def test_every_weight_full_reference_kalman():
+    rng = np.random.default_rng(21)
+    plant, ctrl = _full_reference_case(rng)
     _check(plant, ctrl, 2)
 
 
@@ -67,3 +73,26 @@ def test_every_weight_ptp_ilo():
                     S=0.02, R=0.05, P=0.03, W=0.1, E=np.array([40.0, 20.0]), y_bounds=(-0.6, 0.6),
                     K=kalman(A, B, C), observer=jl.LearningObserver(L=0.7 * np.linalg.pinv(Ca)))
     _check(plant, ctrl, 2)
+
+
+def test_grid_of_weight_gradients_equals_each_setting_alone():
+    """jax.vmap over 4 weight settings of the closed loop's value_and_grad (the shape of a
+    tuning sweep over a grid: each lane its own H, so each step forms its own dual factors
+    B_t = A_t L_t⁻ᵀ, jilmpc.qp.dual.step_factors) equals each setting differentiated alone,
+    to 1e-9 relative (the same QPs and active sets; batched products round differently)."""
+    rng = np.random.default_rng(21)
+    plant, ctrl = _full_reference_case(rng)
+
+    def loss(s):
+        rec = jl.simulate(plant, _scaled(ctrl, s), 2, jax.random.key(0))
+        return jnp.sum(rec.error_norm ** 2) + jnp.sum(rec.u ** 2)
+
+    S = jnp.asarray(1.0 + 0.3 * rng.uniform(-1.0, 1.0, (4, len(NAMES))))
+    grid = jax.jit(jax.vmap(jax.value_and_grad(loss)))
+    v, g = grid(S)
+    alone = jax.jit(jax.value_and_grad(loss))
+    for i in range(S.shape[0]):
+        v1, g1 = alone(S[i])
+        np.testing.assert_allclose(float(v[i]), float(v1), rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(g[i]), np.asarray(g1), rtol=0,
+                                   atol=1e-9 * float(jnp.max(jnp.abs(g1))))
