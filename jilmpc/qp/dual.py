@@ -148,8 +148,9 @@ def step_factors(stack: DualFactors, t) -> DualFactors:
     grid then reads no stacked (N, m, n) B per setting, and that table is dead code. Writing
     and reading it back costs a grid more than each step's own product (the table's batched
     layout is a transpose of the product's); a shared stack is read as it is, since forming
-    B_t at each step would cost a closed loop of few lanes most of a step
-    (benchmarks/results_sweep.txt).
+    B_t at each step would cost a closed loop of few lanes a large part of each step (one
+    realisation of ch4-example4, n_z = 80, 360 rows: 1.25× the time;
+    benchmarks/results_sweep.txt).
 
     Args:
         stack: :class:`DualFactors` with a leading step axis. t: the step (int or scalar).
