@@ -191,7 +191,8 @@ def test_closed_loop_qps_with_heavy_soft_rows_are_solved_to_clarabel():
         _check_soft_qp(H, A, soft, f, lo, hi, x, y)
 
 
-_solve_tiers = jax.jit(solve_dual, static_argnames=("k_max", "max_iter", "k_wide", "wide_iter"))
+_solve_tiers = jax.jit(solve_dual, static_argnames=("k_max", "max_iter", "k_wide", "wide_iter",
+                                                   "k_first"))
 _LOOP = dict(k_max=20, max_iter=48, k_wide=40, wide_iter=88)   # ILMPCRunner.dual_sizes, n_z = 20
 
 
@@ -244,6 +245,106 @@ def test_second_solve_starts_from_the_first_solves_multipliers():
     np.testing.assert_allclose(np.asarray(x), np.asarray(x2), rtol=0,
                                atol=1e-12 * np.abs(np.asarray(x2)).max())  # two compilations
     _check_soft_qp(H, A, soft, f, lo, hi, x, y)
+
+
+def _cut(y0, rows):
+    """y0 with only its first ``rows`` nonzero entries kept (a smaller warm set)."""
+    return np.where(np.cumsum(y0 != 0) <= rows, y0, 0.0)
+
+
+def _chain(fac, f, lo, hi, y0, caps, budgets):
+    """The rung climb written by hand: single-capacity solves (no k_first, no second tier),
+    each from the multipliers of the one before it, until one is accepted."""
+    it, y = 0, y0
+    for c, b in zip(caps, budgets, strict=True):
+        x, y, ok, i = _solve_tiers(fac, f, lo, hi, y, k_max=c, max_iter=b)
+        it += int(i)
+        if bool(ok):
+            break
+    return x, y, bool(ok), it
+
+
+def test_first_capacity_climbs_to_k_max_and_k_wide_where_the_set_outgrows_it():
+    """``k_first``: the first capacity QP from a warm set cut to 8 of its 29 rows (its
+    solution has 31 active rows). Alone, the warm set with two rows more fits k_first = 12,
+    so the solve starts there and climbs 12 → 20 → 40: its iterations are those of the three
+    single-capacity solves chained by hand, each from the one before's multipliers, and x is
+    the last one's. Beside a lane whose warm set has 15 rows (17 > 12), under vmap, the batch
+    starts at 20 for both lanes: the cut lane's climb is then 20 → 40. A lane whose set fits
+    k_first gives the k_max solve's answer and iteration count (the third QP: 12 active
+    rows from a warm set cut to 9)."""
+    qps = _qps("capacity")
+    kw = dict(_LOOP, k_first=12)
+    H, A, soft, f, lo, hi, y0 = qps[0]
+    fac = prepare_dual(H, A, soft)
+    small = _cut(y0, 8)
+    x, y, ok, it = _solve_tiers(fac, f, lo, hi, small, **kw)
+    xr, _, okr, itr = _chain(fac, f, lo, hi, small, (12, 20, 40), (48, 48, 88))
+    assert bool(ok) and okr and int(it) == itr
+    np.testing.assert_allclose(np.asarray(x), np.asarray(xr), rtol=0,
+                               atol=1e-12 * np.abs(np.asarray(xr)).max())
+    _check_soft_qp(H, A, soft, f, lo, hi, x, y)
+
+    lanes = jnp.asarray(np.stack([small, _cut(y0, 15)]))
+    fan = lambda a: jnp.asarray(np.stack([a, a]))
+    vx, _, vok, vit = jax.jit(jax.vmap(
+        lambda fc, f, lo, hi, y0: solve_dual(fc, f, lo, hi, y0, **kw)))(
+        jax.tree.map(lambda a: jnp.stack([a, a]), fac), fan(f), fan(lo), fan(hi), lanes)
+    xb, _, okb, itb = _chain(fac, f, lo, hi, small, (20, 40), (48, 88))
+    assert bool(np.all(vok)) and okb and int(vit[0]) == itb != itr
+    # the batched program rounds its products otherwise (XLA tiles a batch's products
+    # differently), and the 31-row set's M_SS (soft rows of weight 1e4) carries that to
+    # about 1e-12 of max|x| (both answers pass the 1e-12 KKT test)
+    np.testing.assert_allclose(np.asarray(vx[0]), np.asarray(xb), rtol=0,
+                               atol=1e-11 * np.abs(np.asarray(xb)).max())
+
+    H, A, soft, f, lo, hi, y0 = qps[2]
+    fac = prepare_dual(H, A, soft)
+    y9 = _cut(y0, 9)
+    x, y, ok, it = _solve_tiers(fac, f, lo, hi, y9, **kw)
+    x20, _, ok20, it20 = _solve_tiers(fac, f, lo, hi, y9, **_LOOP)
+    assert bool(ok) and bool(ok20) and int(it) == int(it20)
+    assert int(np.sum(np.asarray(y) != 0)) == 12
+    # the same changes on (M_SS)⁻¹ of 12 and of 20 slots: the k × k products sum in another
+    # order, and x = x_u − G_Sᵀy cancels (x_u is several times x), so the last digits differ
+    np.testing.assert_allclose(np.asarray(x), np.asarray(x20), rtol=0,
+                               atol=1e-11 * np.abs(np.asarray(x20)).max())
+
+
+def _conds(jaxpr):
+    """The number of branches of every ``cond`` in a closed jaxpr and the jaxprs inside it."""
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cond":
+            out.append(len(eqn.params["branches"]))
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, tuple | list) else (v,)):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    out += _conds(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    out += _conds(sub)
+    return out
+
+
+def test_batch_picks_one_capacity_for_all_its_lanes_through_nested_vmaps():
+    """Under vmap, and under a vmap of a vmap (a weight grid's settings × realisations), the
+    capacity is the largest lane's (``_batch_max`` reduces over every batch axis), so the
+    rungs' ``lax.switch`` stays a cond of three branches (k_first, k_max, k_wide); a batched
+    index would make it a select of all three solves."""
+    from jilmpc.qp import dual
+
+    x = jnp.arange(12.0).reshape(3, 4) % 5
+    out = jax.vmap(jax.vmap(dual._batch_max))(x)
+    np.testing.assert_array_equal(np.asarray(out), np.full((3, 4), 4.0))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(dual._batch_max)(x[0])), np.full(4, 3.0))
+    H, A, soft, f, lo, hi, y0 = _qps("capacity")[2]
+    fac = prepare_dual(H, A, soft)
+    one = lambda f, y0: solve_dual(fac, f, lo, hi, y0, **dict(_LOOP, k_first=12))
+    grid = jax.make_jaxpr(jax.vmap(jax.vmap(one)))(jnp.ones((2, 3, 20)), jnp.ones((2, 3, 120)))
+    assert 3 in _conds(grid.jaxpr)
+    assert 3 not in _conds(jax.make_jaxpr(jax.vmap(
+        lambda f, y0: solve_dual(fac, f, lo, hi, y0, **_LOOP)))(jnp.ones((3, 20)),
+                                                              jnp.ones((3, 120))).jaxpr)
 
 
 def test_shifted_warm_set_one_row_off_is_repaired_in_a_few_changes():

@@ -712,7 +712,7 @@ class ILMPCRunner(AbstractRunner):
 
     def dual_sizes(self) -> dict:
         """The static capacities and budgets :meth:`_solve` passes to
-        :func:`jilmpc.qp.dual.solve_dual` (``k_max``, ``max_iter``, ``k_wide``, ``wide_iter``)."""
+        :func:`jilmpc.qp.dual.solve_dual` (``k_max``, ``max_iter``, ``k_wide``, ``wide_iter``, ``k_first``)."""
         c = self.ctrl
         max_iter = c.qp_settings.max_iter
         k_max = min(c.n_rows, c.n_z)
@@ -724,7 +724,12 @@ class ILMPCRunner(AbstractRunner):
         # weight sweep in benchmarks/sweep.py (ch4-example1, R and P down to 1e-5)
         k_wide = min(c.n_rows, 2 * k_max) if "y" in c.blocks else None
         wide_iter = None if k_wide is None else max(1, min(2 * k_wide + 8, max_iter))
-        return dict(k_max=k_max, max_iter=budget, k_wide=k_wide, wide_iter=wide_iter)
+        # most closed-loop steps' sets are far smaller than n_z: a first capacity of 0.6 k_max
+        # from k_max = 16, where a step's sets fit it (ch4-example1's 256-realisation sweep:
+        # 0.85x; 10 and 8 rows were no faster than 12; benchmarks/results_sweep.txt)
+        k_first = -(-3 * k_max // 5) if k_max >= 16 else None
+        return dict(k_max=k_max, max_iter=budget, k_wide=k_wide, wide_iter=wide_iter,
+                    k_first=k_first)
 
     def _safe_input(self, u_prev_batch, u_last, u):
         """u projected onto the hard u / δu / Δu intervals in that priority (class docstring)."""

@@ -30,7 +30,8 @@ singular M_SS) and the caller falls back to :func:`jilmpc.qp.solve_prepared`. So
 let the working set grow past n (only hard rows must be independent); ``k_wide`` solves
 such a right-hand side again at a larger capacity, from the first solve's multipliers
 (from the warm start itself when it has more than ``k_max`` rows), only where a lane
-needs it. Under vmap the working-set changes run in a loop that compacts: once at most a
+needs it; ``k_first`` adds a smaller capacity to start from where the warm sets are small
+(under vmap one capacity for the batch, that of its largest warm set). Under vmap the working-set changes run in a loop that compacts: once at most a
 quarter of the lanes are unfinished, only those run on, gathered into a smaller batch
 (``_loop``), so a step does not cost every lane its slowest lane's changes.
 """
@@ -54,6 +55,7 @@ _SET_TOL = 1e-14  # relative margin below which a row neither enters nor leaves
 _GAMMA_TOL = 1e-12  # a row whose Schur complement is below this (relative) is dependent
 _WARM_ADDS = 2      # most rows a warm set not yet dual feasible takes in before it drops
 _WARM_GAMMA = 1e-6  # ... each well independent of the set (relative Schur complement)
+_RUNG_ROOM = 2      # rows the first rung holds beyond the warm set (the batch's largest)
 # the working-set loop's compaction under vmap (_loop): each level gathers the unfinished
 # lanes into a batch of 1/_COMPACT_DIV the size, down to _COMPACT_LOW lanes, from batches of
 # _COMPACT_MIN lanes or more, counted over a grid's settings × realisations (solve_dual alone
@@ -236,7 +238,8 @@ def _drop(Ninv, rows_k, slot, w=None):
 
 
 def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: int,
-               k_wide: int | None = None, wide_iter: int | None = None):
+               k_wide: int | None = None, wide_iter: int | None = None,
+               k_first: int | None = None):
     """Dual active-set solve of one right-hand side (module docstring); jit/vmap-able.
 
     A right-hand side whose warm start gives an empty set and whose x_u = −H⁻¹f meets every
@@ -270,11 +273,19 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
             it. Soft rows are why:
             only hard rows must be independent, so more than n rows can be active.
         wide_iter: the second solve's iteration budget (default 2·k_wide + 8).
+        k_first: a smaller capacity (static, < k_max) to start on: the solve runs at
+            k_first where the warm set with two rows more fits it (under vmap: every
+            lane's; the batch's largest warm set picks one capacity for all its lanes, a
+            branch, not a select of both), else at k_max, and a right-hand side the
+            k_first solve does not accept is solved again at k_max from its multipliers, as
+            k_wide after k_max. The passes over (M_SS)⁻¹ are k × k per lane, and in a
+            closed loop most steps' sets are far smaller than n (ch4-example1: 3.7 rows on
+            average, k_max = 20). None: start at k_max.
 
     Returns:
         (x (n,), y (m,), ok, iterations): y > 0 at an upper bound (H x + f + Aᵀy = 0);
         ``ok`` is the tight KKT test (relative 1e-12); iterations: 1 (the warm set's
-        solution) + the working-set changes, of both solves. Not
+        solution) + the working-set changes, of every capacity solved at. Not
         differentiable: wrap the result with :func:`jilmpc.qp.implicit.implicit_xy`.
 
     Example:
@@ -298,24 +309,46 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     xu = -(f @ fac.Hinv.T)
     v = xu if fac.box else xu @ fac.A.T
 
+    caps = _rungs(k_first, k_max, k_wide if tiers else None, m)
+    last = len(caps) - 1
+
+    def at(j, yw):
+        """The solve at capacity caps[j] (j unbatched) from the warm start yw; below the
+        last rung a warm set larger than the rung stops at once, its yw kept."""
+        def rung(c, skip, budget):
+            def go(yw):
+                x, y, ok, it, over = _solve(fac, f, lo, hi, yw, xu, v, c, budget,
+                                            skip_over=skip)
+                return x, jnp.where(over & skip, yw, y), ok, it
+            return go
+        return lax.switch(j, [rung(c, j_ < last, wide_iter if tiers and j_ == last else max_iter)
+                              for j_, c in enumerate(caps)], yw)
+
     def general(carry):
         # the carried warm start passes a barrier: a body whose inputs are all loop-invariant
         # is hoisted out of the loop by XLA's invariant code motion and runs for every lane
         *_, yb = carry
         yb = lax.optimization_barrier(yb)
-        # with a second tier, a warm set larger than k_max goes to it whole, from y0
-        x, y, ok, it, over = _solve(fac, f, lo, hi, yb, xu, v, k_max, max_iter,
-                                    skip_over=tiers)
-        if tiers:
-            y = jnp.where(over, yb, y)
+        if last == 0:
+            x, y, ok, it = at(0, yb)
+            return x, y, ok, it, jnp.asarray(False), yb
+        # the first rung: the smallest that holds the warm set and _RUNG_ROOM rows more (of
+        # every lane under vmap: _batch_max), at most k_max; a lane not accepted on a rung
+        # is solved again on the next from its multipliers (a warm set too large for the
+        # rung: from yb), inside a while loop whose predicate is that need
+        n_all = jnp.sum(_warm_rows(fac, lo, hi, yb)[2], dtype=jnp.int32)
+        need = jnp.minimum(n_all + _RUNG_ROOM, _capacity(k_max, m))
+        j0 = jnp.sum(jnp.asarray(caps, jnp.int32) < need, dtype=jnp.int32)
 
-            def wider(c):
-                _, yw, _, itw, _ = c
-                x2, y2, ok2, it2, _ = _solve(fac, f, lo, hi, lax.optimization_barrier(yw),
-                                             xu, v, k_wide, wide_iter)
-                return x2, y2, ok2, itw + it2, jnp.asarray(False)
+        def climb(c):
+            _, yw, _, itw, j = c
+            j = _batch_max(j) + 1
+            x, y, ok, it = at(j, lax.optimization_barrier(yw))
+            return x, y, ok, itw + it, j
 
-            x, y, ok, it, _ = lax.while_loop(lambda c: c[4], wider, (x, y, ok, it, ~ok))
+        x, y, ok, it, _ = lax.while_loop(
+            lambda c: ~c[2] & (c[4] < last), climb,
+            (xu, yb, jnp.asarray(False), jnp.asarray(0, jnp.int32), j0 - 1))
         return x, y, ok, it, jnp.asarray(False), yb
 
     # the unconstrained minimiser x_u with y = 0 where the warm set is empty and x_u
@@ -581,6 +614,29 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     y, ok = accept(x, yc)
     x, _, y, ok, _ = lax.while_loop(lambda c: c[4], refine, (x, yc, y, ok, reached & ~ok))
     return x, y, ok, it, over
+
+
+def _rungs(k_first, k_max, k_wide, m):
+    """The capacities a solve climbs (static, increasing): k_first where it is below k_max,
+    k_max, and k_wide (the second tier) where given."""
+    k = _capacity(k_max, m)
+    first = {_capacity(k_first, m)} if k_first is not None else set()
+    wide = {_capacity(k_wide, m)} if k_wide is not None else set()
+    return tuple(sorted({c for c in first if c < k} | {k} | wide))
+
+
+@jax.custom_batching.custom_vmap
+def _batch_max(j):
+    """j itself; under vmap its maximum over the batch, unbatched (through nested vmaps, the
+    maximum over all of them): the rung that every lane of a batch solves on, so that the
+    rung's ``lax.switch`` stays a branch and is not a select of every rung's solve."""
+    return j
+
+
+@_batch_max.def_vmap
+def _batch_max_rule(axis_size, in_batched, j):
+    (batched,) = in_batched
+    return (_batch_max(jnp.max(j, axis=0)) if batched else j), False
 
 
 def _broadcast(tree, batched, size):
