@@ -594,11 +594,11 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     ri = jnp.maximum(rows_k, 0)
     reached = done & ~bad
 
-    def accept(x, yk):
+    def accept(x, yk, Ax=None):
         # multipliers within the set margin of the wrong sign are zero (weakly active rows)
         y = scatter(rows_k, yk)
         y = jnp.where(hard & ~eq, jnp.where(up, jnp.maximum(y, 0.0), jnp.minimum(y, 0.0)), y)
-        res = kkt.residuals(H, f, A, lo, hi, fac.soft, x, y)
+        res = kkt.residuals(H, f, A, lo, hi, fac.soft, x, y, Ax=Ax)
         return y, reached & kkt.kkt_ok(res, _TIGHT, _TIGHT)
 
     def refine(c):
@@ -611,7 +611,8 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         y, ok = accept(x, yk + dy)
         return x, yk + dy, y, ok, jnp.asarray(False)
 
-    y, ok = accept(x, yc)
+    # r is the final set's row values A x, as solve_set computed them with x
+    y, ok = accept(x, yc, r)
     x, _, y, ok, _ = lax.while_loop(lambda c: c[4], refine, (x, yc, y, ok, reached & ~ok))
     return x, y, ok, it, over
 
