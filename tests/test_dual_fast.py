@@ -428,3 +428,52 @@ def test_step_factors_form_a_batched_stacks_rows_at_the_step():
         assert np.array_equal(np.asarray(Bw[s]), np.asarray(stack.B[t]))
         np.testing.assert_allclose(np.asarray(dw[s]), np.diag(reference(Hs[0, t], t, ws[s])),
                                    rtol=1e-12)
+
+
+def test_a_grid_forms_each_steps_rows_inside_the_solve_only_where_a_lane_needs_them():
+    """Under a vmap over settings of H (each lane its own factors), B_t = A_t L_t⁻ᵀ is formed
+    inside the solve's working-set loop, not before it: the compiled program's top level
+    holds no (S, m, n) product (the one step_factors would form there is dead code), while the
+    loop does. The answers equal each setting solved alone (numpy's A H⁻¹ Aᵀ in the
+    KKT check of _kkt_ok_np); some lanes have active rows, some take x_u."""
+    rng = np.random.default_rng(7)
+    S, T, n, m, t = 4, 3, 6, 11, 1
+
+    def spd():
+        X = rng.standard_normal((n, n))
+        return X @ X.T + np.eye(n)
+
+    Hs = jnp.asarray(np.stack([np.stack([spd() for _ in range(T)]) for _ in range(S)]))
+    A = jnp.asarray(rng.standard_normal((T, m, n)))
+    stacks = jax.vmap(jax.vmap(lambda h, a: prepare_dual(h, a)), in_axes=(0, None))(Hs, A)
+    fs = jnp.asarray(rng.standard_normal((S, n)) * np.array([[0.01], [3.0], [0.01], [3.0]]))
+    lo, hi = -jnp.ones(m), jnp.ones(m)
+    kw = dict(k_max=n, max_iter=30)
+    one = lambda st, f: solve_dual(dual.step_factors(st, t), f, lo, hi, None, **kw)
+    run = jax.jit(jax.vmap(one))
+    text = run.lower(stacks, fs).compile().as_text()
+    entry = text[text.index("\nENTRY"):]
+    entry = entry[:entry.index("\n}")]
+    # B_t: a product of shape (S, m, n) (A_t, sliced at the top level, has that shape too)
+    def products(hlo):
+        return [ln for ln in hlo.splitlines() if f"= f64[{S},{m},{n}]" in ln and "dot_general" in ln]
+
+    assert products(text) and not products(entry)
+    # the same under a vmap over settings of a vmap over each setting's 2 realisations
+    # (jl.sweep over a grid), the factors shared by a setting's realisations
+    nested = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0))))
+    text = nested.lower(stacks, jnp.stack([fs, fs], axis=1)).compile().as_text()
+    entry = text[text.index("\nENTRY"):]
+    assert products(text) and not products(entry[:entry.index("\n}")])
+    x, y, ok, it = run(stacks, fs)
+    assert bool(np.all(ok))
+    active = np.sum(np.asarray(y) != 0, axis=1)
+    assert np.any(active == 0) and np.any(active > 0)
+    alone = jax.jit(lambda fac, f: solve_dual(fac, f, lo, hi, None, **kw))
+    for s in range(S):
+        xs, ys, oks, _ = alone(prepare_dual(Hs[s, t], A[t]), fs[s])
+        assert bool(oks)
+        np.testing.assert_allclose(np.asarray(x[s]), np.asarray(xs), rtol=0,
+                                   atol=1e-12 * max(1.0, float(np.abs(xs).max())))
+        np.testing.assert_allclose(np.asarray(y[s]), np.asarray(ys), rtol=0,
+                                   atol=1e-12 * max(1.0, float(np.abs(ys).max())))

@@ -160,24 +160,38 @@ def step_factors(stack: DualFactors, t) -> DualFactors:
     Returns:
         :class:`DualFactors` of step t.
     """
-    fac = jax.tree.map(lambda a: a[t], stack)
+    return _formed(jax.tree.map(lambda a: a[t], stack))
+
+
+def _formed(fac: DualFactors, anchor=None) -> DualFactors:
+    """fac with (B, d) as stored where L⁻¹ and A are shared by the batch, formed from them
+    where they are batched (:func:`step_factors`). With ``anchor`` (a value carried by a
+    loop that this runs in), L⁻¹ and A pass a ``lax.optimization_barrier`` with it before
+    the product, so that XLA does not hoist the product out of the loop."""
     sg = lax.stop_gradient
     box = fac.box
+    tied = anchor is not None
+    anchor = jnp.zeros(()) if anchor is None else anchor
 
     @jax.custom_batching.custom_vmap
-    def rows(Linv, A, e, B, d):
+    def rows(Linv, A, e, B, d, anchor):
         return B, d
 
     @rows.def_vmap
-    def rule(axis_size, in_batched, Linv, A, e, B, d):
-        lb, ab, eb, bb, db = in_batched
+    def rule(axis_size, in_batched, Linv, A, e, B, d, anchor):
+        lb, ab, eb, bb, db, _ = in_batched
         if not (lb or ab):
-            return (B, d), (bb, db)
+            # bound again, so that a vmap around this one applies this rule too (a grid's
+            # settings around each setting's realisations, where only the anchor is batched
+            # at the inner level)
+            return rows(Linv, A, e, B, d, anchor), (bb, db)
+        if tied:
+            Linv, A, e, _ = lax.optimization_barrier((Linv, A, e, anchor))
         Linv, A, e = _broadcast((Linv, A, e), (lb, ab, eb), axis_size)
         out = jax.vmap(lambda li, a, ee: _rows(li, a, ee, box))(Linv, A, e)
         return out, (True, True)
 
-    B, d = rows(*sg((fac.Linv, fac.A, fac.e, fac.B, fac.d)))
+    B, d = rows(*sg((fac.Linv, fac.A, fac.e, fac.B, fac.d, anchor)))
     return eqx.tree_at(lambda f: (f.B, f.d), fac, (B, d))
 
 
@@ -296,7 +310,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         >>> print(np.round(np.asarray(x), 6), np.round(np.asarray(y), 6), bool(ok), int(it))
         [0.5 0.5] [0.5] True 2
     """
-    fac = lax.stop_gradient(fac)
+    fac = fac_in = lax.stop_gradient(fac)
     dt = fac.Hinv.dtype
     f, lo, hi = (lax.stop_gradient(jnp.asarray(a, dt)) for a in (f, lo, hi))
     m = fac.A.shape[0]
@@ -312,7 +326,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
     caps = _rungs(k_first, k_max, k_wide if tiers else None, m)
     last = len(caps) - 1
 
-    def at(j, yw):
+    def at(fac, j, yw):
         """The solve at capacity caps[j] (j unbatched) from the warm start yw; below the
         last rung a warm set larger than the rung stops at once, its yw kept."""
         def rung(c, skip, budget):
@@ -329,8 +343,12 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         # is hoisted out of the loop by XLA's invariant code motion and runs for every lane
         *_, yb = carry
         yb = lax.optimization_barrier(yb)
+        # B and d are formed here where the factors are batched (a weight grid; _formed), so
+        # a step whose lanes all take x_u forms none (the product step_factors formed before
+        # the loop is then dead code)
+        fac = _formed(fac_in, anchor=yb)
         if last == 0:
-            x, y, ok, it = at(0, yb)
+            x, y, ok, it = at(fac, 0, yb)
             return x, y, ok, it, jnp.asarray(False), yb
         # the first rung: the smallest that holds the warm set and _RUNG_ROOM rows more (of
         # every lane under vmap: _batch_max), at most k_max; a lane not accepted on a rung
@@ -343,7 +361,7 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
         def climb(c):
             _, yw, _, itw, j = c
             j = _batch_max(j) + 1
-            x, y, ok, it = at(j, lax.optimization_barrier(yw))
+            x, y, ok, it = at(fac, j, lax.optimization_barrier(yw))
             return x, y, ok, itw + it, j
 
         x, y, ok, it, _ = lax.while_loop(
