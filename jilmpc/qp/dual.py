@@ -152,7 +152,9 @@ def step_factors(stack: DualFactors, t) -> DualFactors:
     layout is a transpose of the product's); a shared stack is read as it is, since forming
     B_t at each step would cost a closed loop of few lanes a large part of each step (one
     realisation of ch4-example4, n_z = 80, 360 rows: 1.25× the time;
-    benchmarks/results_sweep.txt).
+    benchmarks/results_sweep.txt). :func:`solve_dual` applies the same rule again inside its
+    working-set loop, so that a grid forms B_t only at the steps where a lane needs that
+    solve; where solve_dual is what reads the result, the product formed here is dead code.
 
     Args:
         stack: :class:`DualFactors` with a leading step axis. t: the step (int or scalar).
