@@ -28,8 +28,8 @@ weight), the Hessian and the unconstrained gain, stacked along t, and the QP's
 factors: for ``qp_method="dual"`` those of :mod:`jilmpc.qp.dual` (H_t⁻¹, L_t⁻¹ and
 B_t = A_t L_t⁻ᵀ; under a weight grid's vmap each step forms its own B_t,
 :func:`jilmpc.qp.dual.step_factors`), which every realisation shares, for ``"general"``
-the preparation ``jax.vmap(qp.prepare)``. Online (``step``): the linear term, the QP (dual active-set
-solve warm-started from the shifted previous multipliers, falling back to
+the preparation ``jax.vmap(qp.prepare)``. Online (``step``): the linear term, the QP
+(dual active-set solve warm-started from the shifted previous multipliers, falling back to
 ``jl.qp.prepare`` + ``jl.qp.solve_prepared`` on the lanes where it is not accepted;
 or the precomputed gain when there are no constraints), the
 first move (the safe input of :class:`ILMPC` when the QP is not SOLVED), and the
@@ -712,7 +712,8 @@ class ILMPCRunner(AbstractRunner):
 
     def dual_sizes(self) -> dict:
         """The static capacities and budgets :meth:`_solve` passes to
-        :func:`jilmpc.qp.dual.solve_dual` (``k_max``, ``max_iter``, ``k_wide``, ``wide_iter``, ``k_first``)."""
+        :func:`jilmpc.qp.dual.solve_dual` (``k_max``, ``max_iter``, ``k_wide``, ``wide_iter``,
+        ``k_first``)."""
         c = self.ctrl
         max_iter = c.qp_settings.max_iter
         k_max = min(c.n_rows, c.n_z)

@@ -31,9 +31,10 @@ let the working set grow past n (only hard rows must be independent); ``k_wide``
 such a right-hand side again at a larger capacity, from the first solve's multipliers
 (from the warm start itself when it has more than ``k_max`` rows), only where a lane
 needs it; ``k_first`` adds a smaller capacity to start from where the warm sets are small
-(under vmap one capacity for the batch, that of its largest warm set). Under vmap the working-set changes run in a loop that compacts: once at most a
-quarter of the lanes are unfinished, only those run on, gathered into a smaller batch
-(``_loop``), so a step does not cost every lane its slowest lane's changes.
+(under vmap one capacity for the batch, that of its largest warm set). Under vmap the
+working-set changes run in a loop that compacts: once at most a quarter of the lanes are
+unfinished, only those run on, gathered into a smaller batch (``_loop``), so a step does
+not cost every lane its slowest lane's changes.
 """
 
 from __future__ import annotations
@@ -337,8 +338,9 @@ def solve_dual(fac: DualFactors, f, lo, hi, y0=None, *, k_max: int, max_iter: in
                                             skip_over=skip)
                 return x, jnp.where(over & skip, yw, y), ok, it
             return go
-        return lax.switch(j, [rung(c, j_ < last, wide_iter if tiers and j_ == last else max_iter)
-                              for j_, c in enumerate(caps)], yw)
+        budgets = [wide_iter if tiers and j_ == last else max_iter for j_ in range(last + 1)]
+        return lax.switch(j, [rung(c, j_ < last, b)
+                              for j_, (c, b) in enumerate(zip(caps, budgets, strict=True))], yw)
 
     def general(carry):
         # the carried warm start passes a barrier: a body whose inputs are all loop-invariant
