@@ -170,6 +170,35 @@ def test_noise_statistics_and_vmap_over_keys():
                                rtol=0, atol=1e-15)
 
 
+def _count_primitive(jaxpr, name):
+    """How many equations of ``jaxpr`` and its sub-jaxprs apply the primitive ``name``."""
+    n = 0
+    for eq in jaxpr.eqns:
+        n += eq.primitive.name == name
+        for p in eq.params.values():
+            sub = getattr(p, "jaxpr", None)
+            if sub is not None:
+                n += _count_primitive(getattr(sub, "jaxpr", sub), name)
+    return n
+
+
+def test_a_zero_covariance_draws_nothing_and_leaves_the_other_draws_as_they_are():
+    # each noise is drawn from its own key, so a plant without input noise (Qu = 0) draws
+    # the same state and measurement noise as one with it, and draws no input noise at all
+    # (two random_bits calls per batch instead of three); with no noise, none
+    sys = StateSpace([[0.5, 0.1], [0.0, 0.3]], [[1.0], [0.5]], np.eye(2))
+    with_u = LinearPlant(sys, N=8, noise=Noise(Qx=0.04, Qu=0.09, Rn=0.01))
+    without_u = LinearPlant(sys, N=8, noise=Noise(Qx=0.04, Rn=0.01))
+    key = jax.random.key(5)
+    a, b = with_u.reset(key, 2), without_u.reset(key, 2)
+    np.testing.assert_array_equal(b.x_add, a.x_add)
+    np.testing.assert_array_equal(b.y_noise, a.y_noise)
+    assert np.all(np.asarray(b.u_noise) == 0) and np.std(np.asarray(a.u_noise)) > 0.1
+    draws = [_count_primitive(jax.make_jaxpr(p.reset)(key, 2).jaxpr, "random_bits")
+             for p in (with_u, without_u, LinearPlant(sys, N=8, noise=Noise()))]
+    assert draws == [3, 2, 0]
+
+
 def test_protocol_under_jit_vmap_traced_batch():
     # the batch number k is traced under jit + vmap and switches d² (from t = 5, batch 11
     # only) on and off: batch 11 differs from batches 10 and 12 by exactly d²'s response

@@ -222,13 +222,17 @@ def _assemble_disturbances(disturbances, N, dt, n_x, n_y, Bd):
 
 
 def _noise_factors(noise, n_x, n_u, n_y):
-    """(noisy, Sx, Su, Sn) with S Sᵀ = Q_x, Q_u, R_n of a Noise (zeros for None)."""
+    """(drawn, Sx, Su, Sn) with S Sᵀ = Q_x, Q_u, R_n of a Noise (zeros for None). drawn
+    (static): which of the three a batch draws, all but a covariance that is concretely
+    zero, whose draw would be zeros (each is drawn from its own key, so the others' draws
+    are the same either way)."""
     if noise is None:
-        return False, jnp.zeros((n_x, n_x)), jnp.zeros((n_u, n_u)), jnp.zeros((n_y, n_y))
+        return (False,) * 3, jnp.zeros((n_x, n_x)), jnp.zeros((n_u, n_u)), jnp.zeros((n_y, n_y))
     if not isinstance(noise, Noise):
         raise TypeError(f"noise must be a jilmpc.Noise or None, got {type(noise).__name__}")
-    Qx, Qu, Rn = noise.resolve(n_x, n_u, n_y)
-    return True, psd_sqrt(Qx), psd_sqrt(Qu), psd_sqrt(Rn)
+    covs = noise.resolve(n_x, n_u, n_y)
+    drawn = tuple((c := concrete(Q)) is None or bool(np.any(c[0] != 0)) for Q in covs)
+    return (drawn, *(psd_sqrt(Q) for Q in covs))
 
 
 def _mix(rules, resp, k):
@@ -278,7 +282,7 @@ class Exogenous(eqx.Module):
     out_rules: tuple = eqx.field(static=True)
     state_rules: tuple = eqx.field(static=True)
     meas_rules: tuple = eqx.field(static=True)
-    noisy: bool = eqx.field(static=True)
+    drawn: tuple = eqx.field(static=True)
     N: int = eqx.field(static=True)
 
     def __init__(self, disturbances, noise: Noise | None, N: int, dt: float, n_x: int, n_u: int,
@@ -293,7 +297,7 @@ class Exogenous(eqx.Module):
         self.N = N
         (self.out_resp, self.out_rules, self.state_resp, self.state_rules, self.meas_resp,
          self.meas_rules) = _assemble_disturbances(disturbances, N, dt, n_x, n_y, Bd)
-        self.noisy, self.Sx, self.Su, self.Sn = _noise_factors(noise, n_x, n_u, n_y)
+        self.drawn, self.Sx, self.Su, self.Sn = _noise_factors(noise, n_x, n_u, n_y)
 
     @property
     def n_d(self) -> int:
@@ -303,13 +307,12 @@ class Exogenous(eqx.Module):
         """Batch k's state at t = 0 from x0, with everything random or batch-switched drawn."""
         k = jnp.asarray(k, dtype=jnp.int32)
         N, n_x, n_u, n_y = self.N, self.Sx.shape[0], self.Su.shape[0], self.Sn.shape[0]
-        if self.noisy:
-            kx, ku, kn = jax.random.split(key, 3)
-            wx = jax.random.normal(kx, (N, n_x)) @ self.Sx.T
-            wu = jax.random.normal(ku, (N, n_u)) @ self.Su.T
-            vn = jax.random.normal(kn, (N + 1, n_y)) @ self.Sn.T
-        else:
-            wx, wu, vn = jnp.zeros((N, n_x)), jnp.zeros((N, n_u)), jnp.zeros((N + 1, n_y))
+        shapes = ((N, n_x), (N, n_u), (N + 1, n_y))
+        keys = jax.random.split(key, 3) if any(self.drawn) else (None,) * 3
+        # a zero covariance draws nothing (a draw is most of a linear plant's batch)
+        wx, wu, vn = (jax.random.normal(kk, sh) @ S.T if on else jnp.zeros(sh)
+                      for on, kk, sh, S in zip(self.drawn, keys, shapes, (self.Sx, self.Su, self.Sn),
+                                               strict=True))
         if self.meas_rules:
             act = jnp.stack([_active(r, k) for r in self.meas_rules]).astype(self.meas_resp.dtype)
             d_meas = (act[:, None] * self.meas_resp).T
