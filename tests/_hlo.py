@@ -1,4 +1,5 @@
-"""Compiled-HLO inspection for tests: which LAPACK calls XLA's CPU runtime may run at once.
+"""Compiled-HLO inspection for tests: which LAPACK calls XLA's CPU runtime may run at once,
+and how deep in while loops an instruction (a LAPACK call, a source file's code) runs.
 
 jaxlib 0.10's batched CPU LAPACK kernels split a vmapped batch over XLA's intra-op pool and
 block until the pieces finish; two such calls ready at the same time on a 2-thread pool
@@ -68,10 +69,8 @@ def lapack_overlaps(text):
     return pairs
 
 
-def lapack_loop_depths(text):
-    """[(computation, instruction, target, depth)] of every LAPACK custom call, with depth
-    the number of while loops around it, counted from the ENTRY computation."""
-    comps = _hlo_computations(text)
+def _loop_depths(comps, text):
+    """{computation: the number of while loops around it, counted from ENTRY}."""
     # the computations some while instruction runs (its condition and body)
     loops = {c for ln in text.splitlines() if " while(" in ln
              for c in re.findall(r"\b(?:body|condition)=%?([\w.\-]+)", ln)}
@@ -84,5 +83,66 @@ def lapack_loop_depths(text):
                 if x in comps and x not in depth:
                     depth[x] = depth[c] + (1 if x in loops else 0)
                     todo.append(x)
+    return depth
+
+
+def lapack_loop_depths(text):
+    """[(computation, instruction, target, depth)] of every LAPACK custom call, with depth
+    the number of while loops around it, counted from the ENTRY computation."""
+    comps = _hlo_computations(text)
+    depth = _loop_depths(comps, text)
     return [(c, n, t, depth[c]) for c, ins in comps.items() if c in depth
             for n, (_, _, t) in ins.items() if t.startswith("lapack")]
+
+
+def _source_files(text):
+    """{stack frame id: the source files of its frame and every caller frame} from the
+    compiled HLO's FileNames, FileLocations and StackFrames tables."""
+    tables, sec = {"FileNames": {}, "FileLocations": {}, "StackFrames": {}}, None
+    for ln in text.splitlines():
+        s = ln.strip()
+        if s in tables or s == "FunctionNames":
+            sec = s
+            continue
+        m = re.match(r"^(\d+) (.*)$", s)
+        if sec in tables and m:
+            tables[sec][int(m.group(1))] = m.group(2)
+        elif not s:
+            sec = None
+    def field(v, key):
+        m = re.search(key + r"=(\d+)", v)
+        return int(m.group(1)) if m else 0
+
+    files = {i: v.strip('"') for i, v in tables["FileNames"].items()}
+    loc_file = {i: files[field(v, "file_name_id")] for i, v in tables["FileLocations"].items()}
+    frames = {i: (field(v, "file_location_id"), field(v, "parent_frame_id"))
+              for i, v in tables["StackFrames"].items()}
+    out = {}
+    for i in frames:
+        chain, f = [], i
+        while f in frames and f not in chain:
+            chain.append(f)
+            f = frames[f][1]
+        out[i] = {loc_file[frames[c][0]] for c in chain}
+    return out
+
+
+def source_loop_depths(text, path_part):
+    """[(computation, instruction, depth)] of every instruction of the compiled HLO whose
+    source (its stack frame or a caller's) is a file whose path contains ``path_part``, with
+    depth its number of while loops as in :func:`lapack_loop_depths`."""
+    comps = _hlo_computations(text)
+    depth = _loop_depths(comps, text)
+    files = _source_files(text)
+    frame = {}
+    cur = None
+    for ln in text.splitlines():
+        head = ln.split("{")[0]
+        if ln.rstrip().endswith("{") and "=" not in head and "->" in ln:
+            cur = re.match(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)", ln).group(1)
+            continue
+        m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*stack_frame_id=(\d+)", ln)
+        if cur is not None and m:
+            frame[(cur, m.group(1))] = int(m.group(2))
+    return [(c, n, depth[c]) for (c, n), fid in frame.items()
+            if c in depth and any(path_part in f for f in files.get(fid, ()))]

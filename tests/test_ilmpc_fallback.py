@@ -14,7 +14,7 @@ import pytest
 import jilmpc as jl
 from jilmpc.status import MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
 
-from _hlo import lapack_loop_depths
+from _hlo import lapack_loop_depths, source_loop_depths
 from helpers import kalman
 
 A = np.array([[0.8, 0.1], [0.0, 0.6]])
@@ -143,6 +143,13 @@ def test_the_general_solve_stays_inside_the_fallback_loop(rate_and_soft_loops):
     for d in general:
         rest.remove(d + 1)  # ValueError: a call of the general solve not one loop deeper
     assert rest == [3]
+    # nor any part of it: the code of qp.prepare / qp.solve_prepared (jilmpc/qp/api.py) that
+    # depends only on loop-invariant inputs (the test of the step's f, lo, hi for non-finite
+    # or empty bounds) is hoisted to the time step's loop unless those inputs pass the
+    # fallback's barrier too
+    api = [d for *_, d in source_loop_depths(rate_and_soft_loops["dual"].as_text(),
+                                             "jilmpc/qp/api.py")]
+    assert api and min(api) >= 3, sorted(set(api))
 
 
 def test_fallback_lane_equals_the_lane_run_alone():

@@ -692,15 +692,17 @@ class ILMPCRunner(AbstractRunner):
         data = sg((fac.H, fac.A, fac.soft))
 
         # The general solver's preparation and solve, only where a lane needs them. Their
-        # inputs pass a barrier with the carried warm start, which the body replaces: with
-        # every input of the body loop-invariant, XLA's while-loop invariant code motion
-        # hoists the whole preparation and solve out of the loop and runs them at every step.
+        # inputs pass a barrier with the carried warm start, which the body replaces: XLA's
+        # while-loop invariant code motion hoists out of the loop, to run at every step,
+        # whatever depends only on loop-invariant inputs (with (f, lo, hi) outside the
+        # barrier, the solve's test of its data)
         def fallback(carry):
             *_, gx, gy = carry
-            (h, a, soft), gx, gy = lax.optimization_barrier((data, gx, gy))
+            (h, a, soft), (qf, qlo, qhi), gx, gy = lax.optimization_barrier(
+                (data, (sf, slo, shi), gx, gy))
             spp = (qp.prepare(h, None, settings=settings) if c.box
                    else qp.prepare(h, a, soft=soft, settings=settings))
-            sol = qp.solve_prepared(spp, sf, slo, shi, x0=gx, y0=gy)
+            sol = qp.solve_prepared(spp, qf, qlo, qhi, x0=gx, y0=gy)
             return (sol.x, sol.y, jnp.asarray(sol.status, jnp.int32),
                     jnp.asarray(sol.iterations, jnp.int32), jnp.asarray(False), sol.x, sol.y)
 
