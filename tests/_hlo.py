@@ -95,26 +95,30 @@ def lapack_loop_depths(text):
             for n, (_, _, t) in ins.items() if t.startswith("lapack")]
 
 
-def _source_files(text):
-    """{stack frame id: the source files of its frame and every caller frame} from the
-    compiled HLO's FileNames, FileLocations and StackFrames tables."""
-    tables, sec = {"FileNames": {}, "FileLocations": {}, "StackFrames": {}}, None
+def _source_frames(text):
+    """{stack frame id: [(source file, function)] of the frame and every caller frame} from
+    the compiled HLO's FileNames, FunctionNames, FileLocations and StackFrames tables."""
+    tables = {k: {} for k in ("FileNames", "FunctionNames", "FileLocations", "StackFrames")}
+    sec = None
     for ln in text.splitlines():
         s = ln.strip()
-        if s in tables or s == "FunctionNames":
+        if s in tables:
             sec = s
             continue
         m = re.match(r"^(\d+) (.*)$", s)
-        if sec in tables and m:
+        if sec and m:
             tables[sec][int(m.group(1))] = m.group(2)
         elif not s:
             sec = None
+
     def field(v, key):
         m = re.search(key + r"=(\d+)", v)
         return int(m.group(1)) if m else 0
 
     files = {i: v.strip('"') for i, v in tables["FileNames"].items()}
-    loc_file = {i: files[field(v, "file_name_id")] for i, v in tables["FileLocations"].items()}
+    funcs = {i: v.strip('"') for i, v in tables["FunctionNames"].items()}
+    locs = {i: (files[field(v, "file_name_id")], funcs.get(field(v, "function_name_id"), ""))
+            for i, v in tables["FileLocations"].items()}
     frames = {i: (field(v, "file_location_id"), field(v, "parent_frame_id"))
               for i, v in tables["StackFrames"].items()}
     out = {}
@@ -123,19 +127,19 @@ def _source_files(text):
         while f in frames and f not in chain:
             chain.append(f)
             f = frames[f][1]
-        out[i] = {loc_file[frames[c][0]] for c in chain}
+        out[i] = [locs[frames[c][0]] for c in chain]
     return out
 
 
-def source_loop_depths(text, path_part):
+def source_loop_depths(text, path_part, function=None):
     """[(computation, instruction, depth)] of every instruction of the compiled HLO whose
-    source (its stack frame or a caller's) is a file whose path contains ``path_part``, with
-    depth its number of while loops as in :func:`lapack_loop_depths`."""
+    source (its stack frame or a caller's) is in a file whose path contains ``path_part``
+    (and, given ``function``, in the function of that name, e.g. ``"_solve.<locals>.refine"``),
+    with depth its number of while loops as in :func:`lapack_loop_depths`."""
     comps = _hlo_computations(text)
     depth = _loop_depths(comps, text)
-    files = _source_files(text)
-    frame = {}
-    cur = None
+    frames = _source_frames(text)
+    frame, cur = {}, None
     for ln in text.splitlines():
         head = ln.split("{")[0]
         if ln.rstrip().endswith("{") and "=" not in head and "->" in ln:
@@ -145,4 +149,5 @@ def source_loop_depths(text, path_part):
         if cur is not None and m:
             frame[(cur, m.group(1))] = int(m.group(2))
     return [(c, n, depth[c]) for (c, n), fid in frame.items()
-            if c in depth and any(path_part in f for f in files.get(fid, ()))]
+            if c in depth and any(path_part in f and function in (None, fn)
+                                  for f, fn in frames.get(fid, ()))]

@@ -17,6 +17,8 @@ from jilmpc.qp import dual
 from jilmpc.qp.dual import prepare_dual, solve_dual
 from jilmpc.qp.implicit import implicit_xy
 
+from _hlo import source_loop_depths
+
 
 def quadprog_ref(H, f, A, lo, hi):
     """min ½xᵀHx + fᵀx s.t. lo ≤ A x ≤ hi (hard rows), by quadprog."""
@@ -459,6 +461,10 @@ def test_a_grid_forms_each_steps_rows_inside_the_solve_only_where_a_lane_needs_t
         return [ln for ln in hlo.splitlines() if f"= f64[{S},{m},{n}]" in ln and "dot_general" in ln]
 
     assert products(text) and not products(entry)
+    # and the refinement's gathers of the set's rows run inside its loop (only where a lane
+    # refines), not hoisted to the solve around it: every instruction of refine at one depth
+    refine = {d for *_, d in source_loop_depths(text, "jilmpc/qp/dual.py", "_solve.<locals>.refine")}
+    assert len(refine) == 1, sorted(refine)
     # the same under a vmap over settings of a vmap over each setting's 2 realisations
     # (jl.sweep over a grid), the factors shared by a setting's realisations
     nested = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0))))

@@ -625,10 +625,14 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
 
     def refine(c):
         x, yk, _, _, _ = c
-        r1 = -(x @ H.T + f + cols(scatter(rows_k, yk)))
-        r2 = jnp.where(valid, jnp.where(up[ri], bhi[ri], blo[ri]) + e[ri] * yk - r[ri], 0.0)
-        Bs, s = B[ri], r1 @ Linv.T                        # G_S r1 = B_S L⁻¹ r1
-        dy = Ninv @ jnp.where(valid, s @ Bs.T - r2, 0.0)  # zero on empty slots (Ninv's rows)
+        # the set passes a barrier with the carried x: what depends on the set alone (the
+        # gathers of its rows) would be hoisted out of this loop and run where no lane refines
+        x, rk = lax.optimization_barrier((x, rows_k))
+        vk, rik = rk >= 0, jnp.maximum(rk, 0)
+        r1 = -(x @ H.T + f + cols(scatter(rk, yk)))
+        r2 = jnp.where(vk, jnp.where(up[rik], bhi[rik], blo[rik]) + e[rik] * yk - r[rik], 0.0)
+        Bs, s = B[rik], r1 @ Linv.T                       # G_S r1 = B_S L⁻¹ r1
+        dy = Ninv @ jnp.where(vk, s @ Bs.T - r2, 0.0)     # zero on empty slots (Ninv's rows)
         x = x + (s - dy @ Bs) @ Linv                      # H⁻¹ r1 − G_Sᵀ δy
         y, ok = accept(x, yk + dy)
         return x, yk + dy, y, ok, jnp.asarray(False)
