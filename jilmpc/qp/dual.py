@@ -602,7 +602,6 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
         lambda c, K: kernels(K)[2](c), lambda c, K: cond(c), c0, consts, kept=3)
     done = dec.optimal
     it = it + jnp.where(over & skip_over, 0, 1)   # the warm set's solution counts as one
-    valid = rows_k >= 0
     # the final set's solution is accepted at the tight KKT test as it is; a lane that fails
     # it gets one step of iterative refinement on the set's KKT system (module docstring of
     # jilmpc.qp.kkt) and is tested again, inside a while loop whose predicate is that need
@@ -613,7 +612,6 @@ def _solve(fac, f, lo, hi, y0, xu, v, k_max, max_iter, skip_over=False):
     # Both residuals are needed: x = x_u − G_Sᵀ y loses digits to cancellation when
     # x_u = −H⁻¹f is far larger than x (strongly active rows), and a correction of y alone
     # through G_S would leave H·G_Sᵀ − A_Sᵀ's rounding in the stationarity residual
-    ri = jnp.maximum(rows_k, 0)
     reached = done & ~bad
 
     def accept(x, yk, Ax=None):
