@@ -8,10 +8,11 @@ is slow (a minute or two). It then times ``solve_dual`` alone, vmapped over the 
 in the loop, at each recorded step:
 
 * as in the loop (capacity, budget and the second tier of ``ILMPCRunner.dual_sizes``);
-* with ``max_iter=0`` and no second tier: building the warm set's (M_SS)⁻¹, its solution,
-  the refinement and the KKT test, which is all that a lane whose warm set is optimal runs;
-  the rest is the active-set iterations, which under vmap run, at each step, as many
-  times as the slowest lane needs;
+* with ``max_iter=0`` at the first capacity alone (``k_first`` where the runner passes one,
+  which most steps start on; no climb, no second tier): building the warm set's (M_SS)⁻¹,
+  its solution, the refinement and the KKT test, which is all that a lane whose warm set is
+  optimal runs; the rest is the active-set iterations, which under vmap run, at each step,
+  as many times as the slowest lane needs, and the climbs between capacities;
 * the same from an empty set (y0 = None): what every lane pays whatever its set (x_u, the
   set's solution and next change, the KKT test), so that the difference is the warm
   set's build;
@@ -157,10 +158,11 @@ def main(argv=None):
     fac_all = runner.dual
     sizes = runner.dual_sizes()    # as the closed loop's solve passes them
     k_max, budget, k_wide = sizes["k_max"], sizes["max_iter"], sizes["k_wide"]
+    first = sizes.get("k_first") or k_max   # the capacity most steps start on
     variants = {
         "as in the loop": sizes,
-        "warm set only (max_iter=0)": dict(k_max=k_max, max_iter=0),
-        "empty set only (y0 = None, max_iter=0)": dict(k_max=k_max, max_iter=0, cold=True),
+        "warm set only (max_iter=0)": dict(k_max=first, max_iter=0),
+        "empty set only (y0 = None, max_iter=0)": dict(k_max=first, max_iter=0, cold=True),
         "cold start (y0 = None)": dict(sizes, cold=True),
     }
 
@@ -197,14 +199,15 @@ def main(argv=None):
     med = {name: float(np.median(v)) for name, v in times.items()}
 
     print(f"\nch4-example1, {L} lanes, K = {K}: jl.qp.dual.solve_dual alone on the loop's QPs "
-          f"(capacity {k_max}, budget {budget}, second tier {k_wide}; {len(gs)} vmapped steps)")
+          f"(capacities {first} → {k_max} → {k_wide}, budget {budget}; the max_iter=0 rows at "
+          f"{first} alone; {len(gs)} vmapped steps)")
     print("| variant | µs per lane-step | accepted | slowest lane's iterations (mean over steps) |")
     print("|---|---:|---:|---:|")
     for name in steps:
         print(f"| {name} | {med[name]:.2f} | {stats[name][0]:.4f} | {stats[name][1]:.2f} |")
     loop, warm = med["as in the loop"], med["warm set only (max_iter=0)"]
     empty = med["empty set only (y0 = None, max_iter=0)"]
-    print(f"→ of {loop:.2f} µs: the iterations {loop - warm:.2f} ({(loop - warm) / loop:.0%}), "
+    print(f"→ of {loop:.2f} µs: the iterations and climbs {loop - warm:.2f} ({(loop - warm) / loop:.0%}), "
           f"building the warm set's (M_SS)⁻¹ {warm - empty:.2f} ({(warm - empty) / loop:.0%}), "
           f"and {empty:.2f} ({empty / loop:.0%}) that every lane pays with an empty set "
           "(x_u, the set's solution and next change, the KKT test)")
