@@ -473,16 +473,7 @@ def _prepare(c: ILMPC) -> ILMPCRunner:
         else:
             prep = jax.vmap(lambda h, a: qp.prepare(h, a, soft=soft, settings=settings))(H, Acon)
     estimator = c.observer.build(c.A, c.B, c.C, c.K, c.Bd)
-    # the linear term's maps side by side (N, n_z, Σ sizes), and the gains': one product per
-    # step with the terms' vectors side by side instead of one per term
-    mats = {**mats, "f": jnp.concatenate([mats[k] for k in _F_TERMS], axis=-1)}
-    gains = {**gains, "f": jnp.concatenate([gains[k] for k in _F_TERMS], axis=-1)}
     return ILMPCRunner(c, mats, gains, Acon, prep, estimator, dual)
-
-
-# the linear term's parts: e^p_{k−1}(t+1), Δx̂_k(t|t), Δu_k(t−1), u^m_{k−1}(t), u_k(t−1),
-# Δd^{pd}_k(t) (_design's mats)
-_F_TERMS = ("e", "x", "du", "um", "ul", "d")
 
 
 def _masks(N, p0, m0, ny, nu):
@@ -645,9 +636,9 @@ class ILMPCRunner(AbstractRunner):
             d=(d[None, :] - lax.dynamic_slice_in_dim(
                 jnp.concatenate([mem.d, jnp.zeros((c.pd, c.n_d))], axis=0), t, c.pd, axis=0)).reshape(-1),
         )
-        terms = jnp.concatenate([vec[k] for k in _F_TERMS])
         if not c.constrained:
-            du = terms @ self.gains["f"][t].T
+            g = jax.tree.map(lambda a: a[t], self.gains)
+            du = sum(vec[k] @ g[k].T for k in vec)
             info = no_info()
             qx, qy = bs.qx, bs.qy
         else:
@@ -655,7 +646,7 @@ class ILMPCRunner(AbstractRunner):
             # products as vector @ mapᵀ here and in _bounds: under vmap the lanes stay the
             # leading axis (map @ vector gives (n_z, lanes), which every pass after it reads
             # transposed: the bounds' assembly, their finiteness test, the QP)
-            f = terms @ M["f"].T
+            f = sum(vec[k] @ M[k].T for k in ("e", "x", "du", "um", "ul", "d"))
             lo, hi, ysl = self._bounds(M, vec, _window(mem.y[1:], t, p0))
             if c.box:  # intersect the u and Δu boxes (both on Δu^m)
                 nb = len(c.blocks)
