@@ -30,11 +30,7 @@ trace; thunk durations per call). Usage: ``python benchmarks/profile_dual.py
 from __future__ import annotations
 
 import argparse
-import collections
-import gzip
-import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -44,6 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sweep as sw  # noqa: E402
+from profile_lines import EXECUTOR, thunk_times  # noqa: E402
 
 import jilmpc as jl  # noqa: E402
 from jilmpc.controllers import ilmpc  # noqa: E402
@@ -125,23 +122,10 @@ def xla_passes(fn, args, calls: int = 10, top: int = 12):
     ``jax.profiler`` trace of ``calls`` calls; [(name, µs per call, runs per call)], or None
     where the profiler wrote no trace."""
     jax.block_until_ready(fn(*args))
-    with tempfile.TemporaryDirectory() as tmp:
-        with jax.profiler.trace(tmp, create_perfetto_trace=True):
-            for _ in range(calls):
-                jax.block_until_ready(fn(*args))
-        files = list(Path(tmp).rglob("*.trace.json.gz"))
-        if not files:
-            return None
-        events = json.load(gzip.open(files[0]))
-    events = events["traceEvents"] if isinstance(events, dict) else events
-    dur, runs = collections.Counter(), collections.Counter()
-    for e in events:
-        # the thunks of the compiled program (not the executor's own spans or Python's)
-        name = e.get("name", "")
-        if e.get("ph") == "X" and not name.startswith(("$", "end: ", "ThunkExecutor",
-                                                      "PjitFunction", "CommonPjRt", "Slinky")):
-            dur[name] += e.get("dur", 0)
-            runs[name] += 1
+    traced = thunk_times(fn, args, calls, skip=EXECUTOR)   # a while loop's row: its body
+    if traced is None:
+        return None
+    dur, runs = traced
     return [(k, v / calls, runs[k] / calls) for k, v in dur.most_common(top)]
 
 

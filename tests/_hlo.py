@@ -95,9 +95,10 @@ def lapack_loop_depths(text):
             for n, (_, _, t) in ins.items() if t.startswith("lapack")]
 
 
-def _source_frames(text):
-    """{stack frame id: [(source file, function)] of the frame and every caller frame} from
-    the compiled HLO's FileNames, FunctionNames, FileLocations and StackFrames tables."""
+def source_frames(text):
+    """{stack frame id: [(source file, function, line)] of the frame and every caller frame,
+    innermost first} from the compiled HLO's FileNames, FunctionNames, FileLocations and
+    StackFrames tables."""
     tables = {k: {} for k in ("FileNames", "FunctionNames", "FileLocations", "StackFrames")}
     sec = None
     for ln in text.splitlines():
@@ -117,9 +118,10 @@ def _source_frames(text):
 
     files = {i: v.strip('"') for i, v in tables["FileNames"].items()}
     funcs = {i: v.strip('"') for i, v in tables["FunctionNames"].items()}
-    locs = {i: (files[field(v, "file_name_id")], funcs.get(field(v, "function_name_id"), ""))
-            for i, v in tables["FileLocations"].items()}
-    frames = {i: (field(v, "file_location_id"), field(v, "parent_frame_id"))
+    locs = {i: (files[field(v, "file_name_id")], funcs.get(field(v, "function_name_id"), ""),
+                field(v, "line")) for i, v in tables["FileLocations"].items()}
+    # the table prints a frame's parent one above the parent's own id (0 and 1: none)
+    frames = {i: (field(v, "file_location_id"), field(v, "parent_frame_id") - 1)
               for i, v in tables["StackFrames"].items()}
     out = {}
     for i in frames:
@@ -131,14 +133,9 @@ def _source_frames(text):
     return out
 
 
-def source_loop_depths(text, path_part, function=None):
-    """[(computation, instruction, depth)] of every instruction of the compiled HLO whose
-    source (its stack frame or a caller's) is in a file whose path contains ``path_part``
-    (and, given ``function``, in the function of that name, e.g. ``"_solve.<locals>.refine"``),
-    with depth its number of while loops as in :func:`lapack_loop_depths`."""
-    comps = _hlo_computations(text)
-    depth = _loop_depths(comps, text)
-    frames = _source_frames(text)
+def instruction_frames(text):
+    """{(computation, instruction): stack frame id} of the compiled HLO's instructions that
+    carry one (see :func:`source_frames` for the frames)."""
     frame, cur = {}, None
     for ln in text.splitlines():
         head = ln.split("{")[0]
@@ -148,6 +145,39 @@ def source_loop_depths(text, path_part, function=None):
         m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*stack_frame_id=(\d+)", ln)
         if cur is not None and m:
             frame[(cur, m.group(1))] = int(m.group(2))
+    return frame
+
+
+def source_loop_depths(text, path_part, function=None):
+    """[(computation, instruction, depth)] of every instruction of the compiled HLO whose
+    source (its stack frame or a caller's) is in a file whose path contains ``path_part``
+    (and, given ``function``, in the function of that name, e.g. ``"_solve.<locals>.refine"``)
+    and that depends on data (:func:`_data_dependent`), with depth its number of while loops
+    as in :func:`lapack_loop_depths`."""
+    comps = _hlo_computations(text)
+    depth = _loop_depths(comps, text)
+    frames = source_frames(text)
+    frame = instruction_frames(text)
+    data = _data_dependent(comps, text)
     return [(c, n, depth[c]) for (c, n), fid in frame.items()
-            if c in depth and any(path_part in f and function in (None, fn)
-                                  for f, fn in frames.get(fid, ()))]
+            if c in depth and (c, n) in data
+            and any(path_part in f and function in (None, fn) for f, fn, _ in frames.get(fid, ()))]
+
+
+def _data_dependent(comps, text):
+    """{(computation, instruction)} that depend on a parameter of their computation (an
+    input, a loop's carry, a fusion's operand): not the constants XLA computes once, which
+    it moves out of every loop whatever the code."""
+    params = set(re.findall(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*\S+\s+parameter\(", text, re.M))
+    out = set()
+    for c, ins in comps.items():
+        memo = {}
+
+        def dep(n, ins=ins, memo=memo):
+            if n not in memo:
+                memo[n] = n in params
+                memo[n] = n in params or any(dep(o) for o in ins[n][0] if o in ins)
+            return memo[n]
+
+        out |= {(c, n) for n in ins if dep(n)}
+    return out

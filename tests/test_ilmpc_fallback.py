@@ -143,13 +143,12 @@ def test_the_general_solve_stays_inside_the_fallback_loop(rate_and_soft_loops):
     for d in general:
         rest.remove(d + 1)  # ValueError: a call of the general solve not one loop deeper
     assert rest == [3]
-    # nor any part of it: the code of qp.prepare / qp.solve_prepared (jilmpc/qp/api.py) that
-    # depends only on loop-invariant inputs (the test of the step's f, lo, hi for non-finite
-    # or empty bounds) is hoisted to the time step's loop unless those inputs pass the
-    # fallback's barrier too
-    api = [d for *_, d in source_loop_depths(rate_and_soft_loops["dual"].as_text(),
-                                             "jilmpc/qp/api.py")]
-    assert api and min(api) >= 3, sorted(set(api))
+    # nor any part of it that reads the QP's data: solve_prepared's test of the step's f, lo,
+    # hi (non-finite values, empty bounds; jilmpc/qp/api.py's _data_flag) is hoisted to the
+    # time step's loop (depth 2) unless those inputs pass the fallback's barrier too
+    flag = [d for *_, d in source_loop_depths(rate_and_soft_loops["dual"].as_text(),
+                                              "jilmpc/qp/api.py", "_data_flag")]
+    assert flag and min(flag) >= 3, sorted(set(flag))
 
 
 def test_fallback_lane_equals_the_lane_run_alone():
