@@ -46,6 +46,8 @@ bench: $(STAMP_BENCH)
 	$(PY) benchmarks/qp.py
 	$(PY) benchmarks/sweep.py
 	$(PY) benchmarks/profile_dual.py
+	$(PY) benchmarks/profile_lines.py --case ch2
+	$(PY) benchmarks/profile_lines.py --case ch4
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check .
