@@ -52,8 +52,10 @@ jax.config.update("jax_enable_x64", True)
 # innermost 10, which for the QP's passes stops short of the controller's step)
 jax.config.update("jax_traceback_in_locations_limit", 100)
 
-# spans of the executor and of Python, not thunks of the compiled program
-EXECUTOR = ("$", "end: ", "ThunkExecutor", "PjitFunction", "CommonPjRt", "Slinky")
+# spans of the executor and of Python (a call's whole execution, its argument transfer),
+# not thunks of the compiled program
+EXECUTOR = ("$", "end: ", "ThunkExecutor", "PjitFunction", "CommonPjRt", "Slinky",
+            "ExecuteReplicated", "shard_args")
 # and a loop's or a conditional's span, which holds its whole body
 _CONTAINERS = EXECUTOR + ("while", "conditional", "np.asarray")
 
