@@ -148,6 +148,12 @@ def instruction_frames(text):
     return frame
 
 
+def has_source_frames(text):
+    """Whether the compiled HLO text carries the stack-frame tables (XLA prints them with
+    the instructions' ``stack_frame_id``s)."""
+    return re.search(r"^StackFrames$", text, re.M) is not None
+
+
 def source_loop_depths(text, path_part, function=None):
     """[(computation, instruction, depth)] of every instruction of the compiled HLO whose
     source (its stack frame or a caller's) is in a file whose path contains ``path_part``

@@ -17,7 +17,7 @@ from jilmpc.qp import dual
 from jilmpc.qp.dual import prepare_dual, solve_dual
 from jilmpc.qp.implicit import implicit_xy
 
-from _hlo import source_loop_depths
+from _hlo import has_source_frames, source_loop_depths
 
 
 def quadprog_ref(H, f, A, lo, hi):
@@ -464,10 +464,11 @@ def test_a_grid_forms_each_steps_rows_inside_the_solve_only_where_a_lane_needs_t
     # and the refinement's gathers of the set's rows run inside its loop (only where a lane
     # refines), not hoisted to the solve around it: no shallower than the loop's KKT test (its
     # reductions read the carried x, so they cannot leave the loop)
-    refine = source_loop_depths(text, "jilmpc/qp/dual.py", "_solve.<locals>.refine")
-    gathers = [d for _, name, d in refine if "gather" in name]
-    tests = [d for _, name, d in refine if name.startswith("reduce")]
-    assert gathers and tests and min(gathers) >= min(tests), (sorted(set(gathers)), min(tests))
+    if has_source_frames(text):   # (XLA versions that print the tables)
+        refine = source_loop_depths(text, "jilmpc/qp/dual.py", "_solve.<locals>.refine")
+        gathers = [d for _, name, d in refine if "gather" in name]
+        tests = [d for _, name, d in refine if name.startswith("reduce")]
+        assert gathers and tests and min(gathers) >= min(tests), (sorted(set(gathers)), min(tests))
     # the same under a vmap over settings of a vmap over each setting's 2 realisations
     # (jl.sweep over a grid), the factors shared by a setting's realisations
     nested = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0))))

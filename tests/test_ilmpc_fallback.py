@@ -14,7 +14,7 @@ import pytest
 import jilmpc as jl
 from jilmpc.status import MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
 
-from _hlo import lapack_loop_depths, source_loop_depths
+from _hlo import has_source_frames, lapack_loop_depths, source_loop_depths
 from helpers import kalman
 
 A = np.array([[0.8, 0.1], [0.0, 0.6]])
@@ -146,8 +146,10 @@ def test_the_general_solve_stays_inside_the_fallback_loop(rate_and_soft_loops):
     # nor any part of it that reads the QP's data: solve_prepared's test of the step's f, lo,
     # hi (non-finite values, empty bounds; jilmpc/qp/api.py's _data_flag) is hoisted to the
     # time step's loop (depth 2) unless those inputs pass the fallback's barrier too
-    flag = [d for *_, d in source_loop_depths(rate_and_soft_loops["dual"].as_text(),
-                                              "jilmpc/qp/api.py", "_data_flag")]
+    text = rate_and_soft_loops["dual"].as_text()
+    if not has_source_frames(text):
+        pytest.skip("this XLA prints no stack-frame tables in the compiled HLO")
+    flag = [d for *_, d in source_loop_depths(text, "jilmpc/qp/api.py", "_data_flag")]
     assert flag and min(flag) >= 3, sorted(set(flag))
 
 
