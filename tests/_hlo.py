@@ -10,30 +10,35 @@ data path between them, i.e. the pairs that could be ready together.
 import re
 
 
-def _hlo_computations(text):
-    """Parse compiled HLO text: {computation: {instr: (operands, called computations, target)}}."""
-    comps, cur = {}, None
+def _instructions(text):
+    """(computation, instruction, the rest of its line after ``=``) of compiled HLO text."""
+    cur = None
     for ln in text.splitlines():
         ln = re.sub(r"/\*.*?\*/", "", ln)
         head = ln.split("{")[0]
         if ln.rstrip().endswith("{") and "=" not in head and "->" in ln:
             cur = re.match(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)", ln).group(1)
-            comps[cur] = {}
             continue
         if ln.strip() == "}":
             cur = None
             continue
         m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$", ln)
-        if cur is None or not m:
-            continue
-        body = m.group(2).split(", metadata")[0]
+        if cur is not None and m:
+            yield cur, m.group(1), m.group(2)
+
+
+def _hlo_computations(text):
+    """Parse compiled HLO text: {computation: {instr: (operands, called computations, target)}}."""
+    comps = {}
+    for cur, name, rest in _instructions(text):
+        body = rest.split(", metadata")[0]
         # one name per key (a while's "condition=%c, body=%b" are two), a list for branches
         called = [c for _, c in re.findall(r"\b(body|condition|to_apply|calls)=%?([\w.\-]+)", body)]
         for grp in re.findall(r"branch_computations=\{([^}]*)\}", body):
             called += [c.strip().lstrip("%") for c in grp.split(",")]
         tgt = re.search(r'custom_call_target="([^"]+)"', body)
         ops = [o for o in re.findall(r"%([\w.\-]+)", body) if o not in called]
-        comps[cur][m.group(1)] = (ops, called, tgt.group(1) if tgt else "")
+        comps.setdefault(cur, {})[name] = (ops, called, tgt.group(1) if tgt else "")
     return comps
 
 
@@ -136,16 +141,8 @@ def source_frames(text):
 def instruction_frames(text):
     """{(computation, instruction): stack frame id} of the compiled HLO's instructions that
     carry one (see :func:`source_frames` for the frames)."""
-    frame, cur = {}, None
-    for ln in text.splitlines():
-        head = ln.split("{")[0]
-        if ln.rstrip().endswith("{") and "=" not in head and "->" in ln:
-            cur = re.match(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)", ln).group(1)
-            continue
-        m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*stack_frame_id=(\d+)", ln)
-        if cur is not None and m:
-            frame[(cur, m.group(1))] = int(m.group(2))
-    return frame
+    return {(c, n): int(m.group(1)) for c, n, rest in _instructions(text)
+            if (m := re.search(r"stack_frame_id=(\d+)", rest))}
 
 
 def has_source_frames(text):
@@ -174,14 +171,16 @@ def _data_dependent(comps, text):
     """{(computation, instruction)} that depend on a parameter of their computation (an
     input, a loop's carry, a fusion's operand): not the constants XLA computes once, which
     it moves out of every loop whatever the code."""
-    params = set(re.findall(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*\S+\s+parameter\(", text, re.M))
+    # a parameter's type may be a tuple (a loop's carry), so match up to the opcode
+    params = {n for _, n, rest in _instructions(text)
+              if re.match(r"^.*?\bparameter\(\d+\)", rest.split(", metadata")[0])}
     out = set()
     for c, ins in comps.items():
         memo = {}
 
         def dep(n, ins=ins, memo=memo):
             if n not in memo:
-                memo[n] = n in params
+                memo[n] = n in params   # (a guard while n's operands are visited)
                 memo[n] = n in params or any(dep(o) for o in ins[n][0] if o in ins)
             return memo[n]
 

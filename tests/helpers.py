@@ -408,6 +408,19 @@ def ilmpc_closed_loop(ref, A, B, C, n_batches):
     return Y, U
 
 
+def jaxpr_eqns(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs inside its equations (a cond's branches,
+    a loop's body, a pjit's call), depth first."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, tuple | list) else (v,)):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    yield from jaxpr_eqns(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    yield from jaxpr_eqns(sub)
+
+
 def compilation_cache_env():
     """Environment variables that give a subprocess (an xdist run's notebook kernel, a
     jax.distributed worker) this run's XLA disk cache (root conftest.py), every program

@@ -31,6 +31,8 @@ from jilmpc.plants import (
 from jilmpc.systems import StateSpace, c2d, minimal_realization, polymul, tf2ss
 from jilmpc_experiments import ch3_example
 
+from helpers import jaxpr_eqns
+
 
 def _open_loop(plant, key, k, u):
     ym, yt, _ = open_loop(plant, u, key, k)
@@ -170,18 +172,6 @@ def test_noise_statistics_and_vmap_over_keys():
                                rtol=0, atol=1e-15)
 
 
-def _count_primitive(jaxpr, name):
-    """How many equations of ``jaxpr`` and its sub-jaxprs apply the primitive ``name``."""
-    n = 0
-    for eq in jaxpr.eqns:
-        n += eq.primitive.name == name
-        for p in eq.params.values():
-            sub = getattr(p, "jaxpr", None)
-            if sub is not None:
-                n += _count_primitive(getattr(sub, "jaxpr", sub), name)
-    return n
-
-
 def test_a_zero_covariance_draws_nothing_and_leaves_the_other_draws_as_they_are():
     # each noise is drawn from its own key, so a plant without input noise (Qu = 0) draws
     # the same state and measurement noise as one with it, and draws no input noise at all
@@ -194,7 +184,7 @@ def test_a_zero_covariance_draws_nothing_and_leaves_the_other_draws_as_they_are(
     np.testing.assert_array_equal(b.x_add, a.x_add)
     np.testing.assert_array_equal(b.y_noise, a.y_noise)
     assert np.all(np.asarray(b.u_noise) == 0) and np.std(np.asarray(a.u_noise)) > 0.1
-    draws = [_count_primitive(jax.make_jaxpr(p.reset)(key, 2).jaxpr, "random_bits")
+    draws = [sum(e.primitive.name == "random_bits" for e in jaxpr_eqns(jax.make_jaxpr(p.reset)(key, 2).jaxpr))
              for p in (with_u, without_u, LinearPlant(sys, N=8, noise=Noise()))]
     assert draws == [3, 2, 0]
 

@@ -15,6 +15,8 @@ import scipy.sparse as sp
 
 from jilmpc.qp.dual import prepare_dual, solve_dual
 
+from helpers import jaxpr_eqns
+
 
 def clarabel_qp(H, f, A, lo, hi, soft):
     """min ½xᵀHx + fᵀx (+ ½Σ w s²) s.t. lo ≤ A x ≤ hi (soft rows: ± s), equalities exact."""
@@ -312,18 +314,8 @@ def test_first_capacity_climbs_to_k_max_and_k_wide_where_the_set_outgrows_it():
 
 
 def _conds(jaxpr):
-    """The number of branches of every ``cond`` in a closed jaxpr and the jaxprs inside it."""
-    out = []
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "cond":
-            out.append(len(eqn.params["branches"]))
-        for v in eqn.params.values():
-            for sub in (v if isinstance(v, tuple | list) else (v,)):
-                if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                    out += _conds(sub.jaxpr)
-                elif isinstance(sub, jax.extend.core.Jaxpr):
-                    out += _conds(sub)
-    return out
+    """The number of branches of every ``cond`` in a jaxpr and the jaxprs inside it."""
+    return [len(e.params["branches"]) for e in jaxpr_eqns(jaxpr) if e.primitive.name == "cond"]
 
 
 def test_batch_picks_one_capacity_for_all_its_lanes_through_nested_vmaps():
