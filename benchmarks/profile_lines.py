@@ -45,7 +45,7 @@ import sweep as sw  # noqa: E402
 
 import jilmpc as jl  # noqa: E402
 
-from _hlo import instruction_frames, source_frames  # noqa: E402
+from _hlo import container_instructions, instruction_frames, source_frames  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # every frame of a traced instruction in the compiled program's tables (the default keeps the
@@ -56,13 +56,14 @@ jax.config.update("jax_traceback_in_locations_limit", 100)
 # not thunks of the compiled program
 EXECUTOR = ("$", "end: ", "ThunkExecutor", "PjitFunction", "CommonPjRt", "Slinky",
             "ExecuteReplicated", "shard_args")
-# and a loop's or a conditional's span, which holds its whole body
-_CONTAINERS = EXECUTOR + ("while", "conditional", "np.asarray")
+# and spans of Python's conversions
+_CONTAINERS = EXECUTOR + ("np.asarray",)
 
 
-def thunk_times(fn, args, calls: int, skip=_CONTAINERS):
+def thunk_times(fn, args, calls: int, skip=_CONTAINERS, names=frozenset()):
     """(µs, runs): Counters by thunk name over ``calls`` traced calls of ``fn(*args)`` (spans
-    whose name starts with one of ``skip`` left out), or None where no trace was written."""
+    whose name starts with one of ``skip``, or is one of ``names``, left out), or None where
+    no trace was written."""
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp):
             for _ in range(calls):
@@ -75,7 +76,7 @@ def thunk_times(fn, args, calls: int, skip=_CONTAINERS):
     dur, runs = collections.Counter(), collections.Counter()
     for e in events:
         name = e.get("name", "")
-        if e.get("ph") == "X" and not name.startswith(tuple(skip)):
+        if e.get("ph") == "X" and not name.startswith(tuple(skip)) and name not in names:
             dur[name] += e.get("dur", 0)
             runs[name] += 1
     return dur, runs
@@ -127,7 +128,7 @@ def main(argv=None):
         ts.append(time.perf_counter() - t0)
     lane_steps = L * K * ctrl.N
     print(f"lane-step {statistics.median(ts) / lane_steps * 1e6:.3f} µs (median of 5 calls)")
-    traced = thunk_times(compiled, (keys,), args.calls)
+    traced = thunk_times(compiled, (keys,), args.calls, names=container_instructions(text))
     if traced is None:
         print("no profiler trace was written: the split is not available here")
         return

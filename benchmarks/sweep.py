@@ -468,21 +468,25 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines, min_time=0.0, rou
                 dev[0] = max(dev[0], float(np.max(np.abs(out["y"] - np.asarray(y)[i, j]))))
         return time.perf_counter() - t0
 
-    ref_t = ref_loop()
+    # the median of several loops, as the other references' rates: one loop's time moves by
+    # up to 2x with the machine's state after the sweeps above
+    ref_t = _median_time(ref_loop, repeats, min_time=min_time)
     ref_rate = ref_settings * n_real * K / ref_t
-    # the ratio once more from alternating calls (jl.sweep's automatic chunks, the daqp loop)
-    paired = (_spread([side * side * ref_loop() / (ref_settings * _median_time(call, 1))
-                       for _ in range(rounds)]) if rounds else None)
+    # the ratio once more from alternating calls (jl.sweep's automatic chunks, the daqp loop),
+    # each side the median of two calls or more (summing to a quarter of min_time)
+    pair = lambda: (side * side * _median_time(ref_loop, 2, min_time=min_time / 4)
+                    / (ref_settings * _median_time(call, 2, min_time=min_time / 4)))
+    paired = _spread([pair() for _ in range(rounds)]) if rounds else None
     dev = dev[0]
     lines.append(f"\n## weight sweep: ch4-example1, {side} × {side} settings of (R, P) in "
                  f"[1e-5, 1e-3] × {n_real} realisations, K = {K}")
     lines.append(f"jl.sweep over jl.grid (each lane its own H): {rate:,.1f} batch sims/s "
                  f"(compile {first - warm:.1f} s); NumPy + daqp loop over {ref_settings} of the "
-                 f"settings (design and set-up included, after one warm-up setting): "
+                 f"settings (design and set-up included, after one warm-up setting; median of ≥ {repeats} loops): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
     if paired:
-        lines.append(f"paired ({rounds} rounds, each one jl.sweep call and one daqp loop over "
+        lines.append(f"paired ({rounds} rounds, each the median of ≥ 2 jl.sweep calls and of ≥ 2 daqp loops over "
                      f"the {ref_settings} settings): {paired[0]:,.1f}× (rounds {paired[1]:,.1f}–"
                      f"{paired[2]:,.1f})")
     lines.append(f"with chunk_size={small} (8 items per device) instead of the automatic "

@@ -145,6 +145,15 @@ def instruction_frames(text):
             if (m := re.search(r"stack_frame_id=(\d+)", rest))}
 
 
+def container_instructions(text):
+    """Names of the compiled program's while loops, conditionals and calls, whose runtime
+    thunks span their whole bodies. By opcode, not by name: XLA names a conditional
+    ``cond.N`` as often as ``conditional.N``."""
+    op = re.compile(r"(?:^|[\s)}\]])(while|conditional|call)\(")
+    return frozenset(name for _, name, rest in _instructions(text)
+                     if op.search(rest.split(", metadata")[0]))
+
+
 def has_source_frames(text):
     """Whether the compiled HLO text carries the stack-frame tables (XLA prints them with
     the instructions' ``stack_frame_id``s)."""
