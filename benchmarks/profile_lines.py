@@ -3,8 +3,9 @@
 ``jl.simulate`` of ch2-case2 or ch4-example1 (``benchmarks/sweep.py``'s configurations,
 K = 3), vmapped over L realisations and jitted, is compiled and timed, then traced with
 ``jax.profiler`` for a few calls. Each XLA thunk of the trace (a fused pass, a product, a
-loop's condition) is attributed through the compiled program's stack-frame tables to a
-source line of jilmpc: the innermost frame of the package that the thunk's instruction was
+loop's condition; not the span of a while loop or a conditional, which holds its body's
+thunks) is attributed through the compiled program's stack-frame tables to a source line of
+jilmpc: the innermost frame of the package that the thunk's instruction was
 traced from (tests/_hlo.py reads the tables), and the outermost frame in
 ``controllers/ilmpc.py`` (the line of the controller's step: its QP, bounds, estimate,
 linear term; the innermost line where the thunk is not the controller's, as the plant's
