@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .dual import _batch_max
+
 
 @jax.custom_vjp
 def implicit_xy(H, A, soft, f, lo, hi, x, y):
@@ -42,37 +44,44 @@ def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
     n; only soft or dependent rows make more), so the cost follows n, not m; a larger set is
     solved on all m rows masked, inside a ``lax.while_loop`` that runs only while some lane
     needs it. Without active rows K is H (v = 0): u is the same regularised, refined solve
-    with H alone, and the row solves run inside a ``lax.while_loop`` whose predicate is
-    that some lane has an active row.
+    with H alone, which is what the row solve gives such a right-hand side; one of the two
+    runs, by a conditional whose predicate under vmap is that some lane of the batch has an
+    active row (unbatched, so a branch: the H-alone solve is not also run at steps with
+    rows).
     """
     H, A, soft, xbar, ybar = (jnp.asarray(a) for a in (H, A, soft, xbar, ybar))
     n, m = H.shape[0], A.shape[0]
     act = y != 0
     k = min(m, n)
 
-    def with_rows(carry):
-        # the carried u passes a barrier with the data: a body whose inputs are all
-        # loop-invariant is hoisted out of the loop by XLA and runs for every lane
-        (h, a, w, ac, xb, yb), _ = lax.optimization_barrier(((H, A, soft, act, xbar, ybar), carry[0]))
+    def with_rows(_):
         if k == m:
-            u, v = _adjoint_rows(h, a, w, ac, jnp.arange(m), xb, yb, n_refine)
-            return u, v, jnp.asarray(False)
-        pos = jnp.cumsum(ac, dtype=jnp.int32) - 1
-        idx = jnp.full((k,), m, jnp.int32).at[jnp.where(ac, pos, k)].set(
+            return _adjoint_rows(H, A, soft, act, jnp.arange(m), xbar, ybar, n_refine)
+        pos = jnp.cumsum(act, dtype=jnp.int32) - 1
+        idx = jnp.full((k,), m, jnp.int32).at[jnp.where(act, pos, k)].set(
             jnp.arange(m, dtype=jnp.int32), mode="drop")
-        u, v = _adjoint_rows(h, a, w, ac, idx, xb, yb, n_refine)
+        u, v = _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine)
 
         def all_rows(c):
-            (h2, a2, w2, ac2, xb2, yb2), _ = lax.optimization_barrier(((h, a, w, ac, xb, yb), c[0]))
-            u2, v2 = _adjoint_rows(h2, a2, w2, ac2, jnp.arange(m), xb2, yb2, n_refine)
+            # the carried u passes a barrier with the data: a body whose inputs are all
+            # loop-invariant is hoisted out of the loop by XLA and runs for every lane
+            (h, a, w, ac, xb, yb), _ = lax.optimization_barrier(
+                ((H, A, soft, act, xbar, ybar), c[0]))
+            u2, v2 = _adjoint_rows(h, a, w, ac, jnp.arange(m), xb, yb, n_refine)
             return u2, v2, jnp.asarray(False)
 
-        u, v, _ = lax.while_loop(lambda c: c[2], all_rows, (u, v, jnp.sum(ac) > k))
-        return u, v, jnp.asarray(False)
+        u, v, _ = lax.while_loop(lambda c: c[2], all_rows, (u, v, jnp.sum(act) > k))
+        return u, v
 
-    u0 = _adjoint_free(H, xbar, n_refine)
-    u, v, _ = lax.while_loop(lambda c: c[2], with_rows,
-                             (u0, jnp.zeros((m,), u0.dtype), jnp.any(act)))
+    def free(_):
+        u = _adjoint_free(H, xbar, n_refine)
+        return u, jnp.zeros((m,), u.dtype)
+
+    # one of the two solves: under vmap the predicate is whether any lane has an active row
+    # (_batch_max, unbatched), so the conditional stays a branch; for a lane without active
+    # rows the row solve is the free one (v = 0)
+    some = _batch_max(jnp.any(act).astype(jnp.int32)) > 0
+    u, v = lax.cond(some, with_rows, free, None)
     return u, v, act
 
 
