@@ -41,7 +41,7 @@ def random_state(ctrl, t, rng, su=1.0, sy=1.0):
     N, nu, ny, nx = ctrl.N, ctrl.n_u, ctrl.n_y, ctrl.n_x
     mem = ILMPCMemory(y=jnp.asarray(sy * rng.standard_normal((N + 1, ny))),
                       u=jnp.asarray(su * rng.standard_normal((N, nu))), d=jnp.zeros((N + 1, 0)),
-                      qx=jnp.zeros((N, ctrl.n_z)), qy=jnp.zeros((N, ctrl.n_rows)),
+                      qx=jnp.zeros((N, ctrl.n_z)), qy=jnp.zeros((ctrl.n_rows,)),
                       xh=jnp.zeros((0, nx)), v=jnp.zeros((0, nx)))
     ucur = su * rng.standard_normal((N, nu))
     ucur[t:] = 0.0
@@ -50,7 +50,7 @@ def random_state(ctrl, t, rng, su=1.0, sy=1.0):
     bs = ILMPCBatch(y=jnp.zeros((N + 1, ny)), u=jnp.asarray(ucur), d=jnp.zeros((N + 1, 0)),
                     dx=jnp.asarray(rng.standard_normal(nx)), du1=jnp.asarray(du1),
                     du2=jnp.asarray(du2), u_last=jnp.asarray(ucur[t - 1] if t >= 1 else np.zeros(nu)),
-                    qx=jnp.zeros((N, ctrl.n_z)), qy=jnp.zeros((N, ctrl.n_rows)), xh=jnp.zeros((0, nx)))
+                    qx=jnp.zeros((N, ctrl.n_z)), qy=jnp.zeros((2, ctrl.n_rows)), xh=jnp.zeros((0, nx)))
     y = sy * rng.standard_normal(ny)
     return mem, bs, y
 
@@ -222,6 +222,49 @@ def estar(A, B, C, Ap, Bp, Cp, N, Q, R, r):
     uinf = np.linalg.solve(np.eye(N) - H1 + H2 @ Gp @ IL, H2 @ r)
     return r - Gp @ IL @ uinf
 
+
+
+def test_warm_start_duals_are_the_previous_steps_and_the_previous_batchs_first(monkeypatch):
+    """The dual warm start of step t is the previous step's multipliers shifted one time
+    (ILMPCRunner._shift), and at t = 0 the previous batch's t = 0 multipliers; the batch
+    keeps only those two rows (qy (2, n_rows)) and the memory the t = 0 row (n_rows,), not
+    an (N, n_rows) history. Checked against the multipliers each solve returned, recorded
+    in a Python loop over two batches."""
+    from jilmpc.controllers.ilmpc import ILMPCRunner
+    rng = np.random.default_rng(5)
+    N, nu, ny = 8, 1, 1
+    A, B, C = random_model(rng, 2, nu, ny)
+    ctrl = ILMPC(StateSpace(A, B, C), reference=0.8 * np.ones((N, 1)), p=4, m=2, W=0.01,
+                 u_bounds=(-0.3, 0.3), y_bounds=(-0.2, 0.5), K=kalman(A, B, C))
+    runner = ctrl.prepare()
+    seen = []
+    solve = ILMPCRunner._solve
+
+    def spy(self, t, prep, f, lo, hi, x0, y0):
+        out = solve(self, t, prep, f, lo, hi, x0, y0)
+        seen.append((int(t), np.asarray(y0), np.asarray(out[1])))
+        return out
+
+    monkeypatch.setattr(ILMPCRunner, "_solve", spy)
+    mem = runner.init(jnp.asarray(0.1 * rng.standard_normal((N + 1, ny))), jnp.zeros((N + 1, 0)))
+    assert mem.qy.shape == (ctrl.n_rows,)
+    firsts = [np.zeros(ctrl.n_rows)]
+    for _ in range(2):
+        bs = runner.begin(mem)
+        assert bs.qy.shape == (2, ctrl.n_rows)
+        start = len(seen)
+        for t in range(N):
+            bs, _, _ = runner.step(mem, bs, jnp.int32(t), jnp.asarray(rng.standard_normal(ny)),
+                                   jnp.zeros(0))
+        mem = runner.end(mem, bs, jnp.asarray(rng.standard_normal(ny)), jnp.zeros(0))
+        batch = seen[start:]
+        assert [t for t, _, _ in batch] == list(range(N))
+        np.testing.assert_array_equal(batch[0][1], firsts[-1])
+        for (_, _, y_prev), (_, y0, _) in zip(batch, batch[1:], strict=False):
+            np.testing.assert_array_equal(y0, np.asarray(runner._shift(jnp.asarray(y_prev), rows=True)))
+        firsts.append(batch[0][2])
+        np.testing.assert_array_equal(np.asarray(mem.qy), batch[0][2])
+    assert np.any(firsts[1] != 0)   # the first step's bounds are active, so the check has teeth
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_converged_error_equals_estar(seed):

@@ -78,12 +78,12 @@ def test_constrained_step_solution_equals_explicitly_shrunk_qp(seed, t):
     dx_prev = 0.2 * rng.standard_normal(nx)
     y = 0.4 * rng.standard_normal(ny)
     mem = ILMPCMemory(y=jnp.asarray(y_prev), u=jnp.asarray(u_prev), d=jnp.zeros((_N + 1, 0)),
-                      qx=jnp.zeros((_N, c.n_z)), qy=jnp.zeros((_N, c.n_rows)),
+                      qx=jnp.zeros((_N, c.n_z)), qy=jnp.zeros((c.n_rows,)),
                       xh=jnp.zeros((0, nx)), v=jnp.zeros((0, nx)))
     bs = ILMPCBatch(y=jnp.zeros((_N + 1, ny)), u=jnp.asarray(u_cur), d=jnp.zeros((_N + 1, 0)),
                     dx=jnp.asarray(dx_prev), du1=jnp.asarray(du1), du2=jnp.asarray(du2),
                     u_last=jnp.asarray(u_cur[t - 1] if t else np.zeros(nu)),
-                    qx=jnp.zeros((_N, c.n_z)), qy=jnp.zeros((_N, c.n_rows)), xh=jnp.zeros((0, nx)))
+                    qx=jnp.zeros((_N, c.n_z)), qy=jnp.zeros((2, c.n_rows)), xh=jnp.zeros((0, nx)))
     bs2, u, info = _step(_RUNNER, mem, bs, jnp.int32(t), jnp.asarray(y))
     assert int(info.status) == 0
     # (2.34) written out: Δx̂(t|t) from Δx̂(t−1|t−1), Δδu(t−1) and Δy(t) (prediction 0 at t = 0)

@@ -174,8 +174,8 @@ def _as_observer(observer):
 
 class ILMPCMemory(eqx.Module):
     """What batch k keeps from batch k−1: measured outputs y (N+1, n_y), inputs
-    u (N, n_u), measured disturbances d (N+1, n_d), QP solutions qx (N, n_z) and
-    duals qy (N, n_rows) for warm starts, and for the ILO the batch's own estimates
+    u (N, n_u), measured disturbances d (N+1, n_d), QP solutions qx (N, n_z), the duals
+    qy (n_rows,) of its t = 0 QP (the next batch's t = 0 warm start), and for the ILO the batch's own estimates
     xh (N+1, n_x) x̂_{k−1}(t|t) (made with v_{k−1}; y^e = y − C x̂) and the learning input
     v (N, n_x) = v_k of (4.33) for the next batch ((0, n_x) each without the ILO)."""
 
@@ -190,7 +190,10 @@ class ILMPCMemory(eqx.Module):
 
 class ILMPCBatch(eqx.Module):
     """In-batch state: this batch's y, u, d so far; Δx̂(t−1|t−1); Δu(t−1), Δu(t−2);
-    u(t−1); QP solutions; absolute estimates xh (ILO)."""
+    u(t−1); QP solutions qx (N, n_z); duals qy (2, n_rows): this batch's at t = 0 (for
+    the next batch) and the previous step's (the warm start; only these two are kept, not
+    an (N, n_rows) history that every batch would fill and carry); absolute estimates xh
+    (ILO)."""
 
     y: jax.Array
     u: jax.Array
@@ -595,14 +598,14 @@ class ILMPCRunner(AbstractRunner):
         else:
             xh = v = jnp.zeros((0, c.n_x))
         return ILMPCMemory(y=y0, u=u0, d=d0, qx=jnp.zeros((c.N, c.n_z)),
-                           qy=jnp.zeros((c.N, c.n_rows)), xh=xh, v=v)
+                           qy=jnp.zeros((c.n_rows,)), xh=xh, v=v)
 
     def begin(self, mem: ILMPCMemory) -> ILMPCBatch:
         c = self.ctrl
         z = jnp.zeros
         return ILMPCBatch(y=z((c.N + 1, c.n_y)), u=z((c.N, c.n_u)), d=z((c.N + 1, c.n_d)),
                           dx=z(c.n_x), du1=z(c.n_u), du2=z(c.n_u), u_last=z(c.n_u),
-                          qx=z((c.N, c.n_z)), qy=z((c.N, c.n_rows)), xh=z(mem.xh.shape))
+                          qx=z((c.N, c.n_z)), qy=z((2, c.n_rows)), xh=z(mem.xh.shape))
 
     def _estimate(self, mem, bs, t, y):
         """(Δx̂_k(t|t), ILO estimates): Δx̂ by the estimator's step on batch differences
@@ -657,14 +660,16 @@ class ILMPCRunner(AbstractRunner):
             # (_shift); at t = 0 the previous batch's t = 0 solution
             tp = jnp.maximum(t - 1, 0)
             x0 = jnp.where(t == 0, mem.qx[0], self._shift(bs.qx[tp], rows=False))
-            y0 = jnp.where(t == 0, mem.qy[0], self._shift(bs.qy[tp], rows=True))
+            y0 = jnp.where(t == 0, mem.qy, self._shift(bs.qy[1], rows=True))
             qx_t, qy_t, status, iters = self._solve(t, prep, f, lo, hi, x0, y0)
             du = qx_t[:nu]
             Ax = qx_t if c.box else qx_t @ self.Acon[t].T
             dist = jnp.maximum(lo - Ax, 0.0) + jnp.maximum(Ax - hi, 0.0)
             slack = jnp.max(jnp.where(ysl, dist, 0.0)) if c.n_rows else jnp.zeros(())
             info = StepInfo(slack, status, iters)
-            qx, qy = bs.qx.at[t].set(qx_t), bs.qy.at[t].set(qy_t)
+            # the duals are warm starts only, kept without a derivative
+            yk = lax.stop_gradient(qy_t)
+            qx, qy = bs.qx.at[t].set(qx_t), jnp.stack([jnp.where(t == 0, yk, bs.qy[0]), yk])
         u = mem.u[t] + du
         if c.constrained and set(c.blocks) & {"u", "du", "Du"}:
             u = jnp.where(info.status == qp.SOLVED, u, self._safe_input(mem.u[t], bs.u_last, u))
@@ -800,4 +805,4 @@ class ILMPCRunner(AbstractRunner):
             bs2 = eqx.tree_at(lambda b: (b.y, b.d), bs, (Y, D))
             _, xh = self._estimate(mem, bs2, c.N, yN)          # x̂_k(t|t), t = 0..N
             v = self.estimator.learn(mem.v, Y, xh)             # v_{k+1} (4.33)
-        return ILMPCMemory(y=Y, u=bs.u, d=D, qx=bs.qx, qy=bs.qy, xh=xh, v=v)
+        return ILMPCMemory(y=Y, u=bs.u, d=D, qx=bs.qx, qy=bs.qy[0], xh=xh, v=v)
