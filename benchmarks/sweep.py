@@ -482,11 +482,13 @@ def weight_sweep(n_w, n_real, K, ref_settings, repeats, lines, min_time=0.0, rou
                  f"[1e-5, 1e-3] × {n_real} realisations, K = {K}")
     lines.append(f"jl.sweep over jl.grid (each lane its own H): {rate:,.1f} batch sims/s "
                  f"(compile {first - warm:.1f} s); NumPy + daqp loop over {ref_settings} of the "
-                 f"settings (design and set-up included, after one warm-up setting; median of ≥ {repeats} loops): "
+                 f"settings (design and set-up included, after one warm-up setting; median of "
+                 f"≥ {repeats} loops): "
                  f"{ref_rate:,.2f} batch sims/s → "
                  f"{rate / ref_rate:,.1f}× (goal ≥ 30); max |Δy| on those settings {dev:.1e}")
     if paired:
-        lines.append(f"paired ({rounds} rounds, each the median of ≥ 2 jl.sweep calls and of ≥ 2 daqp loops over "
+        lines.append(f"paired ({rounds} rounds, each the median of ≥ 2 jl.sweep calls and "
+                     f"of ≥ 2 daqp loops over "
                      f"the {ref_settings} settings): {paired[0]:,.1f}× (rounds {paired[1]:,.1f}–"
                      f"{paired[2]:,.1f})")
     lines.append(f"with chunk_size={small} (8 items per device) instead of the automatic "

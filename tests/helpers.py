@@ -408,17 +408,21 @@ def ilmpc_closed_loop(ref, A, B, C, n_batches):
     return Y, U
 
 
-def jaxpr_eqns(jaxpr):
+def jaxpr_eqns(jaxpr, skip=()):
     """Every equation of a jaxpr and of the jaxprs inside its equations (a cond's branches,
-    a loop's body, a pjit's call), depth first."""
+    a loop's body, a pjit's call), depth first; not inside equations whose primitive is
+    named in ``skip`` (e.g. ``("cond", "while", "scan")``: the equations outside control
+    flow)."""
     for eqn in jaxpr.eqns:
         yield eqn
+        if eqn.primitive.name in skip:
+            continue
         for v in eqn.params.values():
             for sub in (v if isinstance(v, tuple | list) else (v,)):
                 if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                    yield from jaxpr_eqns(sub.jaxpr)
+                    yield from jaxpr_eqns(sub.jaxpr, skip)
                 elif isinstance(sub, jax.extend.core.Jaxpr):
-                    yield from jaxpr_eqns(sub)
+                    yield from jaxpr_eqns(sub, skip)
 
 
 def compilation_cache_env():

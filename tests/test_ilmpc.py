@@ -223,7 +223,6 @@ def estar(A, B, C, Ap, Bp, Cp, N, Q, R, r):
     return r - Gp @ IL @ uinf
 
 
-
 def test_warm_start_duals_are_the_previous_steps_and_the_previous_batchs_first(monkeypatch):
     """The dual warm start of step t is the previous step's multipliers shifted one time
     (ILMPCRunner._shift), and at t = 0 the previous batch's t = 0 multipliers; the batch
@@ -261,10 +260,12 @@ def test_warm_start_duals_are_the_previous_steps_and_the_previous_batchs_first(m
         assert [t for t, _, _ in batch] == list(range(N))
         np.testing.assert_array_equal(batch[0][1], firsts[-1])
         for (_, _, y_prev), (_, y0, _) in zip(batch, batch[1:], strict=False):
-            np.testing.assert_array_equal(y0, np.asarray(runner._shift(jnp.asarray(y_prev), rows=True)))
+            shifted = runner._shift(jnp.asarray(y_prev), rows=True)
+            np.testing.assert_array_equal(y0, np.asarray(shifted))
         firsts.append(batch[0][2])
         np.testing.assert_array_equal(np.asarray(mem.qy), batch[0][2])
     assert np.any(firsts[1] != 0)   # the first step's bounds are active, so the check has teeth
+
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_converged_error_equals_estar(seed):

@@ -470,20 +470,6 @@ def test_adjoint_on_gathered_active_rows_and_on_all_rows():
             np.testing.assert_allclose(np.asarray(v), v_ref, rtol=0, atol=1e-10 * np.abs(v_ref).max())
 
 
-
-def _outside_control_flow(jaxpr):
-    """The equations of a jaxpr and of its calls (pjit), not those inside a cond or a loop."""
-    for eqn in jaxpr.eqns:
-        yield eqn
-        if eqn.primitive.name in ("cond", "while", "scan"):
-            continue
-        for v in eqn.params.values():
-            if isinstance(v, jax.extend.core.ClosedJaxpr):
-                yield from _outside_control_flow(v.jaxpr)
-            elif isinstance(v, jax.extend.core.Jaxpr):
-                yield from _outside_control_flow(v)
-
-
 def test_adjoint_runs_one_of_its_two_solves():
     """Under vmap the implicit VJP's KKT solve is one branch of a conditional on whether any
     lane has an active row (an unbatched predicate, so it stays a cond and is not a select of
@@ -498,11 +484,12 @@ def test_adjoint_runs_one_of_its_two_solves():
     ys[0, 2] = 1.0
     fn = jax.vmap(lambda y: _kkt_adjoint(H, A, soft, jnp.zeros(n), y, jnp.ones(n), jnp.ones(m))[:2])
     jaxpr = jax.make_jaxpr(fn)(jnp.asarray(ys)).jaxpr
-    names = [e.primitive.name for e in _outside_control_flow(jaxpr)]
+    names = [e.primitive.name for e in jaxpr_eqns(jaxpr, skip=("cond", "while", "scan"))]
     inside = [e.primitive.name for e in jaxpr_eqns(jaxpr)]
     assert "cond" in names
     assert "cholesky" not in names
     assert inside.count("cholesky") >= 2    # the H-alone solve's and the row solve's
+
 
 def test_residual_scales_are_those_of_the_sums():
     """jl.qp.residuals against NumPy: dual_scale = max(‖Hx‖, ‖|A|ᵀ|y|‖, ‖f‖) (multipliers

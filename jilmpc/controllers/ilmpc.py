@@ -175,9 +175,10 @@ def _as_observer(observer):
 class ILMPCMemory(eqx.Module):
     """What batch k keeps from batch k−1: measured outputs y (N+1, n_y), inputs
     u (N, n_u), measured disturbances d (N+1, n_d), QP solutions qx (N, n_z), the duals
-    qy (n_rows,) of its t = 0 QP (the next batch's t = 0 warm start), and for the ILO the batch's own estimates
-    xh (N+1, n_x) x̂_{k−1}(t|t) (made with v_{k−1}; y^e = y − C x̂) and the learning input
-    v (N, n_x) = v_k of (4.33) for the next batch ((0, n_x) each without the ILO)."""
+    qy (n_rows,) of its t = 0 QP (the next batch's t = 0 warm start), and for the ILO the
+    batch's own estimates xh (N+1, n_x) x̂_{k−1}(t|t) (made with v_{k−1}; y^e = y − C x̂)
+    and the learning input v (N, n_x) = v_k of (4.33) for the next batch ((0, n_x) each
+    without the ILO)."""
 
     y: jax.Array
     u: jax.Array
