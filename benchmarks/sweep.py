@@ -17,8 +17,9 @@ For two configurations — ``ch2-case2`` (constrained MIMO, (2.68)-(2.71)) and
 * a profile per phase: the same sweep with the QP removed (the controller without
   bounds) and with the plant alone (open-loop batches), as lane-step times;
 * the cost of one tuning gradient (value_and_grad of jl.closed_loop_loss, 8
-  realisations, w.r.t. one weight) relative to one forward evaluation, and with the
-  per-batch ``jax.checkpoint`` (time, XLA temp memory, gradient difference);
+  realisations, w.r.t. one weight) relative to one evaluation of the loss: by the default
+  (gradient="auto", forward mode for one entry), by reverse mode, and by reverse mode with
+  the per-batch ``jax.checkpoint`` (time, XLA temp memory, gradient difference);
 * a weight sweep: 64 settings (R × P, 8 × 8) × 4 realisations of ch4-example1 by
   ``jl.sweep`` over a ``jl.grid`` (each lane its own H), against the daqp loop over
   the same settings (its per-setting design and solver set-up included);
@@ -273,11 +274,16 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
     tg = tf = None
     remat_line = None
     if full_grad:
+        # the default gradient (gradient="auto": forward mode for this one weight entry) and
+        # reverse mode's, both against the same forward
         loss = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
                                    n_realisations=8)
+        loss_rev = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
+                                       n_realisations=8, gradient="reverse")
         w0 = jnp.asarray(float(np.asarray(getattr(ctrl, wname))[0, 0]) or 1e-3)
         f = jax.jit(loss)
         g = jax.jit(jax.value_and_grad(loss))
+        g_rev = jax.jit(jax.value_and_grad(loss_rev))
         t0 = time.perf_counter()
         jax.block_until_ready(f(w0, key))
         cf = time.perf_counter() - t0
@@ -286,22 +292,27 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         cg = time.perf_counter() - t0
         tf = _median_time(lambda: f(w0, key), repeats, min_time=min_time)
         tg = _median_time(lambda: g(w0, key), repeats, min_time=min_time)
+        jax.block_until_ready(g_rev(w0, key))
+        tg_rev = _median_time(lambda: g_rev(w0, key), repeats, min_time=min_time)
+        g_diff = abs(float(g_rev(w0, key)[1]) - float(g(w0, key)[1])) / abs(float(g(w0, key)[1]))
         # the ratio once more in rounds, each the forward's median then the gradient's over a
         # quarter of min_time (the machine's speed drifts between the two medians above)
-        grad_rounds = []
+        grad_rounds, rev_rounds = [], []
         for _ in range(rounds):
             tfr = _median_time(lambda: f(w0, key), 1, min_time=min_time / 4)
             grad_rounds.append(_median_time(lambda: g(w0, key), 1, min_time=min_time / 4) / tfr)
+            rev_rounds.append(_median_time(lambda: g_rev(w0, key), 1, min_time=min_time / 4) / tfr)
         grad_paired = _spread(grad_rounds) if grad_rounds else None
+        rev_paired = _spread(rev_rounds) if rev_rounds else None
         # tune's memory-bounded loss: jax.checkpoint per batch (simulate(remat=True))
         loss_r = jl.closed_loop_loss(lambda w: jl.with_weights(ctrl, **{wname: w}), plant, K,
                                      n_realisations=8, remat="batch")
         cg_r = jax.jit(jax.value_and_grad(loss_r)).lower(w0, key).compile()
-        cg_0 = g.lower(w0, key).compile()
+        cg_0 = g_rev.lower(w0, key).compile()
         tr = _median_time(lambda: cg_r(w0, key), repeats, min_time=min_time)
         vr, gr = cg_r(w0, key)
-        v0, g0 = g(w0, key)
-        remat_line = (f"  with remat='batch': value_and_grad {tr * 1e3:.1f} ms → ratio "
+        v0, g0 = g_rev(w0, key)
+        remat_line = (f"  reverse mode with remat='batch': value_and_grad {tr * 1e3:.1f} ms → ratio "
                       f"{tr / tf:.2f}; XLA temp memory "
                       f"{cg_r.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB vs "
                       f"{cg_0.memory_analysis().temp_size_in_bytes / 2**20:.1f} MiB without; "
@@ -374,14 +385,19 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
                      f"({100 * (free - plant_only) / full:.0f} %), plant + loop "
                      f"{plant_only * 1e6:.2f} ({100 * plant_only / full:.0f} %)")
     if full_grad:
-        lines.append(f"tuning gradient ({wname}, 8 realisations): value_and_grad {tg * 1e3:.1f} ms "
-                     f"vs forward {tf * 1e3:.1f} ms → ratio {tg / tf:.2f} (goal ≤ 3); compile "
+        lines.append(f"tuning gradient ({wname}, 8 realisations; closed_loop_loss's default "
+                     f"gradient='auto', here forward mode): value_and_grad {tg * 1e3:.1f} ms "
+                     f"vs the loss {tf * 1e3:.1f} ms → ratio {tg / tf:.2f} (goal ≤ 3); compile "
                      f"{cg:.1f} s vs {cf:.1f} s")
+        lines.append(f"  reverse mode (gradient='reverse'): value_and_grad {tg_rev * 1e3:.1f} ms → "
+                     f"ratio {tg_rev / tf:.2f}; |Δgrad|/|grad| forward vs reverse {g_diff:.1e}")
         if grad_paired:
             gm, ga, gb = grad_paired
-            lines.append(f"  paired ({rounds} rounds, each the forward's and then the gradient's "
-                         f"median of calls summing to {min_time / 4:g} s): ratio {gm:.2f} "
-                         f"(rounds {ga:.2f}–{gb:.2f})")
+            rm, ra, rb = rev_paired
+            lines.append(f"  paired ({rounds} rounds, each the loss's, then the forward-mode "
+                         f"and the reverse-mode gradient's median of calls summing to "
+                         f"{min_time / 4:g} s): ratio {gm:.2f} (rounds {ga:.2f}–{gb:.2f}); "
+                         f"reverse {rm:.2f} ({ra:.2f}–{rb:.2f})")
         lines.append(remat_line)
     lane1 = at[5]
     x_daqp1 = None if lane1 is None else 1.0 / (lane1 * N) / daqp_rate  # batch sims/s ratio
@@ -395,6 +411,8 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
             "lane_over_qp": lane / t_qp, "lane_over_cold": lane / t_cold, "floor_ratio": lane / floor_s,
             "grad_ratio": tg / tf if full_grad else None,
             "grad_paired": grad_paired if full_grad else None,
+            "grad_ratio_rev": tg_rev / tf if full_grad else None,
+            "grad_paired_rev": rev_paired if full_grad else None,
             "at": at[0], "rate": g_rate, "paired": paired}
 
 
@@ -631,10 +649,12 @@ def main(argv=None):
                      f"{one(w['ratio1'], '.1f')} (automatic) | ≥ 30 |")
     for name in ("ch2-case2", "ch4-example1"):
         if res.get(name, {}).get("grad_ratio"):
-            gp = res[name]["grad_paired"]
-            lines.append(f"| {name}: tuning gradient / forward (paired) | "
-                         f"{res[name]['grad_ratio']:.2f} ({'—' if gp is None else f'{gp[0]:.2f}'}) | "
-                         f"(no sweep) | ≤ 3 |")
+            gp, rp = res[name]["grad_paired"], res[name]["grad_paired_rev"]
+            lines.append(f"| {name}: tuning gradient / loss (paired), default (forward mode); "
+                         f"reverse mode | {res[name]['grad_ratio']:.2f} "
+                         f"({'—' if gp is None else f'{gp[0]:.2f}'}); "
+                         f"{res[name]['grad_ratio_rev']:.2f} "
+                         f"({'—' if rp is None else f'{rp[0]:.2f}'}) | (no sweep) | ≤ 3 |")
     flush()
     print("\n".join(lines))
 

@@ -109,6 +109,7 @@ from .tune import (
     SOFTPLUS,
     TuneResult,
     closed_loop_loss,
+    forward_gradient,
     tracking_loss,
     tune,
     with_weights,

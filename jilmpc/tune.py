@@ -15,7 +15,10 @@ assigning one per subtree (e.g. ``{"Q": LOG, "W": CHOLESKY}``).
 A closed-loop loss is typically built with ``closed_loop_loss``: design the
 controller from the weights → simulate several batches for several
 realisations → mean over realisations of Σ_k ‖e_k‖² + λ·Σ_k Σ_t ‖u_k(t) − u_k(t−1)‖².
-Gradients pass through the QP by its implicit (KKT) VJP. ``remat="batch"``
+Gradients pass through the QP by its implicit (KKT) derivative, in reverse or forward mode.
+With one or two weight entries ``closed_loop_loss`` takes them in forward mode
+(``gradient="auto"``, :func:`forward_gradient`): one tangent per entry, nothing stored, about
+1.6x the loss's cost for one entry against 2.6-3.6x in reverse mode. ``remat="batch"``
 checkpoints each batch of the simulation (``simulate(..., remat=True)``): the
 backward pass stores only the controller memory between batches and each step's QP
 solution (``jl.qp.SOLUTION_NAME``), and recomputes the rest of one batch at a time
@@ -36,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 from tqdm.auto import tqdm
 
 from ._misc import as_key, as_positive_int, check_x64, concrete, positive_vector, weight
@@ -46,6 +50,7 @@ __all__ = [
     "Transform", "LOG", "SOFTPLUS", "CHOLESKY", "IDENTITY", "TuneResult", "tune",
     "to_unconstrained", "from_unconstrained", "tracking_loss", "closed_loop_loss",
     "mean_over_realisations", "cholesky_to_theta", "theta_to_spd", "with_weights",
+    "forward_gradient", "FORWARD_MAX_ENTRIES",
 ]
 
 
@@ -324,9 +329,52 @@ def tracking_loss(rec, roughness: float = 0.0):
     return val
 
 
+# "auto" takes the gradient in forward mode up to this many weight entries: on
+# benchmarks/sweep.py's closed loops (8 realisations) one entry costs 1.6x the loss in forward
+# mode against 2.6-3.6x in reverse, two about 2.1x against 2.8x, and each further entry about
+# the loss once more, while reverse mode's cost does not grow with the entries
+FORWARD_MAX_ENTRIES = 2
+
+
+def forward_gradient(loss: Callable) -> Callable:
+    """``loss(weights, key) -> scalar`` whose reverse-mode derivative (``jax.grad``,
+    ``jax.value_and_grad``, :func:`tune`) is taken in forward mode.
+
+    The gradient is the Jacobian row ∂loss/∂w by ``jax.jvp``, one tangent per scalar entry of
+    ``weights`` (a ``vmap`` over the basis for more than one): nothing of the loss is stored
+    for a backward pass, and the cost grows with the entries. ``key`` has no derivative.
+    The wrapper is a ``jax.custom_vjp``: ``jax.jvp`` / ``jax.hessian`` of it raise (use the
+    plain loss for those). Every step of ``loss`` must let forward mode through (jilmpc's QP
+    does; a diffrax plant needs ``adjoint=diffrax.ForwardMode()``).
+    """
+
+    @jax.custom_vjp
+    def wrapped(weights, key):
+        return loss(weights, key)
+
+    def fwd(weights, key):
+        flat, unravel = ravel_pytree(weights)
+
+        def push(t):
+            return jax.jvp(lambda w: loss(w, key), (weights,), (unravel(t),))
+
+        if flat.size == 1:
+            val, d = push(jnp.ones_like(flat))
+            d = jnp.reshape(d, (1,))
+        else:  # the value does not depend on the tangent: computed once, unbatched
+            val, d = jax.vmap(push, out_axes=(None, 0))(jnp.eye(flat.size, dtype=flat.dtype))
+        return val, unravel(d.astype(flat.dtype))
+
+    def bwd(grad, ct):
+        return jax.tree.map(lambda g: ct * g, grad), None
+
+    wrapped.defvjp(fwd, bwd)
+    return wrapped
+
+
 def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations: int = 1,
                      roughness: float = 0.0, remat: bool | str = False,
-                     simulate: Callable | None = None) -> Callable:
+                     simulate: Callable | None = None, gradient: str = "auto") -> Callable:
     """Build ``loss(weights, key)``: mean over realisations of ``tracking_loss``.
 
     design: ``weights -> controller`` (traceable: the controller design is JAX).
@@ -335,12 +383,30 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
     remat: False, ``"batch"`` (or True: ``jax.checkpoint`` per batch inside the
     simulation, bounds memory) or ``"realisation"`` (module docstring). A custom
     ``simulate`` must accept ``remat=`` for ``"batch"``.
+    gradient: how ``jax.grad`` of the loss (and :func:`tune`) is taken: ``"reverse"``
+    (reverse mode through the closed loop), ``"forward"`` (:func:`forward_gradient`: one
+    forward-mode tangent per weight entry, no stored intermediates) or ``"auto"``
+    (default): forward mode when the weights have at most ``FORWARD_MAX_ENTRIES`` (2)
+    scalar entries, ``remat`` is False, ``simulate`` is jilmpc's and ``plant.forward_mode``
+    (a diffrax plant under its default adjoint is reverse-only), else reverse. Values and
+    gradients agree to rounding (~1e-12 relative); a ``"forward"`` loss has no
+    ``jax.jvp`` of its own.
     """
     n_realisations = as_positive_int(n_realisations, "n_realisations")
     if remat is True:
         remat = "batch"
     if remat not in (False, "batch", "realisation"):
         raise ValueError(f"remat must be False, 'batch' or 'realisation', got {remat!r}")
+    if gradient not in ("auto", "reverse", "forward"):
+        raise ValueError(f"gradient must be 'auto', 'reverse' or 'forward', got {gradient!r}")
+    if gradient == "forward" and remat:
+        raise ValueError("remat bounds reverse mode's memory; gradient='forward' stores "
+                         "nothing to bound: pass remat=False or gradient='reverse'")
+    if gradient == "forward" and not getattr(plant, "forward_mode", True):
+        raise ValueError(f"gradient='forward' needs a plant that forward mode passes through; "
+                         f"this {type(plant).__name__} is reverse-only (an ODEPlant: pass "
+                         "adjoint=diffrax.ForwardMode()), or use gradient='reverse'")
+    forward_ok = (not remat and simulate is None and getattr(plant, "forward_mode", True))
     if simulate is None:
         simulate = jl_simulate
 
@@ -351,8 +417,17 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
     if remat == "realisation":
         one = jax.checkpoint(one, policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME))
 
-    def loss(weights, key):
+    def plain(weights, key):
         return mean_over_realisations(one, weights, key, n_realisations)
+
+    by_forward = forward_gradient(plain)
+
+    def loss(weights, key):
+        entries = sum(int(np.size(w)) for w in jax.tree.leaves(weights))
+        if gradient == "forward" or (gradient == "auto" and forward_ok
+                                     and entries <= FORWARD_MAX_ENTRIES):
+            return by_forward(weights, key)
+        return plain(weights, key)
 
     return loss
 

@@ -453,6 +453,34 @@ def test_plants_vmap_over_keys_and_traced_batch():
     assert float(jnp.std(ym - yt)) > 0.05
 
 
+def test_ode_plant_forward_mode_adjoint():
+    """adjoint=diffrax.ForwardMode() lets jax.jvp through the integration (the default
+    RecursiveCheckpointAdjoint is reverse-only: forward_mode False, jax.jvp raises): the JVP
+    of the outputs in mu and in the inputs equals reverse mode's gradient under the default
+    adjoint, to 1e-8 relative (both differentiate the same adaptive steps, which at rtol
+    1e-11 are accurate to ~1e-10 of the outputs' scale)."""
+    u = jnp.asarray(0.5 * np.sin(np.arange(25) / 3.0))[:, None]
+    du = jnp.asarray(np.cos(np.arange(25) / 4.0))[:, None]
+    key = jax.random.key(0)
+
+    def outputs(plant_of, mu, u):
+        return jnp.sum(jl.plants.open_loop(plant_of(mu), u, key, 1)[1][:, 0] ** 2)
+
+    fwd = lambda mu: _vdp_plant(mu, adjoint=diffrax.ForwardMode())
+    rev = lambda mu: _vdp_plant(mu)
+    assert fwd(0.8).forward_mode and not rev(0.8).forward_mode
+    tangent = jax.jit(lambda mu, u: jax.jvp(lambda m, v: outputs(fwd, m, v), (mu, u),
+                                            (jnp.ones(()), du))[1])(jnp.asarray(0.8), u)
+    g_mu, g_u = jax.jit(jax.grad(lambda m, v: outputs(rev, m, v), argnums=(0, 1)))(
+        jnp.asarray(0.8), u)
+    want = float(g_mu) + float(jnp.sum(g_u * du))
+    assert abs(float(tangent) - want) <= 1e-8 * abs(want), (float(tangent), want)
+    with pytest.raises(TypeError, match="custom_vjp"):
+        jax.jvp(lambda m: outputs(rev, m, u), (jnp.asarray(0.8),), (jnp.ones(()),))
+    with pytest.raises(TypeError, match="diffrax adjoint"):
+        _vdp_plant(adjoint="forward")
+
+
 def test_ode_and_map_plant_bad_input():
     f = _vdp
     x0 = jnp.array([1.0, 0.0])

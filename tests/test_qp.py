@@ -400,6 +400,51 @@ def test_soft_weight_gradient_matches_finite_differences():
     assert abs(fd - float(gf @ d)) <= 1e-5 * max(1.0, abs(fd))
 
 
+def test_forward_mode_is_the_transpose_of_reverse_mode():
+    """jax.jvp through the QP's implicit derivative (a custom JVP whose KKT solve is a
+    lax.custom_linear_solve) against reverse mode (its transpose): for random directions of
+    every argument (H symmetric, finite bounds only, soft weights on the soft rows), the JVP
+    of the loss equals ⟨∇loss, d⟩ to 1e-10 relative (the same two linear solves in another
+    order; the refined KKT solve is exact to ~1e-13) and central differences to 1e-5 (the
+    reverse-mode tests' tolerance: step 1e-6, truncation ~1e-12, rounding ~1e-10)."""
+    rng = np.random.default_rng(3)
+    n, m = 8, 12
+    H, f, A, lo, hi = random_qp(rng, n, m, cond=100.0)
+    f = f * 20.0
+    lo[:5] = np.where(np.isfinite(lo[:5]), lo[:5], -1.0)
+    hi[:5] = np.maximum(np.where(np.isfinite(hi[:5]), hi[:5], 1.0), lo[:5])
+    w0 = np.full(m, np.inf)
+    w0[:5] = [0.5, 2.0, 10.0, 1.0, 3.0]
+    args = [jnp.asarray(v) for v in (H, f, A, lo, hi, w0)]
+
+    def loss(H, f, A, lo, hi, w):
+        sol = qp.solve_prepared(qp.prepare(H, A, soft=w), f, lo, hi)
+        return jnp.sum(jnp.arange(1.0, n + 1.0) * sol.x) + 0.3 * jnp.sum(sol.x ** 2)
+
+    sol = qp.solve(*args[:5], soft=w0)
+    assert int(jnp.sum(sol.y != 0)) >= 2            # rows in the active set
+    grads = jax.jit(jax.grad(loss, argnums=tuple(range(6))))(*args)
+    jvp = jax.jit(lambda a, d: jax.jvp(loss, a, d))
+    lossj = jax.jit(loss)
+    for trial in range(3):
+        d = [rng.standard_normal(np.shape(a)) for a in args]
+        d[0] = 0.5 * (d[0] + d[0].T)
+        d[3] = np.where(np.isfinite(lo), d[3], 0.0)
+        d[4] = np.where(np.isfinite(hi), d[4], 0.0)
+        d[5] = np.where(np.isfinite(w0), d[5] * w0, 0.0)
+        if trial == 0:   # H alone: its tangent enters symmetrised, as its gradient
+            d = [d[0]] + [np.zeros_like(v) for v in d[1:]]
+        val, tangent = jvp(tuple(args), tuple(jnp.asarray(v) for v in d))
+        inner = sum(float(jnp.sum(jnp.where(jnp.asarray(v) != 0, g * v, 0.0)))
+                    for g, v in zip(grads, d, strict=True))
+        assert abs(float(tangent) - inner) <= 1e-10 * max(1.0, abs(inner)), (trial, tangent, inner)
+        eps = 1e-6
+        plus = [a + eps * jnp.where(jnp.asarray(v) != 0, v, 0.0) for a, v in zip(args, d, strict=True)]
+        minus = [a - eps * jnp.where(jnp.asarray(v) != 0, v, 0.0) for a, v in zip(args, d, strict=True)]
+        fd = (float(lossj(*plus)) - float(lossj(*minus))) / (2 * eps)
+        assert abs(fd - float(tangent)) <= 1e-5 * max(1.0, abs(fd)), (trial, fd, tangent)
+
+
 def test_gradient_finite_at_degenerate_point_and_box_path():
     # degenerate: a bound is active with zero multiplier and two active rows coincide
     H = jnp.eye(2)

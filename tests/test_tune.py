@@ -162,7 +162,8 @@ def test_per_batch_remat_same_gradient_less_memory():
     key = jax.random.key(1)
     out = {}
     for remat in (False, "batch"):
-        loss = closed_loop_loss(design, plant, 16, n_realisations=2, roughness=0.1, remat=remat)
+        loss = closed_loop_loss(design, plant, 16, n_realisations=2, roughness=0.1, remat=remat,
+                                gradient="reverse")
         lowered = jax.jit(jax.value_and_grad(loss)).lower(w0, key)
         compiled = lowered.compile()
         out[remat] = (compiled(w0, key), compiled.memory_analysis().temp_size_in_bytes,
@@ -197,3 +198,54 @@ def test_experiment_tune_ch2_case1_quick(tmp_path):
     assert r["train_loss"]["after"] < r["train_loss"]["before"]
     assert r["test_loss"]["after"] < r["test_loss"]["before"]  # held-out realisations improve
     assert (tmp_path / "tune-ch2-case1" / "loss_per_step.png").exists()
+
+
+def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_entries():
+    """closed_loop_loss(gradient=...): the forward-mode gradient (jl.tune.forward_gradient:
+    one tangent per weight entry; a vmap over the basis for several) equals reverse mode's
+    on the constrained closed loop (input bound active) to 1e-10 relative (the same implicit
+    KKT solves; rounding differs with the order of the products), for one entry, two and
+    three. "auto" is forward mode (a custom VJP, so jax.jvp of it raises) for at most
+    FORWARD_MAX_ENTRIES entries and reverse mode (jax.jvp passes) beyond."""
+    from jilmpc.tune import FORWARD_MAX_ENTRIES
+    plant, ctrl = _case()
+    key = jax.random.key(1)
+    sets = ({"W": jnp.asarray(0.1)},
+            {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01)},
+            {"W": jnp.asarray(0.1), "S": jnp.asarray(0.01), "Q": jnp.asarray([1.0])})
+    for w0 in sets:
+        design = lambda w: with_weights(ctrl, **w)
+        out = {}
+        for mode in ("reverse", "forward", "auto"):
+            loss = closed_loop_loss(design, plant, 3, n_realisations=2, roughness=0.1,
+                                    gradient=mode)
+            out[mode] = jax.jit(jax.value_and_grad(loss))(w0, key)
+            entries = sum(np.size(v) for v in w0.values())
+            forward = mode == "forward" or (mode == "auto" and entries <= FORWARD_MAX_ENTRIES)
+            if forward:
+                with pytest.raises(TypeError, match="custom_vjp"):
+                    jax.jvp(lambda w, loss=loss: loss(w, key), (w0,), (w0,))
+            else:
+                jax.jvp(lambda w, loss=loss: loss(w, key), (w0,), (w0,))
+        (v_r, g_r), (v_f, g_f), (v_a, g_a) = out["reverse"], out["forward"], out["auto"]
+        np.testing.assert_allclose([float(v_f), float(v_a)], float(v_r), rtol=1e-14)
+        for name in w0:
+            scale = float(jnp.max(jnp.abs(g_r[name])))
+            assert scale > 0
+            np.testing.assert_allclose(np.asarray(g_f[name]), np.asarray(g_r[name]), rtol=0,
+                                       atol=1e-10 * scale, err_msg=name)
+            np.testing.assert_allclose(np.asarray(g_a[name]), np.asarray(g_r[name]), rtol=0,
+                                       atol=1e-10 * scale, err_msg=name)
+
+
+def test_gradient_mode_is_checked_when_the_loss_is_built():
+    plant, ctrl = _case()
+    design = lambda w: with_weights(ctrl, W=w)
+    with pytest.raises(ValueError, match="gradient must be"):
+        closed_loop_loss(design, plant, 2, gradient="adjoint")
+    with pytest.raises(ValueError, match="remat=False"):
+        closed_loop_loss(design, plant, 2, gradient="forward", remat="batch")
+    tank = jl.ODEPlant(lambda s, h, q, p: q - 0.5 * jnp.sqrt(h), jnp.array([1.0]), N=4, dt=0.5)
+    assert not tank.forward_mode
+    with pytest.raises(ValueError, match="ForwardMode"):
+        closed_loop_loss(design, tank, 2, gradient="forward")

@@ -693,8 +693,10 @@ class ILMPCRunner(AbstractRunner):
         sg = lax.stop_gradient
         fac = step_factors(self.dual, t)
         settings = c.qp_settings
-        x, y, ok, it = solve_dual(fac, f, lo, hi, y0, **self.dual_sizes())
+        # the solve has no derivative of its own (implicit_xy gives it): stopped inputs keep
+        # forward mode's tangents out of its loops
         sf, slo, shi = sg(f), sg(lo), sg(hi)
+        x, y, ok, it = solve_dual(sg(fac), sf, slo, shi, sg(y0), **self.dual_sizes())
         data = sg((fac.H, fac.A, fac.soft))
 
         # The general solver's preparation and solve, only where a lane needs them. Their

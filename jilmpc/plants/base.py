@@ -68,6 +68,13 @@ class AbstractPlant(eqx.Module):
         del state
         return jnp.int32(SOLVED)
 
+    @property
+    def forward_mode(self) -> bool:
+        """Whether forward-mode derivatives (``jax.jvp``) pass through :meth:`step` and
+        :meth:`output` (default True). A plant with a reverse-only ``custom_vjp`` inside says
+        False; :func:`jilmpc.closed_loop_loss` then differentiates in reverse mode."""
+        return True
+
 
 class ExogenousPlant(AbstractPlant):
     """A plant whose disturbances and noise are an :class:`~jilmpc.plants.Exogenous` drawn

@@ -209,6 +209,10 @@ class ODEPlant(_NonlinearPlant):
         disturbances, noise: :class:`~jilmpc.plants.Disturbance` s and a
             :class:`~jilmpc.estimation.Noise`, drawn in :meth:`reset`.
         solver, rtol, atol, stepsize_controller, dt0, max_steps: passed to diffrax.
+        adjoint: how diffrax differentiates each interval's solve (default
+            ``diffrax.RecursiveCheckpointAdjoint()``: reverse mode only).
+            ``diffrax.ForwardMode()`` lets forward mode through (:attr:`forward_mode`), so
+            that :func:`jilmpc.closed_loop_loss` can take a tuning gradient by it.
 
     Example:
         >>> tank = jl.ODEPlant(lambda s, h, q, p: (q - p["a"] * jnp.sqrt(h)) / p["A"],
@@ -220,13 +224,15 @@ class ODEPlant(_NonlinearPlant):
     stepsize_controller: diffrax.AbstractStepSizeController = eqx.field(static=True)
     dt0: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
+    adjoint: diffrax.AbstractAdjoint = eqx.field(static=True)
 
     def __init__(self, vector_field, x0, *, N: int, dt: float, n_u: int = 1, output=None,
                  params=None, gate=None, u_offset=0.0, y_offset=0.0, disturbances=(),
                  noise: Noise | None = None, solver: diffrax.AbstractSolver | None = None,
                  rtol: float | None = None, atol: float | None = None,
                  stepsize_controller: diffrax.AbstractStepSizeController | None = None,
-                 dt0: float | None = None, max_steps: int = 4096):
+                 dt0: float | None = None, max_steps: int = 4096,
+                 adjoint: diffrax.AbstractAdjoint | None = None):
         self._setup("vector_field", vector_field, x0, n_u=n_u, N=N, dt=dt, output=output,
                     params=params, gate=gate, u_offset=u_offset, y_offset=y_offset,
                     disturbances=disturbances, noise=noise,
@@ -254,6 +260,18 @@ class ODEPlant(_NonlinearPlant):
         if not self.dt0 > 0.0:
             raise ValueError(f"dt0 must be a positive first step, got {dt0}")
         self.max_steps = as_positive_int(max_steps, "max_steps")
+        adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+        if not isinstance(adjoint, diffrax.AbstractAdjoint):
+            raise TypeError("adjoint must be a diffrax adjoint object, e.g. "
+                            "diffrax.RecursiveCheckpointAdjoint() or diffrax.ForwardMode(), got "
+                            f"{type(adjoint).__name__}")
+        self.adjoint = adjoint
+
+    @property
+    def forward_mode(self) -> bool:
+        """True under ``adjoint=diffrax.ForwardMode()`` (diffrax's other adjoints are
+        reverse-mode only)."""
+        return isinstance(self.adjoint, diffrax.ForwardMode)
 
     def _integrate(self, x, t, field, args):
         """(x((t+1)·dt), status): ``PLANT_FAILED`` with x held when diffrax does not reach t1.
@@ -265,7 +283,8 @@ class ODEPlant(_NonlinearPlant):
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(field), self.solver, t0=t0, t1=t0 + self.dt, dt0=self.dt0, y0=x,
             args=args, stepsize_controller=self.stepsize_controller,
-            saveat=diffrax.SaveAt(t1=True), max_steps=self.max_steps, throw=False)
+            saveat=diffrax.SaveAt(t1=True), max_steps=self.max_steps, adjoint=self.adjoint,
+            throw=False)
         ok = sol.result == diffrax.RESULTS.successful
         return (jnp.where(ok, sol.ys[-1], x),
                 jnp.where(ok, jnp.int32(SOLVED), jnp.int32(PLANT_FAILED)))

@@ -1,15 +1,20 @@
-"""Implicit differentiation of the QP solution (custom VJP on the active-set KKT system).
+"""Implicit differentiation of the QP solution (custom JVP on the active-set KKT system).
 
 At a solution (x, y) with active set S (rows with y_i ≠ 0; sign picks the bound b_i),
 F(x, y; θ) = [Hx + f + A_Sᵀy_S; A_S x − E_S y_S − b_S] = 0 with E = diag(1/w) on soft
-rows. By the implicit function theorem, with K = ∂F/∂(x, y_S) (symmetric) and
+rows. By the implicit function theorem, with K = ∂F/∂(x, y_S) (symmetric),
+
+    K [dx; dy_S] = −[dH x + df + dA_Sᵀ y_S;  dA_S x + (dw_S / w_S²)·y_S − db_S],
+
+db_i being d(hi_i) on rows at their upper bound and d(lo_i) at their lower bound (dH enters
+symmetrised, ½(dH + dHᵀ)); dy = 0 off S. A soft row (weight w_i, penalty ½w_i·dist²,
+outside its interval) enters F through −y_i/w_i. The rule is linear in the tangents, and
+the solve is a ``lax.custom_linear_solve`` with K symmetric, so forward mode (``jax.jvp``,
+``jax.jacfwd``) and reverse mode (its transpose) both pass through it. Transposed, with
 K [u; v] = [x̄; ȳ_S]:
 
-    f̄ = −u,   H̄ = −½(u xᵀ + x uᵀ),   Ā_S = −(y_S uᵀ + v xᵀ),   b̄_S = v,
+    f̄ = −u,   H̄ = −½(u xᵀ + x uᵀ),   Ā_S = −(y_S uᵀ + v xᵀ),   b̄_S = v,   w̄_S = −v·y/w².
 
-b̄ going to ``hi`` on rows at their upper bound and to ``lo`` at their lower bound.
-A soft row (weight w_i, penalty ½w_i·dist², outside its interval) enters F through
-−y_i/w_i, so  w̄_i = −v_i·y_i/w_i²  (zero on hard rows and inside the interval).
 The solve uses the Schur complement of the masked, slightly regularised (quasi-definite)
 system with two Cholesky factorisations, refined against the exact K, so degenerate points
 (dependent active rows, y_i = 0 at a bound) give finite one-sided derivatives.
@@ -24,14 +29,55 @@ from jax import lax
 from .dual import _batch_max
 
 
-@jax.custom_vjp
+@jax.custom_jvp
 def implicit_xy(H, A, soft, f, lo, hi, x, y):
-    """Identity on (x, y) whose VJP is the implicit-function VJP of the QP."""
+    """Identity on (x, y) whose derivative is the implicit-function derivative of the QP
+    (module docstring): H (n, n), A (m, n), soft (m,) weights (inf: hard row), f (n,),
+    lo, hi (m,), x (n,), y (m,) the solver's solution (no derivative of its own)."""
     return x, y
 
 
-def _fwd(H, A, soft, f, lo, hi, x, y):
-    return (x, y), (H, A, soft, f, lo, hi, x, y)
+@implicit_xy.defjvp
+def _jvp(primals, tangents):
+    H, A, soft, f, lo, hi, x, y = primals
+    dH, dA, dsoft, df, dlo, dhi, _, _ = tangents
+    return (x, y), _tangent(H, A, soft, x, y, dH, dA, dsoft, df, dlo, dhi)
+
+
+# Checkpointed: in reverse mode the backward pass recomputes the masks and scaled duals from
+# (H, A, soft, x, y) instead of the forward pass storing them per step (a scan of closed-loop
+# steps stored three (lanes, m) masks more than the custom-VJP form, and its value_and_grad
+# ran 1.25x slower)
+@jax.checkpoint
+def _tangent(H, A, soft, x, y, dH, dA, dsoft, df, dlo, dhi):
+    """(dx, dy) of the module docstring's rule: K [dx; dy_S] = −r, dy = 0 off S."""
+    act = y != 0
+    fin = jnp.isfinite(soft)
+    wsafe = jnp.where(fin, soft, 1.0)
+    # dH x as a product and a sum, not a matrix product: transposed under vmap with H shared
+    # by the lanes, H̄ is a sum of the lanes' outer products (one fused reduction), not a
+    # matrix product over the lanes
+    r1 = jnp.sum(0.5 * (dH + dH.T) * x[None, :], axis=1) + df + dA.T @ y   # dA_Sᵀ y_S
+    db = jnp.where(y > 0, dhi, jnp.where(y < 0, dlo, 0.0))
+    r2 = jnp.where(act, dA @ x + jnp.where(fin, dsoft * y / (wsafe * wsafe), 0.0) - db, 0.0)
+
+    n = H.shape[0]
+
+    def matvec(z):   # K on S, the identity off S (where right-hand sides are zero)
+        u, v = z[:n], z[n:]
+        e = jnp.where(fin, 1.0 / wsafe, 0.0)
+        return jnp.concatenate([H @ u + A.T @ jnp.where(act, v, 0.0),
+                                jnp.where(act, A @ u - e * v, v)])
+
+    def solve(_, b):
+        u, v, _ = _kkt_adjoint(H, A, soft, x, y, b[:n], b[n:])
+        return jnp.concatenate([u, v])
+
+    # one right-hand side: in reverse mode a custom_linear_solve's right-hand side must be
+    # linear throughout, and r1 or r2 alone is a constant where only f or only the rows'
+    # data carry a derivative
+    z = lax.custom_linear_solve(matvec, jnp.concatenate([r1, r2]), solve, symmetric=True)
+    return -z[:n], -jnp.where(act, z[n:], 0.0)
 
 
 def _kkt_adjoint(H, A, soft, x, y, xbar, ybar, n_refine=3):
@@ -135,22 +181,3 @@ def _adjoint_rows(H, A, soft, act, idx, xbar, ybar, n_refine):
     u = jnp.where(jnp.isfinite(u), u, 0.0)
     v = jnp.where(on & jnp.isfinite(v), v, 0.0)
     return u, jnp.zeros((m,), H.dtype).at[jnp.where(on, idx, m)].add(v, mode="drop")
-
-
-def _bwd(res, ct):
-    H, A, soft, f, lo, hi, x, y = res
-    xbar, ybar = ct
-    u, v, act = _kkt_adjoint(H, A, soft, x, y, xbar, ybar)
-    fbar = -u
-    Hbar = -0.5 * (jnp.outer(u, x) + jnp.outer(x, u))
-    Abar = -(jnp.outer(y, u) + jnp.outer(v, x))
-    hibar = jnp.where(act & (y > 0), v, 0.0)
-    lobar = jnp.where(act & (y < 0), v, 0.0)
-    fin = jnp.isfinite(soft)
-    wsafe = jnp.where(fin, soft, 1.0)
-    wbar = jnp.where(act & fin, -v * y / (wsafe * wsafe), 0.0)
-    z = jnp.zeros_like
-    return (Hbar, Abar, wbar, fbar, lobar, hibar, z(x), z(y))
-
-
-implicit_xy.defvjp(_fwd, _bwd)
