@@ -294,7 +294,8 @@ def bench(name, build, sizes, K, ref_real, repeats, lines, *, full_grad=True, pr
         tg = _median_time(lambda: g(w0, key), repeats, min_time=min_time)
         jax.block_until_ready(g_rev(w0, key))
         tg_rev = _median_time(lambda: g_rev(w0, key), repeats, min_time=min_time)
-        g_diff = abs(float(g_rev(w0, key)[1]) - float(g(w0, key)[1])) / abs(float(g(w0, key)[1]))
+        g_fwd = float(g(w0, key)[1])
+        g_diff = abs(float(g_rev(w0, key)[1]) - g_fwd) / abs(g_fwd)
         # the ratio once more in rounds, each the forward's median then the gradient's over a
         # quarter of min_time (the machine's speed drifts between the two medians above)
         grad_rounds, rev_rounds = [], []

@@ -17,8 +17,8 @@ controller from the weights → simulate several batches for several
 realisations → mean over realisations of Σ_k ‖e_k‖² + λ·Σ_k Σ_t ‖u_k(t) − u_k(t−1)‖².
 Gradients pass through the QP by its implicit (KKT) derivative, in reverse or forward mode.
 With one or two weight entries ``closed_loop_loss`` takes them in forward mode
-(``gradient="auto"``, :func:`forward_gradient`): one tangent per entry, nothing stored, about
-1.6x the loss's cost for one entry against 2.6-3.6x in reverse mode. ``remat="batch"``
+(``gradient="auto"``, :func:`forward_gradient`): one tangent per entry, nothing stored, and
+cheaper there than reverse mode (benchmarks/results_sweep.txt). ``remat="batch"``
 checkpoints each batch of the simulation (``simulate(..., remat=True)``): the
 backward pass stores only the controller memory between batches and each step's QP
 solution (``jl.qp.SOLUTION_NAME``), and recomputes the rest of one batch at a time
@@ -329,10 +329,9 @@ def tracking_loss(rec, roughness: float = 0.0):
     return val
 
 
-# "auto" takes the gradient in forward mode up to this many weight entries: on
-# benchmarks/sweep.py's closed loops (8 realisations) one entry costs 1.6x the loss in forward
-# mode against 2.6-3.6x in reverse, two about 2.1x against 2.8x, and each further entry about
-# the loss once more, while reverse mode's cost does not grow with the entries
+# "auto" takes the gradient in forward mode up to this many weight entries: each entry costs
+# forward mode about one more loss, reverse mode's cost does not grow with them, and on
+# benchmarks/sweep.py's closed loops the two cross between two and four entries
 FORWARD_MAX_ENTRIES = 2
 
 
@@ -402,11 +401,12 @@ def closed_loop_loss(design: Callable, plant, n_batches: int, *, n_realisations:
     if gradient == "forward" and remat:
         raise ValueError("remat bounds reverse mode's memory; gradient='forward' stores "
                          "nothing to bound: pass remat=False or gradient='reverse'")
-    if gradient == "forward" and not getattr(plant, "forward_mode", True):
+    plant_forward = getattr(plant, "forward_mode", True)
+    if gradient == "forward" and not plant_forward:
         raise ValueError(f"gradient='forward' needs a plant that forward mode passes through; "
                          f"this {type(plant).__name__} is reverse-only (an ODEPlant: pass "
                          "adjoint=diffrax.ForwardMode()), or use gradient='reverse'")
-    forward_ok = (not remat and simulate is None and getattr(plant, "forward_mode", True))
+    forward_ok = not remat and simulate is None and plant_forward
     if simulate is None:
         simulate = jl_simulate
 

@@ -45,9 +45,8 @@ def _jvp(primals, tangents):
 
 
 # Checkpointed: in reverse mode the backward pass recomputes the masks and scaled duals from
-# (H, A, soft, x, y) instead of the forward pass storing them per step (a scan of closed-loop
-# steps stored three (lanes, m) masks more than the custom-VJP form, and its value_and_grad
-# ran 1.25x slower)
+# (H, A, soft, x, y), which it needs anyway, instead of a closed loop's forward scan storing
+# three more (lanes, m) arrays per step
 @jax.checkpoint
 def _tangent(H, A, soft, x, y, dH, dA, dsoft, df, dlo, dhi):
     """(dx, dy) of the module docstring's rule: K [dx; dy_S] = −r, dy = 0 off S."""
