@@ -255,6 +255,30 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
     return chunk
 
 
+def _cores() -> int:
+    """This machine's cores, as ``jax_num_cpu_devices``'s advice counts them."""
+    return os.cpu_count() or 1
+
+
+def _oversubscribed(devices) -> str | None:
+    """The warning for more CPU devices of this process than it has cores, else None.
+
+    A closed-loop grid sweep deadlocked inside XLA's CPU runtime when it ran on 4 or 8 CPU
+    devices of a 2-core machine (jax 0.10.2). Each device's execution was blocked, waiting on
+    the runtime's thread pool. The same sweep finished on 2 devices
+    (benchmarks/results_sweep.txt).
+    """
+    mine = jax.process_index()
+    local = sum(1 for d in devices if d.platform == "cpu" and d.process_index == mine)
+    cores = _cores()
+    if local <= cores:
+        return None
+    return (f"sweep: {local} CPU devices of this process on {cores} cores. XLA's CPU runtime "
+            "has deadlocked with more CPU devices than cores (a grid sweep, 4 devices on 2 "
+            "cores); give jax at most one per core: jax.config.update('jax_num_cpu_devices', "
+            "os.cpu_count()) before the first array.")
+
+
 def _auto_cap(devices, block: int | None = None) -> int:
     """Most items in an automatic chunk: the platform's cap per device, at most 4096; with a
     grid's ``block`` (realisations per setting), also the grid cap per device or one block."""
@@ -561,7 +585,9 @@ def sweep(
         devices: devices to shard each chunk over (default ``jax.devices()``,
             all processes' devices after ``jax.distributed.initialize``); each runs
             its own slice, with no communication between them. On a CPU,
-            ``jax_num_cpu_devices`` (module docstring) makes one device per core.
+            ``jax_num_cpu_devices`` (module docstring) makes one device per core; more
+            CPU devices than cores is a ``RuntimeWarning`` (XLA's CPU runtime has
+            deadlocked so).
         checkpoint_dir: if given, finished chunks are saved there and a re-run
             with the same configuration computes only the items not yet saved
             (module docstring: checksums, repair of corrupt files, several
@@ -616,6 +642,8 @@ def sweep(
 
     devices = list(jax.devices() if devices is None else devices)
     n_dev = len(devices)
+    if (why := _oversubscribed(devices)) is not None:
+        warnings.warn(why, RuntimeWarning, stacklevel=2)
     mesh = Mesh(np.array(devices), ("d",))
     shard = NamedSharding(mesh, PS("d"))
 

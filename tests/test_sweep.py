@@ -160,6 +160,24 @@ def test_bad_arguments():
     np.testing.assert_array_equal(legacy["norm"], out["norm"])  # the same stream as key(0)
 
 
+def test_more_cpu_devices_than_cores_is_a_warning(monkeypatch):
+    # a closed-loop grid sweep deadlocked in XLA's CPU runtime on 4 CPU devices of 2 cores;
+    # sweep warns where the process has more CPU devices than cores, and still runs
+    mod = importlib.import_module("jilmpc.sweep")
+    f = lambda k, p: jax.random.normal(k, (2,))
+    ref = sweep(f, jax.random.key(0), 4, progress=False)
+    n_dev = len(jax.devices())
+    monkeypatch.setattr(mod, "_cores", lambda: n_dev)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sweep(f, jax.random.key(0), 4, progress=False)
+    monkeypatch.setattr(mod, "_cores", lambda: n_dev - 1)
+    with pytest.warns(RuntimeWarning, match=f"{n_dev} CPU devices of this process on "
+                                            f"{n_dev - 1} cores.*jax_num_cpu_devices"):
+        out = sweep(f, jax.random.key(0), 4, progress=False)
+    np.testing.assert_array_equal(out, ref)
+
+
 def test_grid_work_on_params_alone_runs_once_per_block_and_matches_a_loop(tmp_path):
     """With a grid, a chunk vmaps blocks of realisations of one setting: what fn computes
     from params alone is batched over the blocks, not the items (the shape a callback sees),
