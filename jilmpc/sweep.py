@@ -256,7 +256,7 @@ def _auto_chunk(run_chunk, key_data, params, idx_n, devices, shard, total: int, 
 
 
 def _cores() -> int:
-    """This machine's cores, as ``jax_num_cpu_devices``'s advice counts them."""
+    """The core count the advice of one CPU device per core uses (``os.cpu_count()``)."""
     return os.cpu_count() or 1
 
 
@@ -264,8 +264,8 @@ def _oversubscribed(devices) -> str | None:
     """The warning for more CPU devices of this process than it has cores, else None.
 
     A closed-loop grid sweep deadlocked inside XLA's CPU runtime when it ran on 4 or 8 CPU
-    devices of a 2-core machine (jax 0.10.2). Each device's execution was blocked, waiting on
-    the runtime's thread pool. The same sweep finished on 2 devices
+    devices of a 2-core machine (jax 0.10.2): an executing device waited in the runtime's
+    ``BlockUntilReady`` while every pool thread idled. The same sweep finished on 2 devices
     (benchmarks/results_sweep.txt).
     """
     mine = jax.process_index()
