@@ -18,6 +18,15 @@ in the loop, at each recorded step:
   set's build;
 * from a cold start (y0 = None), to show what the warm start saves.
 
+Each of those steps is a jitted call of its own, which also pays a per-call cost that
+grows with the compiled program (branches not taken included) and that the closed loop pays
+once per chunk; so the script also solves the captured QPs inside one program (a
+``lax.scan`` over the steps) next to the closed loop itself, in the same rounds: as in the
+loop, from an oracle warm start (each lane's own answer: no working-set change), that with
+``max_iter=0``, and an empty set with ``max_iter=0``. It prints how much faster the closed
+loop could be if its QP took only the oracle's or the empty set's time: the most that any
+change to the warm start or the working-set iterations could gain.
+
 It also prints the iteration counts (mean, the slowest lane's, the share of lane-steps
 that end at the warm set) by batch, and, on the captured lane that takes the most
 iterations (its right-hand side replicated over L lanes, perturbed by 1e-3 relative so
@@ -37,6 +46,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sweep as sw  # noqa: E402
@@ -50,8 +60,9 @@ jax.config.update("jax_enable_x64", True)
 
 
 def capture(lanes: int, K: int):
-    """The closed loop's per-step QP data: dict of (lanes·K·N, ...) arrays (t, f, lo, hi, y0)
-    and the sweep's iteration counts (lanes, K, N)."""
+    """The closed loop's per-step QP data: (plant, controller, dict of (lanes·K·N, ...) arrays
+    (t, f, lo, hi, y0) in (batch, step, lane) order, the sweep's iteration counts (lanes, K,
+    N))."""
     store = []
     solve = ilmpc.ILMPCRunner._solve
 
@@ -66,8 +77,11 @@ def capture(lanes: int, K: int):
         iters = jl.sweep(fn, jax.random.key(2), lanes, chunk_size=lanes, progress=False)
     finally:
         ilmpc.ILMPCRunner._solve = solve
+        # the hooked program stays in jax's caches (keyed by the same plant and controller),
+        # and a later closed loop would run its callback at every lane-step
+        jax.clear_caches()
     data = {name: np.stack([s[i] for s in store]) for i, name in enumerate(("t", "f", "lo", "hi", "y0"))}
-    return ctrl, data, np.asarray(iters)
+    return plant, ctrl, data, np.asarray(iters)
 
 
 def groups(data, lanes: int, N: int):
@@ -129,6 +143,60 @@ def xla_passes(fn, args, calls: int = 10, top: int = 12):
     return [(k, v / calls, runs[k] / calls) for k, v in dur.most_common(top)]
 
 
+def in_program(plant, ctrl, fac_all, sizes, data, L: int, K: int, repeats: int):
+    """The captured QPs solved inside one program (a ``lax.scan`` over the K·N steps of L
+    lanes, each step's factors indexed in it, as the closed loop does), and the closed loop
+    itself (``jl.sweep`` of the captured realisations, one chunk of L), timed in interleaved
+    rounds: a jitted call per step (the table above) also pays a per-call cost that grows with
+    the size of the compiled program, branches not taken included, which the closed loop pays
+    once per chunk. Variants: the loop's solve from its time-shifted warm start; from an
+    oracle warm start (each lane's own answer, so that no working-set change is made); that
+    with ``max_iter=0`` at the first capacity (the oracle's set built, solved and tested, no
+    loop); and from an empty set with ``max_iter=0`` (what every lane pays, whatever its set).
+    Returns {variant: µs per lane-step (median)}, with the closed loop's under "closed loop"."""
+    N = ctrl.N
+    n_steps = K * N
+    ts = jnp.asarray(np.asarray(data["t"]).reshape(n_steps, L)[:, 0])
+    qp = [jnp.asarray(np.asarray(data[k]).reshape(n_steps, L, -1)) for k in ("f", "lo", "hi", "y0")]
+
+    def make(kw):
+        @jax.jit
+        def run(ts, f, lo, hi, y0):
+            def body(acc, a):
+                t, f, lo, hi, y0 = a
+                fac = jax.tree.map(lambda z: z[t], fac_all)
+                x, y, ok, it = jax.vmap(lambda *q: solve_dual(fac, *q, **kw))(f, lo, hi, y0)
+                return acc + jnp.sum(x), (y, ok, it)
+            return lax.scan(body, jnp.zeros(()), (ts, f, lo, hi, y0))
+        return run
+
+    loop = make(sizes)
+    _, (y_star, ok, _) = loop(ts, *qp)
+    if not bool(np.all(np.asarray(ok))):
+        print("(some captured QPs were not accepted: the oracle rows below start from them too)")
+    first = sizes.get("k_first") or sizes["k_max"]
+    bare = make(dict(k_max=first, max_iter=0))
+    oracle = [*qp[:3], y_star]
+    variants = {
+        "as in the loop": (loop, qp),
+        "oracle warm start, as in the loop": (loop, oracle),
+        "oracle warm start, max_iter=0": (bare, oracle),
+        "empty set, max_iter=0": (bare, [*qp[:3], jnp.zeros_like(y_star)]),
+    }
+    fn = lambda k, p: jl.simulate(plant, ctrl, K, k).iterations
+    calls = {"closed loop": lambda: jl.sweep(fn, jax.random.key(2), L, chunk_size=L, progress=False)}
+    calls.update({name: (lambda f=f, a=a: f(ts, *a)) for name, (f, a) in variants.items()})
+    for call in calls.values():
+        jax.block_until_ready(call())
+    times = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            times[name].append((time.perf_counter() - t0) / (n_steps * L) * 1e6)
+    return {name: float(np.median(v)) for name, v in times.items()}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lanes", type=int, default=256)
@@ -136,7 +204,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     K, L = 3, args.lanes
     t0 = time.perf_counter()
-    ctrl, data, iters = capture(L, K)
+    plant, ctrl, data, iters = capture(L, K)
     print(f"captured {len(data['t'])} lane-step QPs in {time.perf_counter() - t0:.0f} s")
     runner = ctrl.prepare()
     fac_all = runner.dual
@@ -196,6 +264,21 @@ def main(argv=None):
           f"and {empty:.2f} ({empty / loop:.0%}) that every lane pays with an empty set "
           "(x_u, the set's solution and next change, the KKT test)")
     it = iters.astype(float)                       # (lanes, K, N), as the sweep recorded them
+    inp = in_program(plant, ctrl, fac_all, sizes, data, L, K, args.repeats)
+    closed, qp_loop = inp["closed loop"], inp["as in the loop"]
+    print(f"\nin one program (lax.scan over the {K * ctrl.N} captured steps of {L} lanes, one "
+          f"device) against the closed loop itself (jl.sweep, {L} realisations, one chunk), "
+          f"{args.repeats} interleaved rounds")
+    print("| variant | µs per lane-step | of the closed loop's lane-step | of 'as in the loop' |")
+    print("|---|---:|---:|---:|")
+    for name, us in inp.items():
+        print(f"| {name} | {us:.2f} | {us / closed:.2f} | {us / qp_loop:.2f} |")
+    # the QP's share of the closed loop: its time in one program, at most the loop's own
+    share = min(qp_loop, closed)
+    for name in ("oracle warm start, max_iter=0", "empty set, max_iter=0"):
+        r = inp[name] / qp_loop
+        print(f"→ with its QP at '{name}' ({r:.2f} of its time as in the loop) the closed loop "
+              f"would be at most {closed / (closed - share * (1 - r)):.2f}× faster")
     print("iterations per lane-step by batch (1 = the warm set was optimal): mean "
           + ", ".join(f"{v:.2f}" for v in it.mean(axis=(0, 2)))
           + "; slowest of the lanes, mean over steps "
