@@ -143,6 +143,20 @@ def xla_passes(fn, args, calls: int = 10, top: int = 12):
     return [(k, v / calls, runs[k] / calls) for k, v in dur.most_common(top)]
 
 
+def step_solve(fac_all, kw):
+    """One recorded step's vmapped solve, (t, f, lo, hi, y0) → (x, y, ok, iterations) over
+    the lanes, with step t's factors of the stacked ``fac_all``; ``kw``: solve_dual's sizes,
+    and ``cold=True`` for an empty warm set (y0 ignored)."""
+    kw = dict(kw)
+    cold = kw.pop("cold", False)
+
+    def step(t, f, lo, hi, y0):
+        fac = jax.tree.map(lambda a: a[t], fac_all)
+        one = lambda f, lo, hi, y0: solve_dual(fac, f, lo, hi, None if cold else y0, **kw)
+        return jax.vmap(one)(f, lo, hi, y0)
+    return step
+
+
 def in_program(plant, ctrl, fac_all, sizes, data, L: int, K: int, repeats: int):
     """The captured QPs solved inside one program (a ``lax.scan`` over the K·N steps of L
     lanes, each step's factors indexed in it, as the closed loop does), and the closed loop
@@ -160,12 +174,12 @@ def in_program(plant, ctrl, fac_all, sizes, data, L: int, K: int, repeats: int):
     qp = [jnp.asarray(np.asarray(data[k]).reshape(n_steps, L, -1)) for k in ("f", "lo", "hi", "y0")]
 
     def make(kw):
+        step = step_solve(fac_all, kw)
+
         @jax.jit
         def run(ts, f, lo, hi, y0):
             def body(acc, a):
-                t, f, lo, hi, y0 = a
-                fac = jax.tree.map(lambda z: z[t], fac_all)
-                x, y, ok, it = jax.vmap(lambda *q: solve_dual(fac, *q, **kw))(f, lo, hi, y0)
+                x, y, ok, it = step(*a)
                 return acc + jnp.sum(x), (y, ok, it)
             return lax.scan(body, jnp.zeros(()), (ts, f, lo, hi, y0))
         return run
@@ -181,7 +195,7 @@ def in_program(plant, ctrl, fac_all, sizes, data, L: int, K: int, repeats: int):
         "as in the loop": (loop, qp),
         "oracle warm start, as in the loop": (loop, oracle),
         "oracle warm start, max_iter=0": (bare, oracle),
-        "empty set, max_iter=0": (bare, [*qp[:3], jnp.zeros_like(y_star)]),
+        "empty set, max_iter=0": (make(dict(k_max=first, max_iter=0, cold=True)), qp),
     }
     fn = lambda k, p: jl.simulate(plant, ctrl, K, k).iterations
     calls = {"closed loop": lambda: jl.sweep(fn, jax.random.key(2), L, chunk_size=L, progress=False)}
@@ -219,15 +233,7 @@ def main(argv=None):
     }
 
     def make(kw):
-        kw = dict(kw)
-        cold = kw.pop("cold", False)
-
-        @jax.jit
-        def step(t, f, lo, hi, y0):
-            fac = jax.tree.map(lambda a: a[t], fac_all)
-            one = lambda f, lo, hi, y0: solve_dual(fac, f, lo, hi, None if cold else y0, **kw)
-            return jax.vmap(one)(f, lo, hi, y0)
-        return step
+        return jax.jit(step_solve(fac_all, kw))
 
     gs = groups(data, L, ctrl.N)
     steps = {name: make(kw) for name, kw in variants.items()}
